@@ -1,0 +1,159 @@
+"""The scripted demonstrator: solves each CBL task from privileged state.
+
+It reads the initial condition straight from the simulator (cube and goal, or the
+cabinet's pose), lays TCP waypoints for the task, interpolates them at a set speed (linear
+in position, geodesic in orientation), converts each TCP pose into a tool0 pose, and tracks
+the result through the closed-form IK (the solution nearest the current configuration) with
+joint-position actions. These demonstrations seed the skill model (the paper's D_s).
+
+Waypoints (TCP, UR base frame):
+- cube push: above and behind the cube -> down to cube height -> push along +x until the
+  cube sits on the goal -> lift. The difficult task rolls the tool by DIFFICULT_TILT about
+  the push direction, away from the wall, so the wrist clears it.
+- drawer: above the gap between handle bar and drawer front -> down into it -> pull along
+  the drawer's axis by PULL_DISTANCE -> lift.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cbl_core import ur5_kinematics as kin
+from cbl_core.ur5_model import TCP_OFFSET
+
+from .tasks import cube_push_simple as push
+from .tasks import drawer_pull as drawer
+from .tasks.cube_push_difficult import CubePushDifficultEnv
+from .tasks.drawer_pull import DrawerPullEnv
+
+CONTROL_DT = 0.05  # s, the tasks' 20 Hz control
+TRANSIT_SPEED = 0.25  # m/s
+CONTACT_SPEED = 0.08  # m/s while pushing or pulling
+TURN_SPEED = 1.5  # rad/s for orientation changes
+SETTLE_STEPS = 6  # control steps held at the end so the scene comes to rest
+DIFFICULT_TILT = np.deg2rad(35.0)
+PULL_DISTANCE = 0.20
+# Tool pointing straight down (tool z = -world z), tool x along world +x.
+R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+@dataclass
+class Waypoint:
+    tcp: np.ndarray  # (3,) TCP position
+    rot: np.ndarray  # (3, 3) tool orientation
+    speed: float  # m/s on the way to this waypoint
+
+
+def tcp_to_tool0(tcp: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """tool0 pose [x, y, z, rx, ry, rz] that puts the TCP at `tcp` with orientation `rot`."""
+    flange = tcp - rot @ TCP_OFFSET
+    return np.concatenate([flange, kin.matrix_to_axis_angle(rot)])
+
+
+def interpolate(start: Waypoint, waypoints: list[Waypoint]) -> np.ndarray:
+    """tool0 poses (T, 6), one per control step, through the waypoints."""
+    poses = []
+    prev = start
+    for wp in waypoints:
+        dist = float(np.linalg.norm(wp.tcp - prev.tcp))
+        r_rel = prev.rot.T @ wp.rot
+        angle = float(np.linalg.norm(kin.matrix_to_axis_angle(r_rel)))
+        n = max(1, int(np.ceil(max(dist / (wp.speed * CONTROL_DT), angle / (TURN_SPEED * CONTROL_DT)))))
+        axis_angle = kin.matrix_to_axis_angle(r_rel)
+        for i in range(1, n + 1):
+            s = i / n
+            rot = prev.rot @ kin.axis_angle_to_matrix(axis_angle * s)
+            poses.append(tcp_to_tool0(prev.tcp + (wp.tcp - prev.tcp) * s, rot))
+        prev = wp
+    poses.extend([poses[-1]] * SETTLE_STEPS)
+    return np.asarray(poses)
+
+
+def plan_cube_push(env) -> list[Waypoint]:
+    cube = env.cube.pose.p[0].cpu().numpy().astype(float)
+    goal = env.goal_region.pose.p[0].cpu().numpy().astype(float)
+    tilt = DIFFICULT_TILT if isinstance(env, CubePushDifficultEnv) else 0.0
+    # Roll about world x by -tilt: the tip stays at the cube, the flange leans to +y.
+    rot = rot_x(-tilt) @ R_DOWN
+    h = push.CUBE_HALF
+    standoff = h + 0.015 + 0.012  # cube half, rod radius, clearance
+    contact = h + 0.015 - 0.002
+    z_push = h + 0.002
+    return [
+        Waypoint(np.array([cube[0] - standoff, cube[1], 0.14]), rot, TRANSIT_SPEED),
+        Waypoint(np.array([cube[0] - standoff, cube[1], z_push]), rot, TRANSIT_SPEED / 2),
+        Waypoint(np.array([goal[0] - contact, goal[1], z_push]), rot, CONTACT_SPEED),
+        Waypoint(np.array([goal[0] - standoff - 0.02, goal[1], z_push + 0.01]), rot, CONTACT_SPEED),
+        Waypoint(np.array([goal[0] - standoff - 0.02, goal[1], 0.14]), rot, TRANSIT_SPEED),
+    ]
+
+
+def plan_drawer_pull(env) -> list[Waypoint]:
+    origin, yaw = env.cabinet_frame()
+    origin = origin[0].cpu().numpy().astype(float)
+    yaw = float(yaw[0])
+    r_cab = rot_z(yaw)
+    rot = r_cab @ R_DOWN
+
+    def cab(x, y, z):
+        return origin + r_cab @ np.array([x, y, z])
+
+    # Middle of the slot between the bar's back face and the drawer front.
+    bar_back = -drawer.HANDLE_STANDOFF + drawer.HANDLE_HALF[0]
+    x_slot = bar_back / 2
+    z_hook = drawer.DRAWER_CENTRE_Z - 0.035
+    z_above = drawer.BODY_HEIGHT + 0.08
+    return [
+        Waypoint(cab(x_slot, 0, z_above), rot, TRANSIT_SPEED),
+        Waypoint(cab(x_slot, 0, z_hook), rot, TRANSIT_SPEED / 2),
+        Waypoint(cab(x_slot - PULL_DISTANCE, 0, z_hook), rot, CONTACT_SPEED),
+        Waypoint(cab(x_slot - PULL_DISTANCE, 0, z_above), rot, TRANSIT_SPEED / 2),
+    ]
+
+
+def plan(env) -> np.ndarray:
+    """tool0 pose trajectory (T, 6) for the env's current initial condition."""
+    env = env.unwrapped
+    q = env.agent.robot.get_qpos()[0].cpu().numpy().astype(float)
+    start_t = kin.fk_matrix(q)
+    start = Waypoint(start_t[:3, :3] @ TCP_OFFSET + start_t[:3, 3], start_t[:3, :3], TRANSIT_SPEED)
+    waypoints = plan_drawer_pull(env) if isinstance(env, DrawerPullEnv) else plan_cube_push(env)
+    return interpolate(start, waypoints)
+
+
+def joint_targets(env, tool0_poses: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Nearest-IK joint targets along the pose trajectory; False if a pose is unreachable."""
+    q = env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy().astype(float)
+    out = []
+    for pose in tool0_poses:
+        q_next, ok = kin.nearest_ik(pose, q)
+        if not bool(ok):
+            return np.asarray(out), False
+        out.append(q_next)
+        q = q_next
+    return np.asarray(out), True
+
+
+def run_episode(env, seed: int) -> dict:
+    """Reset with `seed` and execute one demonstration (env in `pd_joint_pos` mode)."""
+    env.reset(seed=seed)
+    targets, reachable = joint_targets(env, plan(env))
+    info = {}
+    for q in targets:
+        _, _, _, _, info = env.step(q.astype(np.float32))
+        if bool(info["collision"]):
+            break
+    success = reachable and bool(info.get("success", False))
+    return {"seed": seed, "success": success, "collision": bool(info.get("collision", False)),
+            "reachable": reachable, "steps": len(targets)}

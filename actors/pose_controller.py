@@ -1,0 +1,56 @@
+"""The pose-tracking controller: a target tool0 pose -> closed-form IK -> joint PD targets.
+
+ManiSkill's own `pd_ee_pose` controller solves IK iteratively (slow on CPU and prone to
+drifting between branches). This one uses the UR5's closed-form IK and picks, among the
+solutions inside the joint limits, the one nearest the current configuration, so tracking
+a smooth pose trajectory yields a smooth joint trajectory unless the pose path itself
+forces a branch change. Poses are in the robot base frame (the UR controller's frame):
+x, y, z in metres and an axis-angle rotation vector, tool flange frame, no TCP offset.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from cbl_core import ur5_kinematics as kin
+from mani_skill.agents.controllers.pd_joint_pos import PDJointPosController, PDJointPosControllerConfig
+
+# Bounds of the action space: the UR5's reach (0.85 m) around the base, any rotation.
+POSE_LOW = np.array([-1.0, -1.0, -0.5, -np.pi, -np.pi, -np.pi], dtype=np.float32)
+POSE_HIGH = np.array([1.0, 1.0, 1.2, np.pi, np.pi, np.pi], dtype=np.float32)
+
+
+class PDTool0PoseIKController(PDJointPosController):
+    """Action: tool0 pose [x, y, z, rx, ry, rz] in the base frame; holds the last target when
+    the pose is unreachable (counted in `ik_failures`)."""
+
+    config: "PDTool0PoseIKControllerConfig"
+
+    def _initialize_action_space(self):
+        self.single_action_space = spaces.Box(POSE_LOW, POSE_HIGH, dtype=np.float32)
+        self.ik_failures = 0
+
+    def set_action(self, action):
+        action = self._preprocess_action(action)
+        pose = action.detach().cpu().numpy().astype(np.float64)
+        q_now = self.qpos.detach().cpu().numpy().astype(np.float64)
+        q_ik, ok = kin.nearest_ik(pose, q_now)
+        ok = np.asarray(ok, bool)
+        if self._target_qpos is None:
+            self._target_qpos = self.qpos.clone()
+        prev = self._target_qpos.detach().cpu().numpy().astype(np.float64)
+        target = np.where(ok[:, None], q_ik, prev)
+        self.ik_failures += int((~ok).sum())
+        self._step = 0
+        self._start_qpos = self.qpos
+        self._target_qpos = torch.as_tensor(target, dtype=self.qpos.dtype, device=self.device)
+        self.set_drive_targets(self._target_qpos)
+
+
+@dataclass
+class PDTool0PoseIKControllerConfig(PDJointPosControllerConfig):
+    """Joint PD gains as for `pd_joint_pos`; `lower`/`upper` are unused (pass None)."""
+    controller_cls = PDTool0PoseIKController

@@ -1,0 +1,266 @@
+"""What the three CBL tasks share: the UR5 on a table, box obstacles, collision evaluation,
+the x_o / x_g observations, initial-condition sampling and the render camera.
+
+World frame = the UR5's base frame (the robot stands at the origin on the table top, z=0),
+so every pose the tasks report is directly a pose the UR controller understands.
+
+Collision (documented threshold): a robot link other than `base_link` touching an
+obstacle (table, wall, cabinet body) with a contact impulse above
+`collision_impulse_threshold` (N·s, summed over the contact points of that pair, read
+after the last physics sub-step of a control step). It latches for the episode.
+
+Observations (paper eq. 1), added to ManiSkill's state observation as `extra` keys:
+- `x_o`: vector from the TCP (pusher tip) to the closest point of the task's obstacle
+  (the wall for pushing, the cabinet body's bounding box for the drawer; the table is
+  not the obstacle, its height is in `tool0_pose`),
+- `x_g`: vector from the TCP to the target (the cube, or the drawer handle),
+both with optional Gaussian noise of standard deviation `obs_noise_std` metres.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import sapien
+import torch
+
+from cbl_core import ur5_kinematics as kin
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import sapien_utils
+from mani_skill.utils.structs.types import SimConfig
+
+from ..ur5_agent import UR5Pusher
+
+# Table top (z = 0) under the robot and the workspace in front of it (+x).
+TABLE_HALF = (0.6, 0.6, 0.02)
+TABLE_CENTRE = (0.35, 0.0, -0.02)
+# Joint noise of the robot start around the rest configuration (rad, uniform).
+ROBOT_START_NOISE = 0.05
+
+
+def box_closest_point(p: torch.Tensor, centre: torch.Tensor, rot: torch.Tensor,
+                      half: torch.Tensor) -> torch.Tensor:
+    """Closest point of an oriented box to points p (B,3); rot (B,3,3) box->world."""
+    local = torch.einsum("bji,bj->bi", rot, p - centre)
+    clamped = torch.maximum(torch.minimum(local, half), -half)
+    return centre + torch.einsum("bij,bj->bi", rot, clamped)
+
+
+def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """wxyz quaternions (B,4) -> rotation matrices (B,3,3)."""
+    w, x, y, z = q.unbind(-1)
+    return torch.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(-1, 3, 3)
+
+
+def yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
+    """Rotations about z (B,) -> wxyz quaternions (B,4)."""
+    zero = torch.zeros_like(yaw)
+    return torch.stack([torch.cos(yaw / 2), zero, zero, torch.sin(yaw / 2)], -1)
+
+
+class CBLTaskEnv(BaseEnv):
+    """Base class: subclasses add their objects, ICs, success and target."""
+
+    SUPPORTED_ROBOTS = ["ur5_pusher"]
+    agent: UR5Pusher
+    collision_impulse_threshold = 1e-3  # N·s; 0.1 N sustained over a 10 ms sub-step
+    # Render camera looking at the workspace from the front-left, above the table.
+    render_eye = (1.25, 0.75, 0.75)
+    render_target = (0.4, 0.0, 0.1)
+
+    def __init__(self, *args, robot_uids="ur5_pusher", obs_noise_std: float = 0.0,
+                 robot_start_noise: float = ROBOT_START_NOISE, **kwargs):
+        if not np.isfinite(obs_noise_std) or obs_noise_std < 0:
+            raise ValueError(f"obs_noise_std must be a finite number >= 0, got {obs_noise_std}")
+        self.obs_noise_std = float(obs_noise_std)
+        self.robot_start_noise = float(robot_start_noise)
+        super().__init__(*args, robot_uids=robot_uids, **kwargs)
+
+    # ----------------------------------------------------------------- configuration
+    @property
+    def _default_sim_config(self):
+        return SimConfig(sim_freq=100, control_freq=20)
+
+    @property
+    def _default_sensor_configs(self):
+        return []
+
+    @property
+    def _default_human_render_camera_configs(self):
+        pose = sapien_utils.look_at(list(self.render_eye), list(self.render_target))
+        return CameraConfig("render_camera", pose=pose, width=512, height=512, fov=1.0,
+                            near=0.01, far=100)
+
+    def _load_agent(self, options: dict):
+        super()._load_agent(options, sapien.Pose(p=[0, 0, 0]))
+
+    # ----------------------------------------------------------------- scene helpers
+    def _build_box(self, name, half, colour, pose=None, body_type="static", collision=True):
+        builder = self.scene.create_actor_builder()
+        if collision:
+            builder.add_box_collision(half_size=list(half))
+        builder.add_box_visual(half_size=list(half),
+                               material=sapien.render.RenderMaterial(base_color=list(colour)))
+        builder.initial_pose = pose or sapien.Pose()
+        return {"static": builder.build_static, "kinematic": builder.build_kinematic,
+                "dynamic": builder.build}[body_type](name=name)
+
+    def _load_table(self):
+        self.table = self._build_box("table", TABLE_HALF, (0.72, 0.6, 0.45, 1),
+                                     sapien.Pose(p=list(TABLE_CENTRE)))
+        # A floor far below, for looks only.
+        self._build_box("floor", (3, 3, 0.01), (0.3, 0.3, 0.32, 1),
+                        sapien.Pose(p=[0, 0, -0.8]), collision=False)
+
+    def _register_obstacles(self, bodies: list) -> None:
+        """Actors/links whose contact with the robot counts as a collision."""
+        self._obstacle_bodies = bodies
+        robot_links = [l for l in self.agent.robot.get_links() if l.name != "base_link"]
+        self._robot_links = robot_links
+        self._robot_components = {b for l in robot_links for b in l._bodies}
+        self._obstacle_components = {b for o in bodies for b in o._bodies}
+
+    # ----------------------------------------------------------------- episodes
+    def _uniform(self, env_idx, low, high) -> torch.Tensor:
+        """Seeded uniform samples (len(env_idx), len(low)) from ManiSkill's episode RNG."""
+        low, high = np.asarray(low, float), np.asarray(high, float)
+        rng = self._batched_episode_rng[env_idx]
+        return torch.as_tensor(rng.uniform(low=low, high=high, size=(len(low),)),
+                               dtype=torch.float32, device=self.device)
+
+    def _initialize_robot(self, env_idx, options: dict):
+        b = len(env_idx)
+        ic = (options or {}).get("initial_condition", {})
+        rest = torch.as_tensor(self.agent.keyframes["rest"].qpos, dtype=torch.float32, device=self.device)
+        if "robot_qpos" in ic:
+            qpos = torch.as_tensor(np.asarray(ic["robot_qpos"], float), dtype=torch.float32,
+                                   device=self.device).reshape(-1, 6).expand(b, 6)
+        else:
+            n = self.robot_start_noise
+            qpos = rest + self._uniform(env_idx, [-n] * 6, [n] * 6)
+        self.agent.reset(qpos)
+        self.agent.robot.set_pose(sapien.Pose())
+        if not hasattr(self, "_collided"):
+            self._collided = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+        self._collided[env_idx] = False
+
+    @staticmethod
+    def _ic_value(ic: dict, key: str, sampled: torch.Tensor) -> torch.Tensor:
+        """An initial-condition entry given explicitly in options, else the sampled one."""
+        if key not in ic:
+            return sampled
+        v = torch.as_tensor(np.asarray(ic[key], float), dtype=sampled.dtype, device=sampled.device)
+        if not torch.isfinite(v).all():
+            raise ValueError(f"initial condition {key!r} is not finite: {ic[key]}")
+        return v.reshape(-1, sampled.shape[-1]).expand_as(sampled).clone()
+
+    # ----------------------------------------------------------------- evaluation
+    def robot_obstacle_impulse(self) -> torch.Tensor:
+        """Largest robot-obstacle pair impulse magnitude (N·s) per env, this control step."""
+        if not self.scene.gpu_sim_enabled:
+            # One pass over PhysX's contact list: much cheaper on CPU than a query per pair.
+            totals: dict = {}
+            for c in self.scene.px.get_contacts():
+                b0, b1 = c.bodies
+                if b0 in self._robot_components and b1 in self._obstacle_components:
+                    key = (b0, b1)
+                elif b1 in self._robot_components and b0 in self._obstacle_components:
+                    key = (b1, b0)
+                else:
+                    continue
+                imp = sum((np.asarray(p.impulse) for p in c.points), np.zeros(3))
+                totals[key] = totals.get(key, np.zeros(3)) + imp
+            worst = max((float(np.linalg.norm(v)) for v in totals.values()), default=0.0)
+            return torch.tensor([worst], device=self.device)
+        worst = torch.zeros(self.num_envs, device=self.device)
+        for link in self._robot_links:
+            for obstacle in self._obstacle_bodies:
+                imp = self.scene.get_pairwise_contact_impulses(link, obstacle)
+                worst = torch.maximum(worst, torch.linalg.norm(imp, dim=-1))
+        return worst
+
+    def _collision_now(self) -> torch.Tensor:
+        return self.robot_obstacle_impulse() > self.collision_impulse_threshold
+
+    def evaluate(self) -> dict:
+        collision_now = self._collision_now()
+        self._collided = self._collided | collision_now
+        success = self._task_success() & ~self._collided
+        return {"success": success, "collision": self._collided.clone(),
+                "collision_now": collision_now, "fail": self._collided.clone(),
+                **self._task_info()}
+
+    # ----------------------------------------------------------------- observations
+    def tool0_pose_base(self) -> torch.Tensor:
+        """tool0 pose [x, y, z, rx, ry, rz] in the UR base frame, from the joint angles."""
+        q = self.agent.robot.get_qpos().detach().cpu().numpy().astype(np.float64)
+        return torch.as_tensor(kin.fk(q), dtype=torch.float32, device=self.device)
+
+    def _noisy(self, v: torch.Tensor) -> torch.Tensor:
+        if self.obs_noise_std <= 0:
+            return v
+        return v + torch.randn_like(v) * self.obs_noise_std
+
+    def x_o(self) -> torch.Tensor:
+        """TCP to the closest point of the obstacle (noise-free)."""
+        tcp = self.agent.tcp.pose.p
+        best, best_d = None, None
+        for actor, half in self._obstacle_boxes():
+            pose = actor.pose
+            c = box_closest_point(tcp, pose.p, quat_to_matrix(pose.q),
+                                  torch.as_tensor(half, dtype=tcp.dtype, device=tcp.device))
+            v = c - tcp
+            d = torch.linalg.norm(v, dim=-1)
+            if best is None:
+                best, best_d = v, d
+            else:
+                closer = d < best_d
+                best = torch.where(closer[:, None], v, best)
+                best_d = torch.minimum(d, best_d)
+        return best
+
+    def x_g(self) -> torch.Tensor:
+        """TCP to the target (noise-free)."""
+        return self._target_position() - self.agent.tcp.pose.p
+
+    def _get_obs_extra(self, info: dict):
+        obs = dict(tcp_pose=self.agent.tcp.pose.raw_pose, tool0_pose=self.tool0_pose_base(),
+                   x_o=self._noisy(self.x_o()), x_g=self._noisy(self.x_g()))
+        obs.update(self._task_obs())
+        return obs
+
+    # ----------------------------------------------------------------- rewards
+    def compute_dense_reward(self, obs: Any, action, info: dict):
+        """Approach the target, then the task's own progress; success 10, collision -5."""
+        reach = 1 - torch.tanh(5 * torch.linalg.norm(self.x_g(), dim=-1))
+        r = reach + 2 * self._task_progress()
+        r = torch.where(info["success"], torch.full_like(r, 10.0), r)
+        return torch.where(info["collision"], r - 5.0, r)
+
+    def compute_normalized_dense_reward(self, obs: Any, action, info: dict):
+        return self.compute_dense_reward(obs, action, info) / 10.0
+
+    # ----------------------------------------------------------------- per task
+    def _obstacle_boxes(self) -> list:
+        """[(actor_or_link, half_size)] boxes whose closest point defines x_o."""
+        raise NotImplementedError
+
+    def _target_position(self) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _task_success(self) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _task_info(self) -> dict:
+        return {}
+
+    def _task_obs(self) -> dict:
+        return {}
+
+    def _task_progress(self) -> torch.Tensor:
+        """In [0, 1]: how far the task is done (for the dense reward)."""
+        raise NotImplementedError

@@ -1,0 +1,1 @@
+"""cbl_core: the project's small core library."""
