@@ -24,7 +24,6 @@ import numpy as np
 import sapien
 import torch
 
-from cbl_core import ur5_kinematics as kin
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
@@ -54,6 +53,16 @@ def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
         1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
         2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(-1, 3, 3)
+
+
+def quat_to_axis_angle(q: torch.Tensor) -> torch.Tensor:
+    """wxyz quaternions (B,4) -> rotation vectors (B,3), angle in [0, pi]."""
+    q = torch.where(q[:, :1] < 0, -q, q)
+    v = q[:, 1:]
+    s = torch.linalg.norm(v, dim=-1, keepdim=True)
+    angle = 2 * torch.atan2(s, q[:, :1])
+    scale = torch.where(s > 1e-8, angle / s.clamp_min(1e-12), 2.0 / q[:, :1].clamp_min(1e-12))
+    return v * scale
 
 
 def yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
@@ -147,6 +156,7 @@ class CBLTaskEnv(BaseEnv):
         if not hasattr(self, "_collided"):
             self._collided = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         self._collided[env_idx] = False
+        self._box_cache = None  # obstacles may move between episodes
 
     @staticmethod
     def _ic_value(ic: dict, key: str, sampled: torch.Tensor) -> torch.Tensor:
@@ -187,33 +197,42 @@ class CBLTaskEnv(BaseEnv):
         return self.robot_obstacle_impulse() > self.collision_impulse_threshold
 
     def evaluate(self) -> dict:
+        # Everything the observation and the reward need is computed here once per step
+        # (ManiSkill calls evaluate, then get_obs and get_reward with this info).
         collision_now = self._collision_now()
         self._collided = self._collided | collision_now
+        tcp = self.agent.tcp.pose.p
         success = self._task_success() & ~self._collided
         return {"success": success, "collision": self._collided.clone(),
                 "collision_now": collision_now, "fail": self._collided.clone(),
+                "x_o": self._x_o_from(tcp), "x_g": self._target_position() - tcp,
                 **self._task_info()}
 
     # ----------------------------------------------------------------- observations
     def tool0_pose_base(self) -> torch.Tensor:
-        """tool0 pose [x, y, z, rx, ry, rz] in the UR base frame, from the joint angles."""
-        q = self.agent.robot.get_qpos().detach().cpu().numpy().astype(np.float64)
-        return torch.as_tensor(kin.fk(q), dtype=torch.float32, device=self.device)
+        """tool0 pose [x, y, z, rx, ry, rz] in the UR base frame (= world frame here)."""
+        raw = self.agent.flange.pose.raw_pose
+        return torch.cat([raw[:, :3], quat_to_axis_angle(raw[:, 3:])], -1)
 
     def _noisy(self, v: torch.Tensor) -> torch.Tensor:
         if self.obs_noise_std <= 0:
             return v
         return v + torch.randn_like(v) * self.obs_noise_std
 
-    def x_o(self) -> torch.Tensor:
-        """TCP to the closest point of the obstacle (noise-free)."""
-        tcp = self.agent.tcp.pose.p
+    def _obstacle_box_tensors(self) -> list:
+        """[(centre, rot, half)] of the obstacle boxes, cached until the next episode."""
+        if getattr(self, "_box_cache", None) is None:
+            self._box_cache = []
+            for actor, half in self._obstacle_boxes():
+                pose = actor.pose
+                self._box_cache.append((pose.p.clone(), quat_to_matrix(pose.q),
+                                        torch.as_tensor(half, dtype=torch.float32, device=self.device)))
+        return self._box_cache
+
+    def _x_o_from(self, tcp: torch.Tensor) -> torch.Tensor:
         best, best_d = None, None
-        for actor, half in self._obstacle_boxes():
-            pose = actor.pose
-            c = box_closest_point(tcp, pose.p, quat_to_matrix(pose.q),
-                                  torch.as_tensor(half, dtype=tcp.dtype, device=tcp.device))
-            v = c - tcp
+        for centre, rot, half in self._obstacle_box_tensors():
+            v = box_closest_point(tcp, centre, rot, half) - tcp
             d = torch.linalg.norm(v, dim=-1)
             if best is None:
                 best, best_d = v, d
@@ -223,21 +242,27 @@ class CBLTaskEnv(BaseEnv):
                 best_d = torch.minimum(d, best_d)
         return best
 
+    def x_o(self) -> torch.Tensor:
+        """TCP to the closest point of the obstacle (noise-free)."""
+        return self._x_o_from(self.agent.tcp.pose.p)
+
     def x_g(self) -> torch.Tensor:
         """TCP to the target (noise-free)."""
         return self._target_position() - self.agent.tcp.pose.p
 
     def _get_obs_extra(self, info: dict):
+        x_o = info["x_o"] if "x_o" in info else self.x_o()
+        x_g = info["x_g"] if "x_g" in info else self.x_g()
         obs = dict(tcp_pose=self.agent.tcp.pose.raw_pose, tool0_pose=self.tool0_pose_base(),
-                   x_o=self._noisy(self.x_o()), x_g=self._noisy(self.x_g()))
-        obs.update(self._task_obs())
+                   x_o=self._noisy(x_o), x_g=self._noisy(x_g))
+        obs.update(self._task_obs(info))
         return obs
 
     # ----------------------------------------------------------------- rewards
     def compute_dense_reward(self, obs: Any, action, info: dict):
         """Approach the target, then the task's own progress; success 10, collision -5."""
-        reach = 1 - torch.tanh(5 * torch.linalg.norm(self.x_g(), dim=-1))
-        r = reach + 2 * self._task_progress()
+        reach = 1 - torch.tanh(5 * torch.linalg.norm(info["x_g"], dim=-1))
+        r = reach + 2 * self._task_progress(info)
         r = torch.where(info["success"], torch.full_like(r, 10.0), r)
         return torch.where(info["collision"], r - 5.0, r)
 
@@ -258,9 +283,9 @@ class CBLTaskEnv(BaseEnv):
     def _task_info(self) -> dict:
         return {}
 
-    def _task_obs(self) -> dict:
+    def _task_obs(self, info: dict) -> dict:
         return {}
 
-    def _task_progress(self) -> torch.Tensor:
+    def _task_progress(self, info: dict) -> torch.Tensor:
         """In [0, 1]: how far the task is done (for the dense reward)."""
         raise NotImplementedError

@@ -70,17 +70,19 @@ class CubePushSimpleEnv(CBLTaskEnv):
             self.cube.set_linear_velocity(torch.zeros((b, 3)))
             self.cube.set_angular_velocity(torch.zeros((b, 3)))
             self.goal_region.set_pose(Pose.create_from_pq(p=torch.cat([goal_xy, z * 0 + 5e-4], -1)))
+            if not hasattr(self, "_goal_xy"):
+                self._goal_xy = torch.zeros((self.num_envs, 2))
+            self._goal_xy[env_idx] = goal_xy
 
     # ----------------------------------------------------------------- evaluation
-    def _cube_to_goal(self) -> torch.Tensor:
-        return self.goal_region.pose.p[:, :2] - self.cube.pose.p[:, :2]
-
     def _task_success(self) -> torch.Tensor:
-        on_table = self.cube.pose.p[:, 2] < CUBE_HALF + 0.01
-        return (torch.linalg.norm(self._cube_to_goal(), dim=-1) < GOAL_TOLERANCE) & on_table
+        self._cube_raw = self.cube.pose.raw_pose  # reused by _task_info and _task_obs this step
+        cube = self._cube_raw[:, :3]
+        dist = torch.linalg.norm(self._goal_xy - cube[:, :2], dim=-1)
+        return (dist < GOAL_TOLERANCE) & (cube[:, 2] < CUBE_HALF + 0.01)
 
     def _task_info(self) -> dict:
-        return {"cube_to_goal_dist": torch.linalg.norm(self._cube_to_goal(), dim=-1)}
+        return {"cube_to_goal_dist": torch.linalg.norm(self._goal_xy - self._cube_raw[:, :2], dim=-1)}
 
     # ----------------------------------------------------------------- observations
     def _obstacle_boxes(self):
@@ -89,10 +91,10 @@ class CubePushSimpleEnv(CBLTaskEnv):
     def _target_position(self):
         return self.cube.pose.p
 
-    def _task_obs(self):
-        return dict(cube_pose=self.cube.pose.raw_pose, goal_pos=self.goal_region.pose.p)
+    def _task_obs(self, info):
+        z = torch.full((self.num_envs, 1), 5e-4, device=self.device)
+        return dict(cube_pose=self._cube_raw, goal_pos=torch.cat([self._goal_xy, z], -1))
 
     # ----------------------------------------------------------------- reward
-    def _task_progress(self):
-        d = torch.linalg.norm(self._cube_to_goal(), dim=-1)
-        return torch.clamp(1 - d / PUSH_DISTANCE, 0, 1)
+    def _task_progress(self, info):
+        return torch.clamp(1 - info["cube_to_goal_dist"] / PUSH_DISTANCE, 0, 1)

@@ -144,14 +144,14 @@ class DrawerPullEnv(CBLTaskEnv):
     def _target_position(self):
         return self.handle_position()
 
-    def _task_obs(self):
+    def _task_obs(self, info):
         origin, yaw = self.cabinet_frame()
         return dict(drawer_qpos=self.cabinet.get_qpos(), handle_pos=self.handle_position(),
                     cabinet_pose=torch.cat([origin, yaw[:, None]], -1))
 
     # ----------------------------------------------------------------- reward
-    def _task_progress(self):
-        return torch.clamp(self.drawer_opening() / OPEN_SUCCESS, 0, 1)
+    def _task_progress(self, info):
+        return torch.clamp(info["drawer_opening"] / OPEN_SUCCESS, 0, 1)
 
 
 class _BodyBox:
