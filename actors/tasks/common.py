@@ -78,8 +78,8 @@ class CBLTaskEnv(BaseEnv):
     agent: UR5Pusher
     collision_impulse_threshold = 1e-3  # N·s; 0.1 N sustained over a 10 ms sub-step
     # Render camera looking at the workspace from the front-left, above the table.
-    render_eye = (1.25, 0.75, 0.75)
-    render_target = (0.4, 0.0, 0.1)
+    render_eye = (0.75, 1.15, 0.85)
+    render_target = (0.3, -0.05, 0.12)
 
     def __init__(self, *args, robot_uids="ur5_pusher", obs_noise_std: float = 0.0,
                  robot_start_noise: float = ROBOT_START_NOISE, **kwargs):

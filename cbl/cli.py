@@ -1,0 +1,237 @@
+"""The `cbl` command line: argument parsing and wiring only; the work lives in the roles.
+
+Every failure the user can cause (bad values, missing or corrupt files) ends with one line
+on stderr and a non-zero exit, never a traceback (set CBL_DEBUG=1 to see one).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+
+from cbl_core.errors import CBLError
+
+TASKS = ("CBL-DrawerPull-v0", "CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0")
+
+
+def _finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"not a finite number: {text!r}")
+    return v
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seed must be an integer, got {text!r}") from None
+    if not 0 <= v <= 2**31 - 1:
+        raise argparse.ArgumentTypeError(f"seed must be in [0, 2**31-1], got {v}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
+    return v
+
+
+def _task(text: str) -> str:
+    if text not in TASKS:
+        raise argparse.ArgumentTypeError(f"unknown task {text!r}; choose one of: {', '.join(TASKS)}")
+    return text
+
+
+def _print(obj, as_json: bool, human: str) -> None:
+    print(json.dumps(obj) if as_json else human)
+
+
+# ----------------------------------------------------------------------------- ur5
+def cmd_ur5_fk(args) -> int:
+    import numpy as np
+    from cbl_core import ur5_kinematics as kin
+
+    q = np.asarray(args.q, float)
+    lo, hi = kin.JOINT_LOWER, kin.JOINT_UPPER
+    if np.any(q < lo) or np.any(q > hi):
+        raise CBLError(f"--q outside the joint limits (elbow +-pi, others +-2pi): {args.q}")
+    pose = kin.fk(q).tolist()
+    _print({"pose": pose}, args.json, "tool0 pose [x y z rx ry rz] (m, axis-angle rad): "
+           + " ".join(f"{v:.6f}" for v in pose))
+    return 0
+
+
+def cmd_ur5_ik(args) -> int:
+    from cbl_core import ur5_kinematics as kin
+
+    sols = kin.ik_solutions(args.pose)
+    result = {"solutions": [s.tolist() for s in sols]}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        if not sols:
+            print("unreachable: no IK solution inside the joint limits")
+        for s in sols:
+            print(" ".join(f"{v:+.6f}" for v in s))
+    return 0
+
+
+def cmd_ur5_urdf(args) -> int:
+    from cbl_core import ur5_model
+    from cbl_core.atomic import atomic_write_text
+
+    atomic_write_text(args.out, ur5_model.urdf_text())
+    print(f"wrote {args.out}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- sim world
+def cmd_demos(args) -> int:
+    from actors.demo_recording import record_demos
+
+    res = record_demos(args.task, args.num, args.seed, args.out, progress=not args.json)
+    human = (f"{res['task']}: demonstrator success rate {res['success_rate']:.1%} "
+             f"({res['saved']} saved of {res['attempts']} ICs; {res['failed']} failed, "
+             f"{res['collided']} collided) -> {res['h5']}")
+    _print(res, args.json, human)
+    return 0
+
+
+def cmd_render(args) -> int:
+    from actors.demo_recording import render_scene
+
+    res = render_scene(args.task, args.seed, args.out)
+    _print(res, args.json, f"rendered {res['task']} seed {res['seed']} -> {res['out']}")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from actors.demo_recording import replay_demo
+
+    res = replay_demo(args.traj, args.episode, args.out, every=args.every, progress=not args.json)
+    human = (f"replayed {res['task']} episode {res['episode']} ({res['frames']} frames, "
+             f"success {res['success']}, recorded {res['recorded_success']}) -> {res['out']}")
+    _print(res, args.json, human)
+    return 0 if res["success"] == res["recorded_success"] else 1
+
+
+def cmd_bench_sim(args) -> int:
+    from actors.bench_sim import bench_sim
+
+    res = bench_sim(steps=args.steps, repeats=args.repeats)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    ref_name, ref = next(iter(res["reference"].items()))
+    print(f"control steps/s, one process, one thread, pd_joint_pos ({res['steps']} steps, best of {res['repeats']})")
+    print(f"{'env':28s} {'steps/s':>9s} {'x ' + ref_name:>16s}  target")
+    for t, v in res["tasks"].items():
+        ok = v >= 600 and res["ratio"][t] >= 0.8
+        print(f"{t:28s} {v:9.0f} {res['ratio'][t]:16.2f}  {'ok' if ok else 'MISSED'} (>=600, >=0.8x)")
+    print(f"{ref_name:28s} {ref:9.0f} {1.0:16.2f}  reference")
+    return 0
+
+
+# ----------------------------------------------------------------------------- parser
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (the usage is in --help)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="cbl", description="Constrained Bootstrapped Learning: few-shot UR5 skill adaptation "
+        "(GMM skill models refined by SAC, HAP-constrained exploration, Zenoh actor-learner).")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
+
+    ur5 = sub.add_parser("ur5", help="UR5 closed-form kinematics and model",
+                         description="UR5 kinematics in the UR controller's base frame, tool flange "
+                         "(tool0), metres and axis-angle radians.")
+    ur5_sub = ur5.add_subparsers(dest="ur5_command", metavar="SUBCOMMAND", required=True,
+                                 parser_class=_Parser)
+    fk = ur5_sub.add_parser("fk", help="forward kinematics: joint angles -> tool0 pose")
+    fk.add_argument("--q", nargs=6, type=_finite_float, required=True, metavar="Q",
+                    help="six joint angles in radians (shoulder pan .. wrist 3)")
+    fk.add_argument("--json", action="store_true", help='print {"pose": [x, y, z, rx, ry, rz]}')
+    fk.set_defaults(func=cmd_ur5_fk)
+    ik = ur5_sub.add_parser("ik", help="inverse kinematics: tool0 pose -> up to 8 solutions")
+    ik.add_argument("--pose", nargs=6, type=_finite_float, required=True,
+                    metavar=("X", "Y", "Z", "RX", "RY", "RZ"), help="tool0 pose: metres and axis-angle")
+    ik.add_argument("--json", action="store_true",
+                    help='print {"solutions": [[q1..q6], ...]} (only those inside the joint limits)')
+    ik.set_defaults(func=cmd_ur5_ik)
+    urdf = ur5_sub.add_parser("urdf", help="write the generated UR5 + pusher URDF")
+    urdf.add_argument("--out", required=True, help="output .urdf path")
+    urdf.set_defaults(func=cmd_ur5_urdf)
+
+    demos = sub.add_parser("demos", help="record scripted demonstrations (ManiSkill trajectory format)",
+                           description="Run the scripted demonstrator on ICs seed, seed+1, ... until --num "
+                           "succeed; failures and collisions are counted, not saved. Writes "
+                           "OUT/trajectory.h5 and OUT/trajectory.json.")
+    demos.add_argument("--task", type=_task, required=True, help=" | ".join(TASKS))
+    demos.add_argument("--num", type=_positive_int, default=30, help="demonstrations to save (default 30)")
+    demos.add_argument("--seed", type=_seed, default=0, help="first IC seed (default 0)")
+    demos.add_argument("--out", required=True, help="output directory")
+    demos.add_argument("--json", action="store_true", help="print the summary as JSON")
+    demos.set_defaults(func=cmd_demos)
+
+    render = sub.add_parser("render", help="render a task's initial scene to a PNG (CPU via lavapipe)")
+    render.add_argument("--task", type=_task, required=True, help=" | ".join(TASKS))
+    render.add_argument("--seed", type=_seed, default=0, help="IC seed (default 0)")
+    render.add_argument("--out", required=True, help="output .png")
+    render.add_argument("--json", action="store_true")
+    render.set_defaults(func=cmd_render)
+
+    replay = sub.add_parser("replay", help="replay a recorded demonstration into a GIF or MP4")
+    replay.add_argument("--traj", required=True, help="trajectory .h5 (or its directory)")
+    replay.add_argument("--episode", type=int, default=0, help="episode id (default 0)")
+    replay.add_argument("--out", required=True, help="output .gif or .mp4")
+    replay.add_argument("--every", type=_positive_int, default=2, help="render every N control steps")
+    replay.add_argument("--json", action="store_true")
+    replay.set_defaults(func=cmd_replay)
+
+    bench = sub.add_parser("bench", help="benchmarks (speed targets are checked here, not in tests)")
+    bench_sub = bench.add_subparsers(dest="bench_command", metavar="BENCH", required=True,
+                                     parser_class=_Parser)
+    bsim = bench_sub.add_parser("sim", help="control steps/s of each task vs ManiSkill's PushCube-v1")
+    bsim.add_argument("--steps", type=_positive_int, default=2000, help="timed steps per env and round")
+    bsim.add_argument("--repeats", type=_positive_int, default=3, help="interleaved rounds; best kept")
+    bsim.add_argument("--json", action="store_true")
+    bsim.set_defaults(func=cmd_bench_sim)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "bench":
+        # One thread per process, as in an actor (NOTES: OMP threads fight over 2 cores).
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        return args.func(args)
+    except CBLError as e:
+        print(f"cbl: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("cbl: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - the promise is one line, never a traceback
+        if os.environ.get("CBL_DEBUG"):
+            raise
+        print(f"cbl: error: {e.__class__.__name__}: {e} (set CBL_DEBUG=1 for a traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

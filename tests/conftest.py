@@ -1,0 +1,35 @@
+"""Shared fixtures: one cached simulator env per (task, control mode, kwargs) per session."""
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # so `pytest` works as well as `python -m pytest`
+    sys.path.insert(0, str(ROOT))
+
+
+@pytest.fixture(scope="session")
+def make_cbl_env():
+    """Factory: make_cbl_env(task_id, control_mode="pd_joint_pos", **kwargs) -> env.
+
+    Envs are cached for the session (creation costs ~1 s) and built on the CPU backend
+    with obs_mode="state_dict"; tests must reset them before use.
+    """
+    import gymnasium as gym
+
+    import actors  # noqa: F401  (registers the CBL tasks)
+
+    cache = {}
+
+    def make(task_id, control_mode="pd_joint_pos", **kwargs):
+        key = (task_id, control_mode, tuple(sorted(kwargs.items())))
+        if key not in cache:
+            kwargs.setdefault("obs_mode", "state_dict")
+            cache[key] = gym.make(task_id, sim_backend="physx_cpu", control_mode=control_mode,
+                                  **kwargs)
+        return cache[key]
+
+    yield make
+    for env in cache.values():
+        env.close()

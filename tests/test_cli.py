@@ -1,0 +1,89 @@
+"""The `cbl` CLI: kinematics commands and clear one-line errors on bad input."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cbl.cli import main
+from cbl_core import ur5_kinematics as kin
+
+
+def run_cli(*args, timeout=240):
+    """The real console entry point in a subprocess (what a user sees)."""
+    p = subprocess.run([sys.executable, "-m", "cbl", *args], capture_output=True, text=True,
+                       timeout=timeout)
+    return p.returncode, p.stdout, p.stderr
+
+
+def assert_one_line_error(rc, err):
+    assert rc != 0
+    lines = [l for l in err.strip().splitlines() if l.strip()]
+    assert len(lines) == 1, err
+    assert "Traceback" not in err and "error" in lines[0]
+
+
+def test_fk_json_matches_kinematics(capsys):
+    q = [0.1, -1.2, 1.0, -0.5, 1.3, 0.2]
+    assert main(["ur5", "fk", "--q", *map(str, q), "--json"]) == 0
+    pose = json.loads(capsys.readouterr().out)["pose"]
+    np.testing.assert_allclose(pose, kin.fk(np.array(q)), atol=1e-12)
+
+
+def test_ik_json_solutions_reproduce_pose(capsys):
+    q = np.array([0.4, -1.0, 1.2, -1.7, -1.4, 0.3])
+    pose = kin.fk(q)
+    assert main(["ur5", "ik", "--pose", *map(repr, pose.tolist()), "--json"]) == 0
+    sols = np.array(json.loads(capsys.readouterr().out)["solutions"])
+    assert 1 <= len(sols) <= 8
+    for s in sols:
+        dp, dr = kin.pose_distance(kin.fk(s), pose)
+        assert dp < 1e-6 and dr < 1e-6
+        assert np.all(s >= kin.JOINT_LOWER) and np.all(s <= kin.JOINT_UPPER)
+    assert np.min(np.max(np.abs(kin.wrap_angle(sols - q)), axis=1)) < 1e-6
+
+
+def test_ik_unreachable_is_empty_list(capsys):
+    assert main(["ur5", "ik", "--pose", "3", "0", "0.5", "0", "0", "0", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == {"solutions": []}
+
+
+@pytest.mark.parametrize("args", [
+    ["ur5", "ik", "--pose", "nan", "0", "0", "0", "0", "0", "--json"],
+    ["ur5", "fk", "--q", "0", "0", "inf", "0", "0", "0"],
+    ["ur5", "fk", "--q", "0", "0", "4", "0", "0", "0"],  # elbow beyond +-pi
+    ["ur5", "fk", "--q", "0", "0"],
+    ["render", "--task", "CBL-NoSuchTask-v0", "--out", "x.png"],
+    ["demos", "--task", "CBL-CubePushSimple-v0", "--seed", "-3", "--out", "d"],
+    ["demos", "--task", "CBL-CubePushSimple-v0", "--seed", "abc", "--out", "d"],
+    ["demos", "--task", "CBL-CubePushSimple-v0", "--num", "0", "--out", "d"],
+])
+def test_bad_values_give_one_line(args):
+    assert_one_line_error(*run_cli(*args)[::2])
+
+
+def test_missing_and_corrupt_demonstrations(tmp_path):
+    rc, _, err = run_cli("replay", "--traj", str(tmp_path / "nope"), "--out", str(tmp_path / "a.gif"))
+    assert_one_line_error(rc, err)
+    assert "not found" in err
+    (tmp_path / "trajectory.h5").write_bytes(b"not an hdf5 file")
+    (tmp_path / "trajectory.json").write_text("{ broken json")
+    rc, _, err = run_cli("replay", "--traj", str(tmp_path), "--out", str(tmp_path / "a.gif"))
+    assert_one_line_error(rc, err)
+    assert not (tmp_path / "a.gif").exists()
+    assert not list(tmp_path.glob(".*partial*"))
+
+
+def test_render_rejects_wrong_suffix(tmp_path):
+    rc, _, err = run_cli("render", "--task", "CBL-CubePushSimple-v0", "--out", str(tmp_path / "x.txt"))
+    assert_one_line_error(rc, err)
+
+
+def test_help_on_every_subcommand():
+    for args in (["--help"], ["ur5", "--help"], ["ur5", "fk", "--help"], ["ur5", "ik", "--help"],
+                 ["demos", "--help"], ["render", "--help"], ["replay", "--help"],
+                 ["bench", "--help"], ["bench", "sim", "--help"]):
+        with pytest.raises(SystemExit) as e:
+            main(args)
+        assert e.value.code == 0
