@@ -21,7 +21,9 @@ REFERENCE = "PushCube-v1"
 
 def _steps_per_second(env, steps: int, warmup: int = 20) -> float:
     env.reset(seed=0)
-    q0 = env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy().copy()
+    # Joint targets around the start: the first action-dim joints (Panda: 7 arm + gripper).
+    dim = env.action_space.shape[-1]
+    q0 = env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy()[:dim].copy()
     t0 = None
     for i in range(warmup + steps):
         if i == warmup:

@@ -65,3 +65,8 @@ class UR5Pusher(BaseAgent):
         self.tcp = sapien_utils.get_obj_by_name(links, self.ee_link_name)
         self.flange = sapien_utils.get_obj_by_name(links, self.flange_link_name)
         self.base = sapien_utils.get_obj_by_name(links, "base_link")
+        # SAPIEN's URDF loader ignores <limit velocity>: apply the UR5's 180 deg/s here.
+        for joint in self.robot.get_active_joints():
+            i = kin.JOINT_NAMES.index(joint.name)
+            for j in joint._objs:
+                j.set_max_velocity(float(kin.JOINT_VELOCITY_LIMIT[i]))

@@ -38,14 +38,6 @@ def hold(env, n, q=None):
     return out
 
 
-def clean_reset(env, **kwargs):
-    """Reset after refreshing PhysX's contact list with one quiet step, so no contact of a
-    previous episode leaks into this one (see test_no_collision_carried_over_reset)."""
-    env.reset(seed=10_000)
-    hold(env, 1)
-    return env.reset(**kwargs)
-
-
 def tcp_down_qpos(tcp, q_ref):
     """Joint configuration (nearest to q_ref) putting the TCP at `tcp`, tool pointing down."""
     pose = np.concatenate([np.asarray(tcp, float) - R_DOWN @ TCP_OFFSET, kin.matrix_to_axis_angle(R_DOWN)])
@@ -84,7 +76,7 @@ def test_reset_and_hold_still(envs, task):
     env = envs[task]
     ics = []
     for seed in (0, 1, 2):
-        obs, info = clean_reset(env, seed=seed)
+        obs, info = env.reset(seed=seed)
         ics.append(initial_condition(env, obs))
         assert not to_bool(info["collision"]) and not to_bool(info["success"])
         steps = hold(env, 20)
@@ -97,7 +89,7 @@ def test_reset_and_hold_still(envs, task):
             assert not to_bool(inf["collision"]), "holding still at the start collided"
             assert not to_bool(inf["success"])
         # Same seed, same initial condition (also after other episodes ran).
-        obs2, _ = clean_reset(env, seed=seed)
+        obs2, _ = env.reset(seed=seed)
         assert torch.equal(initial_condition(env, obs2), ics[-1])
     for i in range(len(ics)):
         for j in range(i + 1, len(ics)):
@@ -109,7 +101,7 @@ def test_cube_ic_ranges(envs, task):
     env = envs[task]
     u = env.unwrapped
     for seed in range(5):
-        obs, _ = clean_reset(env, seed=seed)
+        obs, _ = env.reset(seed=seed)
         cube = obs["extra"]["cube_pose"][0, :3].numpy().astype(float)
         goal = obs["extra"]["goal_pos"][0].numpy().astype(float)
         gap = cube[1] - push.CUBE_HALF - push.WALL_FACE_Y
@@ -124,7 +116,7 @@ def test_drawer_ic_ranges(envs):
     env = envs[DRAWER]
     u = env.unwrapped
     for seed in range(5):
-        obs, _ = clean_reset(env, seed=seed)
+        obs, _ = env.reset(seed=seed)
         x, y, z, yaw = obs["extra"]["cabinet_pose"][0].numpy().astype(float)
         assert u.cabinet_x_range[0] - 1e-6 <= x <= u.cabinet_x_range[1] + 1e-6
         assert u.cabinet_y_range[0] - 1e-6 <= y <= u.cabinet_y_range[1] + 1e-6
@@ -137,7 +129,7 @@ def test_drawer_ic_ranges(envs):
 def test_obs_noise_std(noisy_env):
     env = noisy_env
     assert env.unwrapped.obs_noise_std == 0.01
-    obs, info = clean_reset(env, seed=3)
+    obs, info = env.reset(seed=3)
     samples = []
     for o, inf in [(obs, info)] + hold(env, 50):
         for key in ("x_o", "x_g"):
@@ -152,7 +144,7 @@ def test_obs_noise_std(noisy_env):
 def test_obs_without_noise_is_exact(envs):
     env = envs[SIMPLE]
     assert env.unwrapped.obs_noise_std == 0.0
-    obs, info = clean_reset(env, seed=3)
+    obs, info = env.reset(seed=3)
     for o, inf in [(obs, info)] + hold(env, 10):
         for key in ("x_o", "x_g"):
             assert torch.equal(o["extra"][key], inf[key]), key
@@ -171,7 +163,7 @@ def test_bad_obs_noise_std_raises(bad):
 def test_cube_on_goal_is_success(envs, task):
     env = envs[task]
     ic = {"cube_xy": [0.45, 0.0], "goal_xy": [0.45, 0.0]}
-    _, info = clean_reset(env, seed=0, options={"initial_condition": ic})
+    _, info = env.reset(seed=0, options={"initial_condition": ic})
     assert to_bool(info["success"]) and not to_bool(info["collision"])
     for _, inf in hold(env, 5):
         assert to_bool(inf["success"]) and not to_bool(inf["collision"])
@@ -183,7 +175,7 @@ def _press_into_wall(env):
     q_start = tcp_down_qpos([0.5, y_face + 0.05, 0.10], REST_QPOS)
     q_wall = tcp_down_qpos([0.5, y_face - 0.02, 0.10], q_start)
     ic = {"robot_qpos": q_start, "cube_xy": [0.3, 0.15]}
-    _, info = clean_reset(env, seed=0, options={"initial_condition": ic})
+    _, info = env.reset(seed=0, options={"initial_condition": ic})
     assert not to_bool(info["collision"]), "the reachable start already touches the wall"
     return q_start, [inf for _, inf in hold(env, 20, q_wall)]
 
@@ -200,10 +192,6 @@ def test_pressing_into_wall_is_collision_and_latches(envs):
     assert not to_bool(infos[-1]["success"])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "evaluate() at reset reads PhysX's contact list of the previous episode's last step "
-    "(no sim step has run since), so a collision at the end of one episode latches "
-    "collision=True into the next one. Remove this marker once common.py is fixed."))
 def test_no_collision_carried_over_reset(envs):
     env = envs[SIMPLE]
     _, infos = _press_into_wall(env)
@@ -214,13 +202,13 @@ def test_no_collision_carried_over_reset(envs):
 
 def test_drawer_open_is_success(envs):
     env = envs[DRAWER]
-    _, info = clean_reset(env, seed=0, options={"initial_condition": {"drawer_qpos": [0.2]}})
+    _, info = env.reset(seed=0, options={"initial_condition": {"drawer_qpos": [0.2]}})
     assert to_bool(info["success"]) and not to_bool(info["collision"])
     assert float(info["drawer_opening"][0]) == pytest.approx(0.2, abs=1e-5)
     for _, inf in hold(env, 5):
         assert to_bool(inf["success"]) and not to_bool(inf["collision"])
     # Just below the threshold is not a success.
-    _, info = clean_reset(env, seed=0, options={
+    _, info = env.reset(seed=0, options={
         "initial_condition": {"drawer_qpos": [drawer.OPEN_SUCCESS - 0.01]}})
     assert not to_bool(info["success"])
 
@@ -231,7 +219,7 @@ def test_pressing_into_table_is_collision(envs):
     q_table = tcp_down_qpos([0.3, 0.25, -0.02], q_start)
     ic = {"robot_qpos": q_start, "cabinet_xy": [0.55, -0.05], "cabinet_yaw": [0.0],
           "drawer_qpos": [0.2]}  # an open drawer: success unless the robot collides
-    _, info = clean_reset(env, seed=0, options={"initial_condition": ic})
+    _, info = env.reset(seed=0, options={"initial_condition": ic})
     assert not to_bool(info["collision"]) and to_bool(info["success"])
     infos = [inf for _, inf in hold(env, 20, q_table)]
     assert to_bool(infos[-1]["collision"])
@@ -240,7 +228,7 @@ def test_pressing_into_table_is_collision(envs):
 
 # ----------------------------------------------------------------------------- demonstrator
 def _demo(env, seed):
-    clean_reset(env, seed=seed)
+    env.reset(seed=seed)
     return demo.run_episode(env, seed)
 
 

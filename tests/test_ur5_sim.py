@@ -35,13 +35,6 @@ def qpos(env):
     return env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy().astype(np.float64)
 
 
-def clean_reset(env, **kwargs):
-    """Reset, step once holding still (refreshes PhysX's contact list), reset again."""
-    env.reset(seed=10_000)
-    env.step(qpos(env).astype(np.float32))
-    return env.reset(**kwargs)
-
-
 @pytest.fixture(scope="module")
 def env(make_cbl_env):
     return make_cbl_env(TASK, "pd_joint_pos")
@@ -73,7 +66,7 @@ def test_urdf_joint_limits_match_constants():
 
 # ----------------------------------------------------------------------------- FK vs sim
 def test_fk_matches_sim_tool0_and_tcp(env):
-    clean_reset(env, seed=0)
+    env.reset(seed=0)
     robot = env.unwrapped.agent.robot
     agent = env.unwrapped.agent
     rng = np.random.default_rng(1234)
@@ -91,7 +84,7 @@ def test_fk_matches_sim_tool0_and_tcp(env):
             dp, dr = kin.pose_distance(link_matrix(agent.tcp), T_tcp)
             assert dp < 1e-5 and dr < 1e-4, (q, dp, dr)
     finally:
-        clean_reset(env, seed=0)
+        env.reset(seed=0)
 
 
 def test_sim_joint_order_limits_and_effort(env, ik_env):
@@ -111,10 +104,6 @@ def test_sim_joint_order_limits_and_effort(env, ik_env):
             assert px.force_limit == pytest.approx(kin.JOINT_EFFORT_LIMIT[i], rel=1e-6)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "SAPIEN's URDF loader ignores <limit velocity>; the joints keep PhysX's default max "
-    "velocity (100 rad/s) instead of ur5_kinematics.JOINT_VELOCITY_LIMIT (pi rad/s). "
-    "Remove this marker once UR5Pusher sets it (e.g. px joint set_max_velocity in _after_init)."))
 def test_sim_joint_velocity_limit(env):
     env.reset(seed=0)
     for i, j in enumerate(env.unwrapped.agent.robot.get_active_joints()):
@@ -124,7 +113,7 @@ def test_sim_joint_velocity_limit(env):
 # ----------------------------------------------------------------------------- IK controller
 def test_pose_ik_controller_tracks_and_holds_on_unreachable(ik_env):
     env = ik_env
-    clean_reset(env, seed=0)
+    env.reset(seed=0)
     agent = env.unwrapped.agent
     ctrl = agent.controller.controllers["arm"]
     failures0 = ctrl.ik_failures

@@ -157,6 +157,9 @@ class CBLTaskEnv(BaseEnv):
             self._collided = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         self._collided[env_idx] = False
         self._box_cache = None  # obstacles may move between episodes
+        # Observation noise reproducible from the episode seed (of the first env reset).
+        self._noise_rng = torch.Generator(device=self.device)
+        self._noise_rng.manual_seed(int(self._episode_seed[int(env_idx[0])]) + 7919)
 
     @staticmethod
     def _ic_value(ic: dict, key: str, sampled: torch.Tensor) -> torch.Tensor:
@@ -199,7 +202,9 @@ class CBLTaskEnv(BaseEnv):
     def evaluate(self) -> dict:
         # Everything the observation and the reward need is computed here once per step
         # (ManiSkill calls evaluate, then get_obs and get_reward with this info).
-        collision_now = self._collision_now()
+        # Right after a reset PhysX still lists the previous episode's last contacts: only
+        # contacts from a step of this episode count.
+        collision_now = self._collision_now() & (self.elapsed_steps > 0)
         self._collided = self._collided | collision_now
         tcp = self.agent.tcp.pose.p
         success = self._task_success() & ~self._collided
@@ -217,7 +222,8 @@ class CBLTaskEnv(BaseEnv):
     def _noisy(self, v: torch.Tensor) -> torch.Tensor:
         if self.obs_noise_std <= 0:
             return v
-        return v + torch.randn_like(v) * self.obs_noise_std
+        noise = torch.randn(v.shape, generator=self._noise_rng, device=v.device, dtype=v.dtype)
+        return v + noise * self.obs_noise_std
 
     def _obstacle_box_tensors(self) -> list:
         """[(centre, rot, half)] of the obstacle boxes, cached until the next episode."""

@@ -26,7 +26,7 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
 
-from .common import CBLTaskEnv, quat_to_matrix, yaw_quat
+from .common import CBLTaskEnv, yaw_quat
 
 BODY_DEPTH, BODY_HALF_WIDTH, BODY_HEIGHT = 0.30, 0.20, 0.26
 PANEL = 0.01  # half thickness of the body's plates
@@ -109,6 +109,13 @@ class DrawerPullEnv(CBLTaskEnv):
             b = len(env_idx)
             p = torch.cat([xy, torch.zeros((b, 1))], -1)
             self.cabinet.set_pose(Pose.create_from_pq(p=p, q=yaw_quat(yaw)))
+            # The cabinet only moves at episode start: keep its frame so per-step
+            # quantities (handle, obstacle box) need just the drawer's joint position.
+            if not hasattr(self, "_cab_origin"):
+                self._cab_origin = torch.zeros((self.num_envs, 3))
+                self._cab_yaw = torch.zeros(self.num_envs)
+            self._cab_origin[env_idx] = p
+            self._cab_yaw[env_idx] = yaw
             opening = self._ic_value(ic, "drawer_qpos", torch.zeros((b, 1)))
             self.cabinet.set_qpos(opening)
             self.cabinet.set_qvel(torch.zeros((b, 1)))
@@ -118,25 +125,24 @@ class DrawerPullEnv(CBLTaskEnv):
         return self.cabinet.get_qpos()[:, 0]
 
     def _task_success(self) -> torch.Tensor:
-        return self.drawer_opening() >= OPEN_SUCCESS
+        self._opening = self.drawer_opening()  # reused by _task_info and _task_obs this step
+        return self._opening >= OPEN_SUCCESS
 
     def _task_info(self) -> dict:
-        return {"drawer_opening": self.drawer_opening()}
+        return {"drawer_opening": self._opening}
 
     # ----------------------------------------------------------------- observations
     def cabinet_frame(self):
         """(origin (B,3), yaw (B,)) of the cabinet frame in the base frame."""
-        pose = self.cabinet.pose
-        q = pose.q
-        yaw = 2 * torch.atan2(q[:, 3], q[:, 0])
-        return pose.p, yaw
+        return self._cab_origin, self._cab_yaw
 
-    def handle_position(self) -> torch.Tensor:
-        pose = self.drawer.pose
-        offset = torch.tensor([-DRAWER_HALF[0] - HANDLE_STANDOFF, 0, 0], device=self.device)
-        # Joint frames in parent and child are both turned by pi, so the drawer link's
-        # axes stay those of the cabinet frame.
-        return pose.p + torch.einsum("bij,j->bi", quat_to_matrix(pose.q), offset)
+    def handle_position(self, opening: torch.Tensor | None = None) -> torch.Tensor:
+        """Middle of the handle bar; it moves with the drawer along the cabinet's -x."""
+        opening = self.drawer_opening() if opening is None else opening
+        c, s = torch.cos(self._cab_yaw), torch.sin(self._cab_yaw)
+        x = -HANDLE_STANDOFF - opening  # the drawer front sits at cabinet x = -opening
+        return self._cab_origin + torch.stack(
+            [c * x, s * x, torch.full_like(x, DRAWER_CENTRE_Z)], -1)
 
     def _obstacle_boxes(self):
         return [(_BodyBox(self), (BODY_DEPTH / 2, BODY_HALF_WIDTH, BODY_HEIGHT / 2))]
@@ -145,9 +151,9 @@ class DrawerPullEnv(CBLTaskEnv):
         return self.handle_position()
 
     def _task_obs(self, info):
-        origin, yaw = self.cabinet_frame()
-        return dict(drawer_qpos=self.cabinet.get_qpos(), handle_pos=self.handle_position(),
-                    cabinet_pose=torch.cat([origin, yaw[:, None]], -1))
+        opening = info["drawer_opening"]
+        return dict(drawer_qpos=opening[:, None], handle_pos=self.handle_position(opening),
+                    cabinet_pose=torch.cat([self._cab_origin, self._cab_yaw[:, None]], -1))
 
     # ----------------------------------------------------------------- reward
     def _task_progress(self, info):
