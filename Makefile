@@ -27,7 +27,7 @@ demo: setup
 	@echo "pictures in $(OUT)/, demonstrations in $(DEMOS)/"
 
 test: setup
-	OMP_NUM_THREADS=1 $(PY) -m pytest -q tests
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests
 
 bench: setup
 	$(CBL) bench sim
