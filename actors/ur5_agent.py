@@ -24,8 +24,9 @@ from .pose_controller import PDTool0PoseIKControllerConfig
 
 URDF_PATH = Path(cbl_core.__file__).parent / "assets" / "ur5_pusher.urdf"
 
-# Tool pointing straight down, arm folded above the front of the table (+x).
-REST_QPOS = np.array([np.pi, -1.9, 1.9, -1.571, -1.571, 0.0])
+# Tool pointing straight down (tool x along +x, the demonstrator's orientation), TCP at
+# (0.35, 0.10, 0.27) above the front of the table: nearest IK of that pose, rounded.
+REST_QPOS = np.array([3.1153, -1.9054, 1.9265, -1.5919, -1.5708, -1.597])
 
 
 @register_agent()

@@ -142,6 +142,132 @@ def cmd_bench_sim(args) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- hap
+class _StageBars:
+    """One tqdm bar per build stage, fed by hap's progress callback."""
+
+    def __init__(self, enabled: bool):
+        self.enabled, self.bar, self.stage = enabled, None, None
+
+    def __call__(self, stage: str, done: int, total: int):
+        if not self.enabled:
+            return
+        from tqdm import tqdm
+
+        if stage != self.stage:
+            self.close()
+            self.stage, self.bar = stage, tqdm(total=total, desc=stage, unit="step", leave=True)
+        self.bar.total = max(self.bar.total, done)
+        self.bar.n = done
+        self.bar.refresh()
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def _hap_space_and_params(args):
+    from dataclasses import replace
+
+    from actors.hap_spaces import task_space
+    from hap.build import HAPParams
+
+    space = task_space(args.task)
+    if args.resolution is not None:
+        if args.resolution <= 0.005:
+            raise CBLError(f"--resolution must be above 0.005 m, got {args.resolution}")
+        space = replace(space, resolution=args.resolution)
+    params = HAPParams(epsilon=args.epsilon, radius=args.radius, roots=args.roots,
+                       max_subspaces=args.max_subspaces, threshold=args.threshold, seed=args.seed)
+    return space, params
+
+
+def cmd_hap_build(args) -> int:
+    from hap.build import load_or_build
+
+    out = args.out
+    if not str(out).endswith(".npz"):
+        raise CBLError(f"--out must end in .npz, got {out}")
+    space, params = _hap_space_and_params(args)
+    bars = _StageBars(not args.json)
+    try:
+        rm, cached = load_or_build(space, params, force=args.force, progress=bars)
+    finally:
+        bars.close()
+    rm.save(out)
+    info = dict(rm.info(), out=str(out), from_cache=cached)
+    cov = info["coverage"][rm.roadmap_subspace]
+    _print(info, args.json, f"{rm.task}: {info['poses']} poses with valid IK of {info['grid_poses']}, "
+           f"{info['subspaces']} subspaces, roadmap covers {cov['poses']} ({cov['fraction']:.1%}); "
+           f"built in {info['build_time_s']} s{' (from cache)' if cached else ''} -> {out}")
+    return 0
+
+
+def cmd_hap_info(args) -> int:
+    from hap.roadmap import Roadmap
+
+    info = Roadmap.load(args.roadmap).info()
+    if args.json:
+        print(json.dumps(info))
+        return 0
+    print(f"{info['task']}: {info['poses']} poses ({info['grid_poses']} in the grid), {info['edges']} edges, "
+          f"eps {info['epsilon']} rad, radius {info['radius']} m, resolution {info['resolution']} m, "
+          f"built in {info['build_time_s']} s")
+    for k, c in info["coverage"].items():
+        mark = "  <- roadmap" if k == info["roadmap_subspace"] else ""
+        print(f"  subspace {k}: {c['poses']} poses ({c['fraction']:.1%}){mark}")
+    return 0
+
+
+def cmd_hap_plot(args) -> int:
+    from hap.plot import plot_roadmap
+    from hap.roadmap import Roadmap
+
+    if not str(args.out).endswith(".png"):
+        raise CBLError(f"--out must end in .png, got {args.out}")
+    plot_roadmap(Roadmap.load(args.roadmap), args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_hap_coverage(args) -> int:
+    from actors.hap_coverage import demo_coverage
+    from hap.roadmap import Roadmap
+
+    res = demo_coverage(Roadmap.load(args.roadmap), args.demos)
+    _print(res, args.json, f"{res['task']}: {res['poses']} demonstration poses; within "
+           f"{res['hap']['threshold']} m of the HAP roadmap: {res['hap']['fraction_within']:.1%} "
+           f"(max {res['hap']['max_distance']:.3f}); of the baseline poses: "
+           f"{res['baseline']['fraction_within']:.1%}")
+    return 0
+
+
+def cmd_bench_hap(args) -> int:
+    from actors.bench_hap import bench_hap
+
+    res = bench_hap(args.task, queries=args.queries, pairs=args.pairs)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    print(f"HAP roadmap {res['task']}: {res['poses']} poses, roadmap {res['roadmap_poses']} "
+          f"(built in {res['build_time_s']} s{', cached' if res['from_cache'] else ''})")
+    for kind, q in res["query"].items():
+        ok = q["poses_per_s"] >= 100_000
+        print(f"constraint query ({kind}): {q['poses_per_s']:,.0f} poses/s on one core "
+              f"({q['queries']} poses, {q['pass_fraction']:.1%} pass)  {'ok' if ok else 'MISSED'} (>=100,000)")
+    c = res["smoothness"]
+    print(f"straight task-space moves between nearby poses ({c['pairs']} pairs, {c['samples']} samples each):")
+    print(f"  {'method':12s} {'path length rad (mean/median/max)':36s} {'largest joint jump rad (mean/median/max)'}")
+    for k in ("hap", "free_ik", "nearest_ik"):
+        L, J = c[k]["length_rad"], c[k]["max_jump_rad"]
+        print(f"  {k:12s} {L['mean']:8.3f} {L['median']:8.3f} {L['max']:8.3f}            "
+              f"{J['mean']:8.3f} {J['median']:8.3f} {J['max']:8.3f}")
+    verdict = "smoother" if res["hap_smoother"] else "NOT smoother"
+    print(f"HAP is {verdict} than free IK choice over the baseline poses")
+    return 0
+
+
 # ----------------------------------------------------------------------------- parser
 class _Parser(argparse.ArgumentParser):
     """argparse, but a usage error is one line (the usage is in --help)."""
@@ -202,6 +328,38 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--json", action="store_true")
     replay.set_defaults(func=cmd_replay)
 
+    hap = sub.add_parser("hap", help="HAP roadmaps: build, inspect, plot, check coverage",
+                         description="The Hausdorff approximation planner's task-space subspaces; the "
+                         "largest one is the roadmap that constrains exploration.")
+    hap_sub = hap.add_subparsers(dest="hap_command", metavar="SUBCOMMAND", required=True,
+                                 parser_class=_Parser)
+    hb = hap_sub.add_parser("build", help="build (or take from the cache) a task's roadmap")
+    hb.add_argument("--task", type=_task, required=True, help=" | ".join(TASKS))
+    hb.add_argument("--out", required=True, help="output .npz")
+    hb.add_argument("--resolution", type=_finite_float, default=None, help="grid spacing in m (task default 0.04)")
+    hb.add_argument("--epsilon", type=_finite_float, default=1.0, help="max L-inf joint change between neighbours (rad)")
+    hb.add_argument("--radius", type=_finite_float, default=None, help="neighbour radius in the pose metric (m; default 1.5 x resolution)")
+    hb.add_argument("--threshold", type=_finite_float, default=None, help="constraint distance (m; default = resolution)")
+    hb.add_argument("--roots", type=_positive_int, default=3, help="random roots per subspace")
+    hb.add_argument("--max-subspaces", type=_positive_int, default=5)
+    hb.add_argument("--seed", type=_seed, default=0)
+    hb.add_argument("--force", action="store_true", help="rebuild even if the cache holds it")
+    hb.add_argument("--json", action="store_true")
+    hb.set_defaults(func=cmd_hap_build)
+    hi = hap_sub.add_parser("info", help="poses, subspaces, coverage, parameters of a roadmap")
+    hi.add_argument("roadmap", help="roadmap .npz")
+    hi.add_argument("--json", action="store_true")
+    hi.set_defaults(func=cmd_hap_info)
+    hp = hap_sub.add_parser("plot", help="3D picture of a roadmap coloured by subspace, with obstacles")
+    hp.add_argument("roadmap", help="roadmap .npz")
+    hp.add_argument("--out", required=True, help="output .png")
+    hp.set_defaults(func=cmd_hap_plot)
+    hc = hap_sub.add_parser("coverage", help="fraction of demonstration poses on the roadmap")
+    hc.add_argument("--roadmap", required=True)
+    hc.add_argument("--demos", required=True, help="trajectory .h5 or its directory")
+    hc.add_argument("--json", action="store_true")
+    hc.set_defaults(func=cmd_hap_coverage)
+
     bench = sub.add_parser("bench", help="benchmarks (speed targets are checked here, not in tests)")
     bench_sub = bench.add_subparsers(dest="bench_command", metavar="BENCH", required=True,
                                      parser_class=_Parser)
@@ -210,6 +368,12 @@ def build_parser() -> argparse.ArgumentParser:
     bsim.add_argument("--repeats", type=_positive_int, default=3, help="interleaved rounds; best kept")
     bsim.add_argument("--json", action="store_true")
     bsim.set_defaults(func=cmd_bench_sim)
+    bhap = bench_sub.add_parser("hap", help="constraint query speed and HAP vs free-IK smoothness")
+    bhap.add_argument("--task", type=_task, default="CBL-CubePushDifficult-v0")
+    bhap.add_argument("--queries", type=_positive_int, default=200_000, help="poses per timed query")
+    bhap.add_argument("--pairs", type=_positive_int, default=300, help="pose pairs for the comparison")
+    bhap.add_argument("--json", action="store_true")
+    bhap.set_defaults(func=cmd_bench_hap)
     return p
 
 

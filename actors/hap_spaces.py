@@ -1,0 +1,65 @@
+"""Each task's HAP task space: the workspace grid, the tool orientations and the static
+obstacles, handed to the pure `hap` package. The geometry is imported from the task files,
+so it cannot drift.
+
+Workspace boxes bound the tool0 (flange) positions that the demonstrations pass through,
+with a margin (see `cbl hap build`). The resolution is 4 cm.
+
+Orientations are all the tool pointing down, the demonstrator's R_DOWN, plus:
+- pushing: rolls about the push direction (world x) from +50 to -50 degrees in 10 degree
+  steps. The difficult task needs about -35 degrees to keep the wrist off the wall.
+- drawer: yaws about world z from -0.3 to +0.3 rad in 0.1 rad steps. The cabinet's yaw
+  varies by +-0.2 rad.
+
+Obstacles are the table and the wall for pushing. The cube is not an obstacle: it is
+pushed. The cabinet moves between initial conditions, so the drawer's roadmap treats as
+an obstacle only the part of the cabinet body that every initial condition occupies: the
+"cabinet core" box below.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from cbl_core import ur5_kinematics as kin
+from cbl_core.ur5_collision import Box
+from hap.pose_set import TaskSpace
+
+from .demonstrator import R_DOWN, rot_x, rot_z
+from .envs import check_task
+from .tasks import common, cube_push_simple as push, drawer_pull as drawer
+
+RESOLUTION = 0.04
+PUSH_ROLLS_DEG = (50, 40, 30, 20, 10, 0, -10, -20, -30, -40, -50)
+DRAWER_YAWS = (-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3)
+
+
+def _table() -> Box:
+    return Box("table", common.TABLE_CENTRE, common.TABLE_HALF)
+
+
+def _wall() -> Box:
+    centre = (0.5, push.WALL_FACE_Y - push.WALL_HALF[1], push.WALL_HALF[2])
+    return Box("wall", centre, push.WALL_HALF)
+
+
+def _cabinet_core() -> Box:
+    """The box inside the cabinet body for every IC: front at x <= 0.58 + small yaw
+    effects, depth 0.30, half width 0.20, shifted by up to 0.10 in y and turned by up to
+    0.2 rad (checked at the corners of the IC range in the tests)."""
+    x0 = drawer.DrawerPullEnv.cabinet_x_range[1] + 0.12
+    x1 = drawer.DrawerPullEnv.cabinet_x_range[0] + drawer.BODY_DEPTH - 0.02
+    return Box("cabinet_core", ((x0 + x1) / 2, 0.0, drawer.BODY_HEIGHT / 2),
+               ((x1 - x0) / 2, 0.07, drawer.BODY_HEIGHT / 2))
+
+
+def task_space(task: str) -> TaskSpace:
+    check_task(task)
+    if task == "CBL-DrawerPull-v0":
+        rots = [kin.matrix_to_axis_angle(rot_z(y) @ R_DOWN) for y in DRAWER_YAWS]
+        return TaskSpace(task, (0.24, -0.16, 0.24), (0.60, 0.16, 0.52), RESOLUTION,
+                         [tuple(r) for r in rots], [_table(), _cabinet_core()],
+                         "tool down, yaw -0.3..0.3 rad; table and cabinet core")
+    rots = [kin.matrix_to_axis_angle(rot_x(np.deg2rad(r)) @ R_DOWN) for r in PUSH_ROLLS_DEG]
+    return TaskSpace(task, (0.28, -0.04, 0.12), (0.64, 0.20, 0.48), RESOLUTION,
+                     [tuple(r) for r in rots], [_table(), _wall()],
+                     "tool down, roll +50..-50 deg about x; table and wall")

@@ -1,0 +1,160 @@
+"""Roadmaps on disk and the constraint query.
+
+One `.npz` per roadmap holds these arrays:
+- `poses` (M x 6: x, y, z and axis-angle, UR base frame): the pose set, i.e. every grid
+  pose with at least one valid IK solution (this is also the "baseline poses" set);
+- `q` (M x 6): the configuration locked to each pose, or, for a pose in no subspace, its
+  first valid IK solution;
+- `subspace` (M, int): which subspace each pose belongs to, -1 for none;
+- `edges` (E x 2, int): pose pairs joined inside a subspace;
+- `ik_q` (M x 8 x 6) and `ik_valid` (M x 8): all IK solutions and which are valid;
+- `meta`: a JSON string with the task, the parameters (epsilon, radius, resolution, ...),
+  the task space, coverage, build time and a fingerprint.
+The roadmap proper is the subspace with the largest coverage (`meta["roadmap_subspace"]`).
+
+The constraint query finds the nearest allowed pose for a batch of poses, using the
+metric of `metric.py` and a KD-tree. A pose passes when that distance is at most the
+threshold.
+"""
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from cbl_core.atomic import atomic_path
+from cbl_core.errors import CBLError
+
+from .metric import ORIENTATION_WEIGHT, pose_embedding
+
+FORMAT = "cbl-hap-roadmap"
+FORMAT_VERSION = 1
+REQUIRED = {"poses": 2, "q": 2, "subspace": 1, "edges": 2, "meta": 0}
+
+
+@dataclass
+class Roadmap:
+    poses: np.ndarray
+    q: np.ndarray
+    subspace: np.ndarray
+    edges: np.ndarray
+    ik_q: np.ndarray
+    ik_valid: np.ndarray
+    meta: dict
+
+    @property
+    def task(self) -> str:
+        return self.meta["task"]
+
+    @property
+    def roadmap_subspace(self) -> int:
+        return int(self.meta["roadmap_subspace"])
+
+    @property
+    def roadmap_mask(self) -> np.ndarray:
+        return self.subspace == self.roadmap_subspace
+
+    def constraint(self, kind: str = "hap", threshold: float | None = None) -> "PoseConstraint":
+        """`hap`: the largest subspace; `baseline`: every pose with a valid IK solution."""
+        threshold = float(self.meta["params"]["threshold"] if threshold is None else threshold)
+        if kind == "hap":
+            return PoseConstraint(self.poses[self.roadmap_mask], threshold, f"hap:{self.task}")
+        if kind == "baseline":
+            return PoseConstraint(self.poses, threshold, f"baseline:{self.task}")
+        raise CBLError(f"unknown constraint kind {kind!r} (hap or baseline)")
+
+    # ------------------------------------------------------------------ storage
+    def save(self, path) -> None:
+        path = Path(path)
+        if path.suffix != ".npz":
+            raise CBLError(f"roadmap files end in .npz, got {path.name}")
+        meta = dict(self.meta, format=FORMAT, format_version=FORMAT_VERSION)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez_compressed(f, poses=self.poses, q=self.q, subspace=self.subspace,
+                                    edges=self.edges, ik_q=self.ik_q, ik_valid=self.ik_valid,
+                                    meta=np.array(json.dumps(meta)))
+
+    @classmethod
+    def load(cls, path, task: str | None = None) -> "Roadmap":
+        """Load and validate; `task` (if given) must match the one it was built for."""
+        path = Path(path)
+        if not path.is_file():
+            raise CBLError(f"roadmap file {path} not found")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+            raise CBLError(f"{path} is not a readable .npz roadmap ({e.__class__.__name__})") from None
+        for k, ndim in REQUIRED.items():
+            if k not in arrays or arrays[k].ndim != ndim:
+                raise CBLError(f"{path} is not a CBL HAP roadmap (missing or malformed {k!r})")
+        try:
+            meta = json.loads(str(arrays["meta"]))
+        except ValueError:
+            raise CBLError(f"{path}: its meta is not valid JSON") from None
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+            raise CBLError(f"{path} is not a CBL HAP roadmap (format {meta.get('format') if isinstance(meta, dict) else None!r})")
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise CBLError(f"{path} has roadmap format version {meta.get('format_version')}, expected {FORMAT_VERSION}")
+        m = len(arrays["poses"])
+        shapes_ok = (arrays["poses"].shape == (m, 6) and arrays["q"].shape == (m, 6)
+                     and arrays["subspace"].shape == (m,) and arrays["edges"].shape[1:] == (2,)
+                     and arrays.get("ik_q", np.zeros((m, 8, 6))).shape == (m, 8, 6))
+        if not shapes_ok:
+            raise CBLError(f"{path}: array shapes do not agree")
+        if not np.isfinite(arrays["poses"]).all() or not np.isfinite(arrays["q"]).all():
+            raise CBLError(f"{path}: poses or q hold NaN or infinite values")
+        if len(arrays["edges"]) and (arrays["edges"].min() < 0 or arrays["edges"].max() >= m):
+            raise CBLError(f"{path}: edges index poses that do not exist")
+        if task is not None and meta.get("task") != task:
+            raise CBLError(f"{path} was built for {meta.get('task')}, not {task}")
+        return cls(arrays["poses"], arrays["q"], arrays["subspace"].astype(int),
+                   arrays["edges"].astype(int), arrays.get("ik_q", np.full((m, 8, 6), np.nan)),
+                   arrays.get("ik_valid", np.zeros((m, 8), bool)), meta)
+
+    def info(self) -> dict:
+        ids, counts = np.unique(self.subspace[self.subspace >= 0], return_counts=True)
+        m = len(self.poses)
+        return {"task": self.task, "poses": m, "grid_poses": self.meta.get("grid_poses"),
+                "subspaces": len(ids), "roadmap_subspace": self.roadmap_subspace,
+                "coverage": {int(i): {"poses": int(c), "fraction": float(c / m)} for i, c in zip(ids, counts)},
+                "edges": int(len(self.edges)), "epsilon": self.meta["params"]["epsilon"],
+                "radius": self.meta["params"]["radius"], "resolution": self.meta["space"]["resolution"],
+                "threshold": self.meta["params"]["threshold"],
+                "build_time_s": self.meta.get("build_time_s"), "fingerprint": self.meta.get("fingerprint")}
+
+
+class PoseConstraint:
+    """The constraint hook: are predicted poses within `threshold` of an allowed pose?"""
+
+    def __init__(self, allowed_poses: np.ndarray, threshold: float, name: str = "",
+                 weight: float = ORIENTATION_WEIGHT):
+        if len(allowed_poses) == 0:
+            raise CBLError(f"constraint {name} has no allowed poses")
+        self.allowed = np.asarray(allowed_poses, float)
+        self.threshold = float(threshold)
+        self.weight = weight
+        self.name = name
+        self._tree = cKDTree(pose_embedding(self.allowed, weight))
+
+    def distance(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(distance, index of the nearest allowed pose) for poses (N, 6); NaN rows get inf."""
+        poses = np.asarray(poses, float).reshape(-1, 6)
+        finite = np.isfinite(poses).all(1)
+        d = np.full(len(poses), np.inf)
+        idx = np.full(len(poses), -1)
+        if finite.any():
+            d[finite], idx[finite] = self._tree.query(pose_embedding(poses[finite], self.weight), k=1)
+        return d, idx
+
+    def passes(self, poses: np.ndarray) -> np.ndarray:
+        return self.distance(poses)[0] <= self.threshold
+
+    def __call__(self, poses: np.ndarray) -> bool:
+        """True when every pose of the batch passes (the episode may continue)."""
+        return bool(np.all(self.passes(poses)))
