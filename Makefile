@@ -8,7 +8,7 @@ OUT     ?= out
 DEMOS   ?= demos
 NUM     ?= 30
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench roadmaps clean
 
 setup: $(STAMP)
 
@@ -31,6 +31,12 @@ test: setup
 
 bench: setup
 	$(CBL) bench sim
+	$(CBL) bench hap
+
+# Build (or take from the cache) the HAP roadmap of each task into $(OUT)/.
+roadmaps: setup
+	@mkdir -p $(OUT)
+	@for t in $(TASKS); do $(CBL) hap build --task $$t --out $(OUT)/$$t.roadmap.npz || exit 1; done
 
 clean:
 	rm -rf $(OUT) $(DEMOS) .pytest_cache
