@@ -1,10 +1,16 @@
 """The scripted demonstrator: solves each CBL task from privileged state.
 
 It reads the initial condition straight from the simulator (cube and goal, or the
-cabinet's pose), lays TCP waypoints for the task, interpolates them at a set speed (linear
-in position, geodesic in orientation), converts each TCP pose into a tool0 pose, and tracks
-the result through the closed-form IK (the solution nearest the current configuration) with
+cabinet's pose), lays TCP waypoints for the task, interpolates them (linear in position,
+geodesic in orientation), converts each TCP pose into a tool0 pose, and tracks the result
+through the closed-form IK (the solution nearest the current configuration) with
 joint-position actions. These demonstrations seed the skill model (the paper's D_s).
+
+Each segment takes a fixed number of control steps whatever the IC (`steps` below), so
+all demonstrations of a task are time-aligned: the descent, the contact and the lift
+happen at the same phase. The skill model regresses over phase, so aligned demonstrations
+make its mean trajectory a proper average demonstration rather than a blur of corners
+taken at different times.
 
 Waypoints (TCP, UR base frame):
 - cube push: above and behind the cube -> down to cube height -> push along +x until the
@@ -20,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cbl_core import ur5_kinematics as kin
-from cbl_core.ur5_model import TCP_OFFSET
+from cbl_core.ur5_model import PADDLE_HALF_WIDTH, PADDLE_RADIUS, TCP_OFFSET
 
 from .tasks import cube_push_simple as push
 from .tasks import drawer_pull as drawer
@@ -28,9 +34,6 @@ from .tasks.cube_push_difficult import CubePushDifficultEnv
 from .tasks.drawer_pull import DrawerPullEnv
 
 CONTROL_DT = 0.05  # s, the tasks' 20 Hz control
-TRANSIT_SPEED = 0.25  # m/s
-CONTACT_SPEED = 0.08  # m/s while pushing or pulling
-TURN_SPEED = 1.5  # rad/s for orientation changes
 SETTLE_STEPS = 6  # control steps held at the end so the scene comes to rest
 DIFFICULT_TILT = np.deg2rad(35.0)
 PULL_DISTANCE = 0.20
@@ -52,7 +55,7 @@ def rot_z(a: float) -> np.ndarray:
 class Waypoint:
     tcp: np.ndarray  # (3,) TCP position
     rot: np.ndarray  # (3, 3) tool orientation
-    speed: float  # m/s on the way to this waypoint
+    steps: int  # control steps on the way to this waypoint
 
 
 def tcp_to_tool0(tcp: np.ndarray, rot: np.ndarray) -> np.ndarray:
@@ -66,10 +69,8 @@ def interpolate(start: Waypoint, waypoints: list[Waypoint]) -> np.ndarray:
     poses = []
     prev = start
     for wp in waypoints:
-        dist = float(np.linalg.norm(wp.tcp - prev.tcp))
         r_rel = prev.rot.T @ wp.rot
-        angle = float(np.linalg.norm(kin.matrix_to_axis_angle(r_rel)))
-        n = max(1, int(np.ceil(max(dist / (wp.speed * CONTROL_DT), angle / (TURN_SPEED * CONTROL_DT)))))
+        n = wp.steps
         axis_angle = kin.matrix_to_axis_angle(r_rel)
         for i in range(1, n + 1):
             s = i / n
@@ -87,15 +88,18 @@ def plan_cube_push(env) -> list[Waypoint]:
     # Roll about world x by -tilt: the tip stays at the cube, the flange leans to +y.
     rot = rot_x(-tilt) @ R_DOWN
     h = push.CUBE_HALF
-    standoff = h + 0.015 + 0.012  # cube half, rod radius, clearance
-    contact = h + 0.015 - 0.002
-    z_push = h + 0.002
+    r = PADDLE_RADIUS  # the paddle's face is what meets the cube
+    standoff = h + r + 0.012  # cube half, paddle radius, clearance
+    contact = h + r - 0.002
+    # Low enough to meet the cube's face, high enough that the paddle's lower end (it
+    # dips when the tool rolls) clears the table by 4 mm.
+    z_push = PADDLE_RADIUS + PADDLE_HALF_WIDTH * np.sin(tilt) + 0.004
     return [
-        Waypoint(np.array([cube[0] - standoff, cube[1], 0.14]), rot, TRANSIT_SPEED),
-        Waypoint(np.array([cube[0] - standoff, cube[1], z_push]), rot, TRANSIT_SPEED / 2),
-        Waypoint(np.array([goal[0] - contact, goal[1], z_push]), rot, CONTACT_SPEED),
-        Waypoint(np.array([goal[0] - standoff - 0.02, goal[1], z_push + 0.01]), rot, CONTACT_SPEED),
-        Waypoint(np.array([goal[0] - standoff - 0.02, goal[1], 0.14]), rot, TRANSIT_SPEED),
+        Waypoint(np.array([cube[0] - standoff, cube[1], 0.14]), rot, 30),
+        Waypoint(np.array([cube[0] - standoff, cube[1], z_push]), rot, 16),
+        Waypoint(np.array([goal[0] - contact, goal[1], z_push]), rot, 40),
+        Waypoint(np.array([goal[0] - standoff - 0.02, goal[1], z_push + 0.01]), rot, 6),
+        Waypoint(np.array([goal[0] - standoff - 0.02, goal[1], 0.14]), rot, 10),
     ]
 
 
@@ -115,10 +119,10 @@ def plan_drawer_pull(env) -> list[Waypoint]:
     z_hook = drawer.DRAWER_CENTRE_Z - 0.035
     z_above = drawer.BODY_HEIGHT + 0.08
     return [
-        Waypoint(cab(x_slot, 0, z_above), rot, TRANSIT_SPEED),
-        Waypoint(cab(x_slot, 0, z_hook), rot, TRANSIT_SPEED / 2),
-        Waypoint(cab(x_slot - PULL_DISTANCE, 0, z_hook), rot, CONTACT_SPEED),
-        Waypoint(cab(x_slot - PULL_DISTANCE, 0, z_above), rot, TRANSIT_SPEED / 2),
+        Waypoint(cab(x_slot, 0, z_above), rot, 30),
+        Waypoint(cab(x_slot, 0, z_hook), rot, 20),
+        Waypoint(cab(x_slot - PULL_DISTANCE, 0, z_hook), rot, 50),
+        Waypoint(cab(x_slot - PULL_DISTANCE, 0, z_above), rot, 20),
     ]
 
 
@@ -127,7 +131,7 @@ def plan(env) -> np.ndarray:
     env = env.unwrapped
     q = env.agent.robot.get_qpos()[0].cpu().numpy().astype(float)
     start_t = kin.fk_matrix(q)
-    start = Waypoint(start_t[:3, :3] @ TCP_OFFSET + start_t[:3, 3], start_t[:3, :3], TRANSIT_SPEED)
+    start = Waypoint(start_t[:3, :3] @ TCP_OFFSET + start_t[:3, 3], start_t[:3, :3], 0)
     waypoints = plan_drawer_pull(env) if isinstance(env, DrawerPullEnv) else plan_cube_push(env)
     return interpolate(start, waypoints)
 

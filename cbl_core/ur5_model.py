@@ -10,7 +10,8 @@ Frames. `base_link` *is* the UR controller's base frame (the DH base, what
 pi about z from `base`. Each link frame sits on its joint axis (z) after the joint's
 rotation; joint origins follow the DH chain exactly, so the simulator's `tool0` link pose
 equals `ur5_kinematics.fk`. After `tool0` comes a pusher rod (`pusher_link`) whose rounded
-tip is the `tcp` link: it can press a cube face and hook behind a drawer handle bar.
+tip is the `tcp` link: with the paddle across its tip it pushes a cube face and hooks
+behind a drawer handle bar.
 """
 from __future__ import annotations
 
@@ -21,9 +22,14 @@ import numpy as np
 
 from . import ur5_kinematics as kin
 
-# Pusher rod along tool0's z axis; the TCP is the centre of its rounded tip.
+# Pusher rod along tool0's z axis; the TCP is the centre of its rounded tip. Across the
+# tip, along tool y, sits a short paddle (a capsule 5.6 cm wide): its line contact pushes a
+# cube face squarely even when it meets the face a little off centre, where the round rod
+# alone would spin the cube away. It still fits between the drawer's handle and front.
 PUSHER_RADIUS = 0.015
 PUSHER_LENGTH = 0.13  # from the flange to the tip sphere's centre
+PADDLE_RADIUS = 0.016  # just proud of the rod (0.015), so the paddle, not the rod, meets the face
+PADDLE_HALF_WIDTH = 0.012  # half length of the paddle axis (total width 5.6 cm)
 TCP_OFFSET = np.array([0.0, 0.0, PUSHER_LENGTH])
 
 LINK_NAMES = ("base_link", "shoulder_link", "upper_arm_link", "forearm_link",
@@ -56,6 +62,8 @@ CAPSULES = (
     Capsule("wrist_2_link", (0, 0, -0.075), (0, 0, 0.0), 0.04),
     Capsule("wrist_3_link", (0, 0, -0.06), (0, 0, -0.04), 0.04),
     Capsule("pusher_link", (0, 0, 0.02), tuple(TCP_OFFSET), PUSHER_RADIUS),
+    Capsule("pusher_link", (0, -PADDLE_HALF_WIDTH, PUSHER_LENGTH), (0, PADDLE_HALF_WIDTH, PUSHER_LENGTH),
+            PADDLE_RADIUS),
 )
 
 COLORS = {

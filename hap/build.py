@@ -14,6 +14,7 @@ import numpy as np
 
 from cbl_core.errors import CBLError
 from cbl_core.ur5_collision import UR5CollisionModel
+from cbl_core.ur5_model import CAPSULES
 
 from .graph import MotionChecker, task_space_graph
 from .pose_set import TaskSpace, build_pose_set
@@ -50,8 +51,10 @@ class HAPParams:
 
 
 def fingerprint(space: TaskSpace, params: HAPParams) -> str:
-    text = json.dumps({"space": space.to_json(), "params": asdict(params),
-                       "algorithm": ALGORITHM_VERSION}, sort_keys=True)
+    """Task space, parameters, algorithm version and the robot's collision geometry."""
+    robot = [[c.link, list(c.p0), list(c.p1), c.radius] for c in CAPSULES]
+    text = json.dumps({"space": space.to_json(), "params": asdict(params), "robot": robot,
+                       "algorithm": ALGORITHM_VERSION}, sort_keys=True, default=float)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

@@ -33,7 +33,7 @@ PANEL = 0.01  # half thickness of the body's plates
 DRAWER_HALF = (0.13, 0.18, 0.05)  # solid drawer box
 DRAWER_CENTRE_Z = 0.18
 DRAWER_TRAVEL = 0.25
-HANDLE_STANDOFF = 0.06  # from the drawer front to the bar's centre
+HANDLE_STANDOFF = 0.07  # from the drawer front to the bar's centre
 HANDLE_HALF = (0.0075, 0.08, 0.0075)
 OPEN_SUCCESS = 0.15
 

@@ -46,6 +46,8 @@
     <inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="0.1"/><inertia ixx="0.000196" ixy="0" ixz="0" iyy="0.000196" iyz="0" izz="0.000196"/></inertial>
     <visual><origin xyz="0 0 0.075" rpy="0 0 0"/><geometry><capsule radius="0.015" length="0.11"/></geometry><material name="pusher_link_mat"><color rgba="0.9 0.45 0.1 1"/></material></visual>
     <collision><origin xyz="0 0 0.075" rpy="0 0 0"/><geometry><capsule radius="0.015" length="0.11"/></geometry></collision>
+    <visual><origin xyz="0 0 0.13" rpy="0 1.57079633 1.57079633"/><geometry><capsule radius="0.016" length="0.024"/></geometry><material name="pusher_link_mat"><color rgba="0.9 0.45 0.1 1"/></material></visual>
+    <collision><origin xyz="0 0 0.13" rpy="0 1.57079633 1.57079633"/><geometry><capsule radius="0.016" length="0.024"/></geometry></collision>
   </link>
   <link name="tcp">
     <inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="0.001"/><inertia ixx="1.6e-07" ixy="0" ixz="0" iyy="1.6e-07" iyz="0" izz="1.6e-07"/></inertial>

@@ -1,0 +1,159 @@
+"""The SAC-GMM episode of the paper (section IV-A) as a gymnasium environment.
+
+    s = {x_o, x_g}  ->  policy  ->  a = delta theta  ->  GMR of f_(theta + delta theta)
+      ->  poses of the next N control steps  ->  constraint check  ->  IK tracking
+      ->  new s and the reward, for nu batches or until success, collision or violation.
+
+`gym`'s view: observation s (6,) = [x_o, x_g] (TCP to obstacle, TCP to target, with
+Gaussian noise of `obs_noise_std` in training); action delta theta in [-1, 1]^(7K)
+(cbl_core.refinement). One step of this env is one batch of N control steps of the
+underlying ManiSkill task, run with the `pd_ee_pose_ik` controller. theta resets to the
+base model at every reset. The constraint hook, if any, is called with the batch's
+predicted tool0 poses before they run: if it says no, the episode ends with a violation
+(counted apart from collisions) and the poses are never executed.
+
+Reward (per batch, `reward="shaped"`, the default): the mean of ManiSkill's normalised
+dense reward over the batch's control steps, plus `success_reward` on success, minus
+`collision_penalty` or `violation_penalty`. `reward="sparse"` keeps only those three terms.
+
+Create it with `make_skill_env(task, model, constraint=..., config=...)`, or through gym:
+`gym.make("CBL-CubePushSimple-v0", ...)` wrapped as
+`SkillRefinementEnv(task, model, env=that_env)`.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from typing import Callable
+
+import gymnasium as gym
+import numpy as np
+
+from cbl_core.refinement import DeltaThetaConfig, ThetaRefinement
+from cbl_core.skill_model import SkillModel
+
+from .envs import make_env
+
+
+@dataclass
+class EpisodeConfig:
+    batch_steps: int = 20  # N: control steps per decision
+    batches: int = 6  # nu: decisions per episode
+    obs_noise_std: float = 0.0  # m, on x_o and x_g
+    reward: str = "shaped"  # or "sparse"
+    success_reward: float = 5.0
+    collision_penalty: float = 2.0
+    violation_penalty: float = 2.0
+    delta: DeltaThetaConfig = None
+
+    def __post_init__(self):
+        if self.delta is None:
+            self.delta = DeltaThetaConfig()
+        if isinstance(self.delta, dict):
+            self.delta = DeltaThetaConfig(**self.delta)
+        if self.reward not in ("shaped", "sparse"):
+            raise ValueError(f"reward must be 'shaped' or 'sparse', got {self.reward!r}")
+        if self.batch_steps < 1 or self.batches < 1:
+            raise ValueError("batch_steps and batches must be at least 1")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["delta"] = self.delta.to_dict()
+        return d
+
+
+# Per task: N x nu covers the demonstrations' length (push ~107 steps, drawer ~145).
+TASK_DEFAULTS = {
+    "CBL-DrawerPull-v0": EpisodeConfig(batch_steps=25, batches=6),
+    "CBL-CubePushSimple-v0": EpisodeConfig(batch_steps=20, batches=6),
+    "CBL-CubePushDifficult-v0": EpisodeConfig(batch_steps=20, batches=6),
+}
+TRAIN_NOISE = 0.005  # m: observation noise while training (paper section IV-A)
+
+
+def default_config(task: str, training: bool = False) -> EpisodeConfig:
+    cfg = replace(TASK_DEFAULTS[task], delta=DeltaThetaConfig())
+    if training:
+        cfg.obs_noise_std = TRAIN_NOISE
+    return cfg
+
+
+Constraint = Callable[[np.ndarray], bool]
+
+
+class SkillRefinementEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, task: str, model: SkillModel, constraint: Constraint | None = None,
+                 config: EpisodeConfig | None = None, env=None, render_mode=None):
+        self.task = task
+        self.model = model
+        self.constraint = constraint
+        self.config = config or default_config(task)
+        self.env = env or make_env(task, control_mode="pd_ee_pose_ik", obs_mode="state_dict",
+                                   obs_noise_std=self.config.obs_noise_std, render_mode=render_mode)
+        self.refinement = ThetaRefinement(model, self.config.delta)
+        n = self.config.batch_steps * self.config.batches
+        self._phases = np.linspace(0.0, 1.0, n)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (6,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (self.refinement.action_dim,), np.float32)
+        self.render_mode = render_mode
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _obs(ms_obs) -> np.ndarray:
+        extra = ms_obs["extra"]
+        return np.concatenate([extra["x_o"][0].cpu().numpy(), extra["x_g"][0].cpu().numpy()]).astype(np.float32)
+
+    def batch_poses(self, batch: int, theta: np.ndarray | None = None) -> np.ndarray:
+        """tool0 poses (N, 6) the skill predicts for `batch` under theta."""
+        n = self.config.batch_steps
+        ph = self._phases[batch * n:(batch + 1) * n]
+        return self.model.to_poses(self.model.regress(ph, self.refinement.theta if theta is None else theta))
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        ms_obs, _ = self.env.reset(seed=seed, options=options)
+        self.refinement.reset()
+        self.batch = 0
+        self._last = self._obs(ms_obs)
+        return self._last.copy(), {"theta": self.refinement.theta.copy()}
+
+    def step(self, action):
+        cfg = self.config
+        self.refinement.apply(action)
+        poses = self.batch_poses(self.batch)
+        info = {"success": False, "collision": False, "violation": False, "batch": self.batch,
+                "steps": 0}
+        if self.constraint is not None and not self.constraint(poses):
+            info["violation"] = True
+            self.batch += 1
+            return self._last.copy(), -cfg.violation_penalty, True, False, info
+        dense = []
+        ms_obs = None
+        for pose in poses:
+            ms_obs, r, _, _, ms_info = self.env.step(pose.astype(np.float32))
+            info["steps"] += 1
+            dense.append(float(r))
+            if bool(ms_info["collision"]) or bool(ms_info["success"]):
+                break
+        info["success"] = bool(ms_info["success"])
+        info["collision"] = bool(ms_info["collision"])
+        self.batch += 1
+        reward = float(np.mean(dense)) if cfg.reward == "shaped" else 0.0
+        reward += cfg.success_reward * info["success"] - cfg.collision_penalty * info["collision"]
+        terminated = info["success"] or info["collision"]
+        truncated = not terminated and self.batch >= cfg.batches
+        self._last = self._obs(ms_obs)
+        return self._last.copy(), reward, terminated, truncated, info
+
+    def render(self):
+        return self.env.render()
+
+    def close(self):
+        self.env.close()
+
+
+def make_skill_env(task: str, model: SkillModel, constraint: Constraint | None = None,
+                   config: EpisodeConfig | None = None, render_mode=None) -> SkillRefinementEnv:
+    return SkillRefinementEnv(task, model, constraint, config, render_mode=render_mode)

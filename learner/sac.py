@@ -1,0 +1,127 @@
+"""Soft actor-critic in plain torch, readable top to bottom (CleanRL style).
+
+Tanh-Gaussian actor (cbl_core.policy), twin Q networks with Polyak-averaged targets, and
+an entropy temperature tuned automatically towards a target entropy of -|A|.
+Hyper-parameters and their sources are in `SACConfig`.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cbl_core.policy import TanhGaussianPolicy
+
+
+@dataclass
+class SACConfig:
+    """Defaults: Haarnoja et al. 2018 and SAC-GMM's public settings (NOTES section 2)."""
+    lr: float = 3e-4  # actor, critic and temperature (Adam)
+    batch_size: int = 256
+    gamma: float = 0.99
+    tau: float = 0.005  # Polyak factor of the target critics
+    hidden: int = 256  # two hidden layers of this width, actor and critics
+    init_alpha: float = 0.1  # starting entropy temperature
+    target_entropy: float | None = None  # None: -|A|
+    replay_capacity: int = 100_000  # SAC-GMM used 1e4..3e5
+    learning_starts: int = 256  # transitions before the first update
+    updates_per_transition: float = 1.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class QNetwork(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+
+    def forward(self, obs, act):
+        return self.net(torch.cat([obs, act], -1)).squeeze(-1)
+
+
+class SAC:
+    def __init__(self, obs_dim: int, act_dim: int, config: SACConfig | None = None,
+                 device: str | None = None, seed: int = 0):
+        self.config = c = config or SACConfig()
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        torch.manual_seed(seed)
+        self.actor = TanhGaussianPolicy(obs_dim, act_dim, c.hidden).to(self.device)
+        self.q1, self.q2 = (QNetwork(obs_dim, act_dim, c.hidden).to(self.device) for _ in range(2))
+        self.q1_target, self.q2_target = (QNetwork(obs_dim, act_dim, c.hidden).to(self.device) for _ in range(2))
+        self.q1_target.load_state_dict(self.q1.state_dict())
+        self.q2_target.load_state_dict(self.q2.state_dict())
+        self.log_alpha = torch.tensor(np.log(c.init_alpha), device=self.device, requires_grad=True)
+        self.target_entropy = -float(act_dim) if c.target_entropy is None else c.target_entropy
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.lr)
+        self.q_opt = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=c.lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=c.lr)
+        self.updates = 0
+
+    @property
+    def alpha(self) -> float:
+        return float(self.log_alpha.exp())
+
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        return self.actor.act(obs, deterministic)
+
+    def update(self, batch: dict) -> dict:
+        c = self.config
+        t = {k: torch.as_tensor(v, device=self.device) for k, v in batch.items()}
+        obs, act, rew, nxt, done = t["obs"], t["actions"], t["rewards"], t["next_obs"], t["dones"]
+        alpha = self.log_alpha.exp().detach()
+
+        # Critics: soft Bellman target from the twin target critics' minimum.
+        with torch.no_grad():
+            a2, logp2, _ = self.actor.sample(nxt)
+            q_next = torch.min(self.q1_target(nxt, a2), self.q2_target(nxt, a2)) - alpha * logp2
+            target = rew + c.gamma * (1 - done) * q_next
+        q_loss = F.mse_loss(self.q1(obs, act), target) + F.mse_loss(self.q2(obs, act), target)
+        self.q_opt.zero_grad()
+        q_loss.backward()
+        self.q_opt.step()
+
+        # Actor: maximise min Q minus the entropy cost.
+        a, logp, _ = self.actor.sample(obs)
+        q_pi = torch.min(self.q1(obs, a), self.q2(obs, a))
+        actor_loss = (alpha * logp - q_pi).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+
+        # Temperature: towards the target entropy.
+        alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
+        self.alpha_opt.zero_grad()
+        alpha_loss.backward()
+        self.alpha_opt.step()
+
+        with torch.no_grad():
+            for net, tgt in ((self.q1, self.q1_target), (self.q2, self.q2_target)):
+                for p, tp in zip(net.parameters(), tgt.parameters()):
+                    tp.mul_(1 - c.tau).add_(p, alpha=c.tau)
+        self.updates += 1
+        return {"q_loss": float(q_loss), "actor_loss": float(actor_loss), "alpha": self.alpha,
+                "entropy": float(-logp.mean())}
+
+    def state_dict(self) -> dict:
+        return {"actor": self.actor.state_dict(), "q1": self.q1.state_dict(), "q2": self.q2.state_dict(),
+                "q1_target": self.q1_target.state_dict(), "q2_target": self.q2_target.state_dict(),
+                "log_alpha": self.log_alpha.detach().cpu(), "actor_opt": self.actor_opt.state_dict(),
+                "q_opt": self.q_opt.state_dict(), "alpha_opt": self.alpha_opt.state_dict(),
+                "updates": self.updates, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
+                "config": self.config.to_dict()}
+
+    def load_state_dict(self, d: dict) -> None:
+        for k in ("actor", "q1", "q2", "q1_target", "q2_target"):
+            getattr(self, k).load_state_dict(d[k])
+        with torch.no_grad():
+            self.log_alpha.copy_(d["log_alpha"].to(self.device))
+        self.actor_opt.load_state_dict(d["actor_opt"])
+        self.q_opt.load_state_dict(d["q_opt"])
+        self.alpha_opt.load_state_dict(d["alpha_opt"])
+        self.updates = int(d["updates"])
