@@ -179,6 +179,8 @@ def segment_distance(p0, p1, q0, q1) -> np.ndarray:
         t = np.where(e > 1e-12, (b * s + f) / e, 0.0)
         s = np.where(t < 0, np.where(a > 1e-12, np.clip(-c / a, 0, 1), 0.0), s)
         s = np.where(t > 1, np.where(a > 1e-12, np.clip((b - c) / a, 0, 1), 0.0), s)
+        # A point for the second segment: the closest point of the first to it.
+        s = np.where(e <= 1e-12, np.where(a > 1e-12, np.clip(-c / a, 0, 1), 0.0), s)
     t = np.clip(t, 0, 1)
     diff = (p0 + d1 * s[..., None]) - (q0 + d2 * t[..., None])
     return np.sqrt(np.sum(diff * diff, -1))

@@ -19,6 +19,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from cbl_core import ur5_kinematics as kin
+from cbl_core.errors import CBLError
 
 from .graph import joint_delta
 from .metric import pose_embedding
@@ -81,6 +82,8 @@ def smoothness_comparison(rm: Roadmap, pairs: int = 300, samples: int = 12, seed
             out[k]["length"].append(length)
             out[k]["max_jump"].append(jump)
         used += 1
+    if used == 0:
+        raise CBLError("roadmap too small to compare: no pose has a roadmap neighbour")
     return {"pairs": used, "samples": samples,
             **{k: {"length_rad": _summary(v["length"]), "max_jump_rad": _summary(v["max_jump"])}
                for k, v in out.items()}}

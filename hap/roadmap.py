@@ -109,8 +109,19 @@ class Roadmap:
             raise CBLError(f"{path}: array shapes do not agree")
         if not np.isfinite(arrays["poses"]).all() or not np.isfinite(arrays["q"]).all():
             raise CBLError(f"{path}: poses or q hold NaN or infinite values")
+        for k in ("edges", "subspace"):
+            if not np.issubdtype(arrays[k].dtype, np.integer):
+                raise CBLError(f"{path}: {k} must be integers, not {arrays[k].dtype}")
         if len(arrays["edges"]) and (arrays["edges"].min() < 0 or arrays["edges"].max() >= m):
             raise CBLError(f"{path}: edges index poses that do not exist")
+        missing = [k for k in ("task", "params", "space", "roadmap_subspace") if k not in meta]
+        if missing or not all(k in meta.get("params", {}) for k in ("epsilon", "radius", "threshold")):
+            raise CBLError(f"{path}: its meta lacks {', '.join(missing) or 'parameters'}")
+        sub = arrays["subspace"]
+        if sub.min(initial=-1) < -1 or not np.any(sub == meta["roadmap_subspace"]):
+            raise CBLError(f"{path}: subspace labels are out of range or the roadmap subspace is empty")
+        if "ik_valid" in arrays and arrays["ik_valid"].shape != (m, 8):
+            raise CBLError(f"{path}: ik_valid has shape {arrays['ik_valid'].shape}, expected ({m}, 8)")
         if task is not None and meta.get("task") != task:
             raise CBLError(f"{path} was built for {meta.get('task')}, not {task}")
         return cls(arrays["poses"], arrays["q"], arrays["subspace"].astype(int),
