@@ -92,8 +92,9 @@ def plan_cube_push(env) -> list[Waypoint]:
     standoff = h + r + 0.012  # cube half, paddle radius, clearance
     contact = h + r - 0.002
     # Low enough to meet the cube's face, high enough that the paddle's lower end (it
-    # dips when the tool rolls) clears the table by 4 mm.
-    z_push = PADDLE_RADIUS + PADDLE_HALF_WIDTH * np.sin(tilt) + 0.004
+    # dips when the tool rolls) clears the table by 8 mm, room for the skill model's
+    # smoothing of the descent.
+    z_push = PADDLE_RADIUS + PADDLE_HALF_WIDTH * np.sin(tilt) + 0.008
     return [
         Waypoint(np.array([cube[0] - standoff, cube[1], 0.14]), rot, 30),
         Waypoint(np.array([cube[0] - standoff, cube[1], z_push]), rot, 16),

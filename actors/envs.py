@@ -36,3 +36,13 @@ def make_env(task: str, control_mode: str = "pd_joint_pos", sim_backend: str = "
         if "rendering device" in str(e):
             raise CBLError("no Vulkan device: run `bash deploy/setup-vulkan.sh` (or `make setup`)") from e
         raise
+
+
+# Initial conditions by purpose, so training, evaluation and demonstrations never share
+# one: demonstrations use seeds 0..999, training 10^6 + ..., evaluation 5 x 10^7 + ...
+def train_ic_seed(seed: int, episode: int) -> int:
+    return (1_000_000 + 100_003 * int(seed) + int(episode)) % (MAX_SEED + 1)
+
+
+def eval_ic_seed(seed: int, i: int) -> int:
+    return (50_000_000 + 1_009 * int(seed) + int(i)) % (MAX_SEED + 1)

@@ -54,3 +54,26 @@ class PDTool0PoseIKController(PDJointPosController):
 class PDTool0PoseIKControllerConfig(PDJointPosControllerConfig):
     """Joint PD gains as for `pd_joint_pos`; `lower`/`upper` are unused (pass None)."""
     controller_cls = PDTool0PoseIKController
+
+
+def track_poses(poses: np.ndarray, q_start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Joint targets (T, 6) for a tool0 pose sequence (T, 6), each the IK solution nearest
+    the previous target (the first nearest `q_start`); where a pose is unreachable the
+    previous target is held and `ok` is False. The same choice `PDTool0PoseIKController`
+    makes step by step, with one vectorised IK call for the whole sequence."""
+    res = kin.ik_within_limits(poses)
+    out = np.empty((len(poses), 6))
+    ok = np.zeros(len(poses), bool)
+    q = np.asarray(q_start, float)
+    wraps = kin.JOINT_UPPER > np.pi + 1e-9
+    for i in range(len(poses)):
+        valid = res.valid[i]
+        if valid.any():
+            d = res.q[i][valid] - q
+            d = np.where(wraps, (d + np.pi) % (2 * np.pi) - np.pi, d)
+            best = np.argmin(np.abs(d).max(1))
+            q_new = q + d[best]
+            if np.all((q_new >= kin.JOINT_LOWER) & (q_new <= kin.JOINT_UPPER)):
+                q, ok[i] = q_new, True
+        out[i] = q
+    return out, ok

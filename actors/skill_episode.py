@@ -12,6 +12,12 @@ base model at every reset. The constraint hook, if any, is called with the batch
 predicted tool0 poses before they run: if it says no, the episode ends with a violation
 (counted apart from collisions) and the poses are never executed.
 
+Tracking: the batch's poses become joint targets through the closed-form IK, each the
+solution nearest the previous one (`pose_controller.track_poses`, the choice the
+`pd_ee_pose_ik` controller makes, in one vectorised IK call per batch), run with
+`pd_joint_pos`. The noise on x_o and x_g comes from the env's own generator, seeded by
+`reset(seed=...)`.
+
 Reward (per batch, `reward="shaped"`, the default): the mean of ManiSkill's normalised
 dense reward over the batch's control steps, plus `success_reward` on success, minus
 `collision_penalty` or `violation_penalty`. `reward="sparse"` keeps only those three terms.
@@ -32,6 +38,7 @@ from cbl_core.refinement import DeltaThetaConfig, ThetaRefinement
 from cbl_core.skill_model import SkillModel
 
 from .envs import make_env
+from .pose_controller import track_poses
 
 
 @dataclass
@@ -89,8 +96,11 @@ class SkillRefinementEnv(gym.Env):
         self.model = model
         self.constraint = constraint
         self.config = config or default_config(task)
-        self.env = env or make_env(task, control_mode="pd_ee_pose_ik", obs_mode="state_dict",
-                                   obs_noise_std=self.config.obs_noise_std, render_mode=render_mode)
+        # Observations come from evaluate()'s info (noise-free x_o, x_g); ManiSkill's own
+        # observation is not needed, which saves a third of the step time.
+        self.env = env or make_env(task, control_mode="pd_joint_pos", obs_mode="none",
+                                   render_mode=render_mode)
+        self._noise = np.random.default_rng(0)
         self.refinement = ThetaRefinement(model, self.config.delta)
         n = self.config.batch_steps * self.config.batches
         self._phases = np.linspace(0.0, 1.0, n)
@@ -99,10 +109,14 @@ class SkillRefinementEnv(gym.Env):
         self.render_mode = render_mode
 
     # ------------------------------------------------------------------ helpers
-    @staticmethod
-    def _obs(ms_obs) -> np.ndarray:
-        extra = ms_obs["extra"]
-        return np.concatenate([extra["x_o"][0].cpu().numpy(), extra["x_g"][0].cpu().numpy()]).astype(np.float32)
+    def _obs(self, info) -> np.ndarray:
+        s = np.concatenate([info["x_o"][0].cpu().numpy(), info["x_g"][0].cpu().numpy()]).astype(np.float64)
+        if self.config.obs_noise_std > 0:
+            s = s + self._noise.normal(0.0, self.config.obs_noise_std, size=6)
+        return s.astype(np.float32)
+
+    def _qpos(self) -> np.ndarray:
+        return self.env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy().astype(np.float64)
 
     def batch_poses(self, batch: int, theta: np.ndarray | None = None) -> np.ndarray:
         """tool0 poses (N, 6) the skill predicts for `batch` under theta."""
@@ -113,10 +127,12 @@ class SkillRefinementEnv(gym.Env):
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        ms_obs, _ = self.env.reset(seed=seed, options=options)
+        if seed is not None:
+            self._noise = np.random.default_rng(seed + 7919)
+        _, info = self.env.reset(seed=seed, options=options)
         self.refinement.reset()
         self.batch = 0
-        self._last = self._obs(ms_obs)
+        self._last = self._obs(info)
         return self._last.copy(), {"theta": self.refinement.theta.copy()}
 
     def step(self, action):
@@ -130,9 +146,10 @@ class SkillRefinementEnv(gym.Env):
             self.batch += 1
             return self._last.copy(), -cfg.violation_penalty, True, False, info
         dense = []
-        ms_obs = None
-        for pose in poses:
-            ms_obs, r, _, _, ms_info = self.env.step(pose.astype(np.float32))
+        targets, reachable = track_poses(poses, self._qpos())
+        info["unreachable"] = int((~reachable).sum())
+        for q in targets:
+            _, r, _, _, ms_info = self.env.step(q.astype(np.float32))
             info["steps"] += 1
             dense.append(float(r))
             if bool(ms_info["collision"]) or bool(ms_info["success"]):
@@ -144,7 +161,7 @@ class SkillRefinementEnv(gym.Env):
         reward += cfg.success_reward * info["success"] - cfg.collision_penalty * info["collision"]
         terminated = info["success"] or info["collision"]
         truncated = not terminated and self.batch >= cfg.batches
-        self._last = self._obs(ms_obs)
+        self._last = self._obs(ms_info)
         return self._last.copy(), reward, terminated, truncated, info
 
     def render(self):

@@ -142,6 +142,41 @@ def cmd_bench_sim(args) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- learning
+METHODS = ("gmm", "sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap")
+
+
+def _method(text: str) -> str:
+    if text not in METHODS:
+        raise argparse.ArgumentTypeError(f"unknown method {text!r}; choose one of: {', '.join(METHODS)}")
+    return text
+
+
+def cmd_train(args) -> int:
+    if not args.local:
+        raise CBLError("only single-process training exists so far: pass --local "
+                       "(the distributed actor-learner comes next)")
+    from .local_training import train_local
+
+    res = train_local(args.task, args.method, args.episodes, args.seed, args.run_dir,
+                      progress=not args.json)
+    _print(res, args.json, f"trained {res['method']} on {res['task']} for {res['episodes']} episodes "
+           f"({res['transitions']} transitions, {res['updates']} updates, {res['seconds']:.0f} s); "
+           f"final training success rate {res['final_success_rate']:.0%} -> {res['checkpoint']}")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from .local_training import evaluate
+
+    res = evaluate(args.task, args.method, args.checkpoint, args.episodes, args.seed,
+                   progress=not args.json)
+    _print(res, args.json, f"{res['method']} on {res['task']}: success {res['success_rate']:.0%}, "
+           f"collision {res['collision_rate']:.0%}, violation {res['violation_rate']:.0%} over "
+           f"{res['episodes']} ICs (mean return {res['mean_return']:.2f})")
+    return 0
+
+
 # ----------------------------------------------------------------------------- hap
 class _StageBars:
     """One tqdm bar per build stage, fed by hap's progress callback."""
@@ -327,6 +362,28 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--every", type=_positive_int, default=2, help="render every N control steps")
     replay.add_argument("--json", action="store_true")
     replay.set_defaults(func=cmd_replay)
+
+    tr = sub.add_parser("train", help="train a refinement policy (Table I methods)",
+                        description="Train METHOD on TASK. Writes RUN_DIR/metrics.csv, RUN_DIR/policy.pt "
+                        "(policy, skill model, configuration), RUN_DIR/learning_curve.png.")
+    tr.add_argument("--local", action="store_true", help="single process (no Zenoh)")
+    tr.add_argument("--task", type=_task, required=True, help=" | ".join(TASKS))
+    tr.add_argument("--method", type=_method, required=True, help=" | ".join(METHODS))
+    tr.add_argument("--episodes", type=_positive_int, default=1000, help="training episodes (default 1000)")
+    tr.add_argument("--seed", type=_seed, default=0)
+    tr.add_argument("--run-dir", required=True, help="output directory")
+    tr.add_argument("--json", action="store_true")
+    tr.set_defaults(func=cmd_train)
+    ev = sub.add_parser("eval", help="evaluate a method on ICs derived from --seed",
+                        description="Prints task, method, episodes, success_rate, collision_rate, "
+                        "violation_rate, mean_return. Evaluation ICs never overlap training ones.")
+    ev.add_argument("--task", type=_task, required=True, help=" | ".join(TASKS))
+    ev.add_argument("--method", type=_method, required=True, help=" | ".join(METHODS))
+    ev.add_argument("--checkpoint", default=None, help="policy.pt from cbl train (not needed for gmm)")
+    ev.add_argument("--episodes", type=_positive_int, default=20)
+    ev.add_argument("--seed", type=_seed, default=0)
+    ev.add_argument("--json", action="store_true")
+    ev.set_defaults(func=cmd_eval)
 
     hap = sub.add_parser("hap", help="HAP roadmaps: build, inspect, plot, check coverage",
                          description="The Hausdorff approximation planner's task-space subspaces; the "

@@ -105,7 +105,7 @@ class SAC:
                 for p, tp in zip(net.parameters(), tgt.parameters()):
                     tp.mul_(1 - c.tau).add_(p, alpha=c.tau)
         self.updates += 1
-        return {"q_loss": float(q_loss), "actor_loss": float(actor_loss), "alpha": self.alpha,
+        return {"q_loss": float(q_loss.detach()), "actor_loss": float(actor_loss.detach()), "alpha": self.alpha,
                 "entropy": float(-logp.mean())}
 
     def state_dict(self) -> dict:

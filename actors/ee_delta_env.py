@@ -1,0 +1,68 @@
+"""The plain-SAC baseline of Table I: SAC acting on end-effector delta poses every
+control step, observing the end-effector position, x_o and x_g (paper section V-C).
+
+Action a in [-1, 1]^6: the tool0 target moves by a[:3] * POSITION_STEP (m) and turns by
+a[3:] * ROTATION_STEP (rad, a rotation vector in the base frame) per control step,
+tracked through the closed-form IK. Observation (9,): tool0 position, x_o, x_g.
+Reward per step: ManiSkill's normalised dense reward, plus `success_reward` on success and
+minus `collision_penalty` on collision. The episode lasts the skill's N x nu steps.
+"""
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from cbl_core import ur5_kinematics as kin
+
+from .envs import make_env
+from .pose_controller import track_poses
+from .skill_episode import EpisodeConfig
+
+POSITION_STEP = 0.01
+ROTATION_STEP = 0.05
+
+
+class EEDeltaEnv(gym.Env):
+    def __init__(self, task: str, config: EpisodeConfig, env=None):
+        self.task, self.config = task, config
+        self.env = env or make_env(task, control_mode="pd_joint_pos", obs_mode="none")
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (9,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)
+        self.max_steps = config.batch_steps * config.batches
+        self._noise = np.random.default_rng(0)
+
+    def _obs(self, info) -> np.ndarray:
+        xo, xg = info["x_o"][0].cpu().numpy(), info["x_g"][0].cpu().numpy()
+        s = np.concatenate([self._pose[:3], xo, xg]).astype(np.float64)
+        if self.config.obs_noise_std > 0:
+            s[3:] += self._noise.normal(0.0, self.config.obs_noise_std, size=6)
+        return s.astype(np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._noise = np.random.default_rng(seed + 7919)
+        _, info = self.env.reset(seed=seed, options=options)
+        self._q = self.env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy().astype(np.float64)
+        self._pose = kin.fk(self._q)
+        self.steps = 0
+        return self._obs(info), {}
+
+    def step(self, action):
+        a = np.clip(np.nan_to_num(np.asarray(action, float)), -1, 1)
+        R = kin.axis_angle_to_matrix(a[3:] * ROTATION_STEP) @ kin.axis_angle_to_matrix(self._pose[3:])
+        target = np.concatenate([self._pose[:3] + a[:3] * POSITION_STEP, kin.matrix_to_axis_angle(R)])
+        q, ok = track_poses(target[None], self._q)
+        if ok[0]:
+            self._q, self._pose = q[0], target
+        _, r, _, _, info = self.env.step(self._q.astype(np.float32))
+        self.steps += 1
+        success, collision = bool(info["success"]), bool(info["collision"])
+        reward = float(r) + self.config.success_reward * success - self.config.collision_penalty * collision
+        terminated = success or collision
+        truncated = not terminated and self.steps >= self.max_steps
+        return self._obs(info), reward, terminated, truncated, {
+            "success": success, "collision": collision, "violation": False}
+
+    def close(self):
+        self.env.close()

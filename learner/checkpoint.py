@@ -1,0 +1,64 @@
+"""Checkpoints: one torch file holding everything an evaluation needs.
+
+`policy.pt` is a dict saved with torch.save (plain tensors, dicts, lists and numbers, so
+it loads with weights_only=True):
+- "format", "version";
+- "task" and "method";
+- "skill_model" (SkillModel.to_dict);
+- "episode_config" and "sac_config" (dicts);
+- "sac" (SAC.state_dict: networks, optimisers, temperature, update count), absent for gmm;
+- "counters" (episodes, transitions, updates, seconds);
+- optionally "replay" (ReplayBuffer.state_dict).
+It is written atomically: a crash mid-write leaves the previous checkpoint intact.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+
+from cbl_core.atomic import atomic_path
+from cbl_core.errors import CBLError
+
+FORMAT = "cbl-checkpoint"
+VERSION = 1
+
+
+def save_checkpoint(path, payload: dict) -> None:
+    data = dict(payload, format=FORMAT, version=VERSION)
+    with atomic_path(Path(path)) as tmp:
+        torch.save(data, tmp)
+
+
+def _finite(obj) -> bool:
+    if isinstance(obj, torch.Tensor):
+        return bool(torch.isfinite(obj).all()) if obj.is_floating_point() else True
+    if isinstance(obj, dict):
+        return all(_finite(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return all(_finite(v) for v in obj)
+    if isinstance(obj, float):
+        return math.isfinite(obj)
+    return True
+
+
+def load_checkpoint(path, task: str | None = None, method: str | None = None) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CBLError(f"checkpoint {path} not found")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises many types for a bad file
+        raise CBLError(f"{path} is not a readable checkpoint ({e.__class__.__name__})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise CBLError(f"{path} is not a CBL checkpoint")
+    if data.get("version") != VERSION:
+        raise CBLError(f"{path} has checkpoint version {data.get('version')}, expected {VERSION}")
+    if task is not None and data.get("task") != task:
+        raise CBLError(f"{path} is a checkpoint for {data.get('task')}, not {task}")
+    if method is not None and data.get("method") != method:
+        raise CBLError(f"{path} is a checkpoint of method {data.get('method')}, not {method}")
+    if not _finite(data.get("sac", {})) or not _finite(data.get("skill_model", {})):
+        raise CBLError(f"{path} holds NaN or infinite values")
+    return data

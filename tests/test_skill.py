@@ -1,0 +1,268 @@
+"""Skill model (GMM/GMR, theta), delta-theta refinement, the SAC-GMM episode, SAC itself,
+checkpoints, and the train/eval command line."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import actors  # noqa: F401
+from actors.demo_recording import record_demos
+from actors.skill_episode import EpisodeConfig, SkillRefinementEnv, default_config
+from actors.skills import fit_from_demos
+from cbl_core.errors import CBLError
+from cbl_core.refinement import DeltaThetaConfig, ThetaRefinement
+from cbl_core.skill_model import SkillModel, fit_skill_model, gmr_reference
+from learner.checkpoint import load_checkpoint, save_checkpoint
+from learner.replay import ReplayBuffer
+from learner.sac import SAC, SACConfig
+
+TASK = "CBL-CubePushSimple-v0"
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("skill_demos")
+    record_demos(TASK, num=6, seed=0, out_dir=out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def model(demos):
+    return fit_from_demos(demos, k=5, seed=0)
+
+
+# ----------------------------------------------------------------------------- skill model
+def test_gmr_equals_reference(model):
+    phase = np.linspace(0, 1, 200)
+    np.testing.assert_allclose(model.regress(phase), gmr_reference(model, phase), atol=1e-10, rtol=0)
+    theta = model.theta + np.random.default_rng(0).normal(0, 0.02, model.theta.shape)
+    theta[:model.k] = np.abs(theta[:model.k])
+    np.testing.assert_allclose(model.regress(phase, theta), gmr_reference(model, phase, theta), atol=1e-10)
+
+
+def test_gmr_follows_the_demonstrations(demos, model):
+    from actors.demo_recording import load_demos
+    _, ds = load_demos(demos)
+    T = model.duration
+    grid = np.linspace(0, 1, T)
+    mean = np.mean([np.stack([np.interp(grid, np.linspace(0, 1, len(d.tool0_poses)), d.tool0_poses[:, j])
+                              for j in range(3)], 1) for d in ds], 0)
+    err = np.linalg.norm(model.trajectory(T)[:, :3] - mean, axis=1)
+    assert err.mean() <= 0.01
+
+
+def test_fit_is_deterministic(demos):
+    from actors.demo_recording import load_demos
+    _, ds = load_demos(demos)
+    a = fit_skill_model([d.tool0_poses for d in ds], k=4, seed=3)
+    b = fit_skill_model([d.tool0_poses for d in ds], k=4, seed=3)
+    np.testing.assert_array_equal(a.means, b.means)
+    np.testing.assert_array_equal(a.priors, b.priors)
+
+
+def test_bic_picks_k_in_range(demos):
+    from actors.demo_recording import load_demos
+    _, ds = load_demos(demos)
+    m = fit_skill_model([d.tool0_poses for d in ds], k_range=(2, 4), seed=0, n_init=1)
+    assert 2 <= m.k <= 4
+
+
+def test_save_load_round_trip_and_bad_files(model, tmp_path):
+    model.save(tmp_path / "m.json")
+    m2 = SkillModel.load(tmp_path / "m.json")
+    np.testing.assert_array_equal(m2.theta, model.theta)
+    np.testing.assert_array_equal(m2.regress(np.linspace(0, 1, 50)), model.regress(np.linspace(0, 1, 50)))
+    d = json.loads((tmp_path / "m.json").read_text())
+    d["means"][0][2] = float("nan")
+    (tmp_path / "nan.json").write_text(json.dumps(d))
+    with pytest.raises(CBLError, match="NaN"):
+        SkillModel.load(tmp_path / "nan.json")
+    (tmp_path / "junk.json").write_text("{not json")
+    with pytest.raises(CBLError):
+        SkillModel.load(tmp_path / "junk.json")
+    with pytest.raises(CBLError, match="not found"):
+        SkillModel.load(tmp_path / "missing.json")
+
+
+def test_theta_flatten_round_trip(model):
+    pr, mu = model.split_theta(model.theta)
+    np.testing.assert_array_equal(pr, model.priors)
+    np.testing.assert_array_equal(mu, model.means[:, 1:])
+    np.testing.assert_array_equal(model.join_theta(pr, mu), model.theta)
+    assert model.theta_dim() == 7 * model.k
+
+
+# ----------------------------------------------------------------------------- delta theta
+def test_delta_theta_scaling_bounds_and_reset(model):
+    cfg = DeltaThetaConfig()
+    ref = ThetaRefinement(model, cfg)
+    base_pr, base_mu = model.split_theta(ref.base)
+    a = np.zeros(ref.action_dim)
+    a[model.k:] = 0.5
+    th = ref.apply(a)
+    _, mu = model.split_theta(th)
+    np.testing.assert_allclose(mu - base_mu, 0.5 * np.array([cfg.position_step] * 3 + [cfg.rotation_step] * 3)
+                               * np.ones_like(base_mu))
+    for _ in range(100):  # accumulate far past the bounds
+        th = ref.apply(np.ones(ref.action_dim) * 5)  # also clipped to [-1, 1]
+    pr, mu = model.split_theta(th)
+    bound = np.array([cfg.position_bound] * 3 + [cfg.rotation_bound] * 3)
+    assert np.all(np.abs(mu - base_mu) <= bound + 1e-12)
+    np.testing.assert_allclose(pr.sum(), 1.0)
+    for _ in range(100):
+        th = ref.apply(-np.ones(ref.action_dim))
+    pr, _ = model.split_theta(th)
+    assert np.all(pr >= cfg.prior_floor / (1 + model.k * cfg.prior_floor) - 1e-12)
+    np.testing.assert_allclose(pr.sum(), 1.0)
+    np.testing.assert_array_equal(ref.reset(), ref.base)
+    with pytest.raises(CBLError):
+        ref.apply(np.full(ref.action_dim, np.nan))
+    with pytest.raises(CBLError):
+        ref.apply(np.zeros(3))
+
+
+# ----------------------------------------------------------------------------- episode
+@pytest.fixture(scope="module")
+def skill_env(model):
+    env = SkillRefinementEnv(TASK, model, config=default_config(TASK))
+    yield env
+    env.close()
+
+
+def test_episode_gym_api_and_theta_reset(skill_env):
+    obs, info = skill_env.reset(seed=1)
+    assert obs.shape == (6,) and skill_env.observation_space.contains(obs)
+    np.testing.assert_array_equal(info["theta"], skill_env.refinement.base)
+    assert skill_env.action_space.shape == (skill_env.model.theta_dim(),)
+    obs2, r, term, trunc, info = skill_env.step(skill_env.action_space.sample())
+    assert np.isfinite(r) and obs2.shape == (6,)
+    assert info["steps"] == skill_env.config.batch_steps or term
+    assert not np.allclose(skill_env.refinement.theta, skill_env.refinement.base)
+    obs, info = skill_env.reset(seed=1)
+    np.testing.assert_array_equal(skill_env.refinement.theta, skill_env.refinement.base)
+
+
+def test_episode_lasts_nu_batches_with_zero_action(skill_env):
+    skill_env.reset(seed=2)
+    n = 0
+    done = False
+    while not done:
+        _, _, term, trunc, info = skill_env.step(np.zeros(skill_env.action_space.shape))
+        n += 1
+        done = term or trunc
+    assert n == skill_env.config.batches or info["success"]
+
+
+def test_episode_ends_on_collision(skill_env):
+    """Drive every position mean down into the table: the episode ends with a collision."""
+    skill_env.reset(seed=3)
+    a = np.zeros(skill_env.action_space.shape)
+    k = skill_env.model.k
+    a[k:] = np.tile([0, 0, -1, 0, 0, 0], k)
+    for _ in range(skill_env.config.batches):
+        _, r, term, trunc, info = skill_env.step(a)
+        if term or trunc:
+            break
+    assert term and info["collision"] and not info["violation"]
+    assert r < 0
+
+
+def test_episode_ends_on_constraint_violation(model):
+    calls = []
+
+    def refuse_all(poses):
+        calls.append(np.asarray(poses).shape)
+        return False
+
+    env = SkillRefinementEnv(TASK, model, constraint=refuse_all, config=default_config(TASK))
+    env.reset(seed=4)
+    q0 = env._qpos()
+    _, r, term, trunc, info = env.step(np.zeros(env.action_space.shape))
+    assert term and info["violation"] and not info["collision"] and info["steps"] == 0
+    assert calls == [(env.config.batch_steps, 6)]
+    np.testing.assert_allclose(env._qpos(), q0)  # nothing was executed
+    assert r == -env.config.violation_penalty
+    env.close()
+
+
+def test_observation_noise_is_seeded(model):
+    cfg = default_config(TASK, training=True)
+    env = SkillRefinementEnv(TASK, model, config=cfg)
+    a, _ = env.reset(seed=5)
+    b, _ = env.reset(seed=5)
+    c, _ = env.reset(seed=6)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+    env.close()
+
+
+def test_bad_episode_config():
+    with pytest.raises(ValueError):
+        EpisodeConfig(reward="whatever")
+    with pytest.raises(ValueError):
+        EpisodeConfig(batch_steps=0)
+
+
+# ----------------------------------------------------------------------------- SAC
+def test_sac_learns_a_continuous_bandit():
+    """Reward -(a - target(s))^2 with target = 0.6 * s: SAC's deterministic action must find it."""
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    sac = SAC(1, 1, SACConfig(batch_size=64, gamma=0.0, lr=1e-3, hidden=64), device="cpu", seed=0)
+    buf = ReplayBuffer(5000, 1, 1)
+
+    def reward(s, a):
+        return -float((a[0] - 0.6 * s[0]) ** 2)
+
+    def mean_return(policy):
+        ss = np.linspace(-1, 1, 21)[:, None].astype(np.float32)
+        return np.mean([reward(s, policy(s)) for s in ss])
+
+    before = mean_return(lambda s: sac.act(s, deterministic=True))
+    for i in range(1500):
+        s = rng.uniform(-1, 1, 1).astype(np.float32)
+        a = sac.act(s)
+        buf.add(s, a, reward(s, a), s, 1.0)
+        if len(buf) >= 64:
+            sac.update(buf.sample(64))
+    after = mean_return(lambda s: sac.act(s, deterministic=True))
+    assert after > -0.01 and after > before
+
+
+def test_replay_ring_wraps_and_round_trips():
+    buf = ReplayBuffer(10, 2, 3)
+    for i in range(25):
+        buf.add(np.full(2, i), np.full(3, i), i, np.full(2, i + 1), 0.0)
+    assert len(buf) == 10 and buf.inserted == 25
+    assert set(buf.rewards.tolist()) == set(range(15, 25))
+    b2 = ReplayBuffer(10, 2, 3)
+    b2.load_state_dict(buf.state_dict())
+    np.testing.assert_array_equal(b2.obs, buf.obs)
+    assert b2.pos == buf.pos and b2.inserted == 25
+
+
+def test_checkpoint_round_trip_and_rejections(model, tmp_path):
+    sac = SAC(6, model.theta_dim(), device="cpu")
+    payload = {"task": TASK, "method": "sac-gmm", "skill_model": model.to_dict(),
+               "episode_config": default_config(TASK).to_dict(), "sac_config": sac.config.to_dict(),
+               "sac": sac.state_dict(), "counters": {"episodes": 1}}
+    save_checkpoint(tmp_path / "p.pt", payload)
+    data = load_checkpoint(tmp_path / "p.pt", task=TASK, method="sac-gmm")
+    sac2 = SAC(6, model.theta_dim(), device="cpu", seed=9)
+    sac2.load_state_dict(data["sac"])
+    obs = np.zeros(6, np.float32)
+    np.testing.assert_array_equal(sac.act(obs, True), sac2.act(obs, True))
+    with pytest.raises(CBLError, match="CBL-DrawerPull-v0"):
+        load_checkpoint(tmp_path / "p.pt", task="CBL-DrawerPull-v0")
+    with pytest.raises(CBLError, match="not found"):
+        load_checkpoint(tmp_path / "none.pt")
+    (tmp_path / "junk.pt").write_bytes(b"garbage")
+    with pytest.raises(CBLError):
+        load_checkpoint(tmp_path / "junk.pt")
+    bad = dict(payload)
+    bad["sac"] = sac.state_dict()
+    bad["sac"]["actor"]["mean.weight"][0, 0] = float("nan")
+    save_checkpoint(tmp_path / "nan.pt", bad)
+    with pytest.raises(CBLError, match="NaN"):
+        load_checkpoint(tmp_path / "nan.pt")
