@@ -20,7 +20,9 @@ solution nearest the previous one (`pose_controller.track_poses`, the choice the
 
 Reward (per batch, `reward="shaped"`, the default): the mean of ManiSkill's normalised
 dense reward over the batch's control steps, plus `success_reward` on success, minus
-`collision_penalty` or `violation_penalty`. `reward="sparse"` keeps only those three terms.
+`collision_penalty` or `violation_penalty`, minus `action_penalty * mean(a^2)` (optional;
+it keeps the refinement from wandering far from the demonstrations). `reward="sparse"`
+drops the dense term.
 
 Create it with `make_skill_env(task, model, constraint=..., config=...)`, or through gym:
 `gym.make("CBL-CubePushSimple-v0", ...)` wrapped as
@@ -50,6 +52,7 @@ class EpisodeConfig:
     success_reward: float = 5.0
     collision_penalty: float = 2.0
     violation_penalty: float = 2.0
+    action_penalty: float = 0.0  # times mean(a^2): keeps refinements near the demonstrations
     delta: DeltaThetaConfig = None
 
     def __post_init__(self):
@@ -158,6 +161,7 @@ class SkillRefinementEnv(gym.Env):
         info["collision"] = bool(ms_info["collision"])
         self.batch += 1
         reward = float(np.mean(dense)) if cfg.reward == "shaped" else 0.0
+        reward -= cfg.action_penalty * float(np.mean(np.square(np.clip(action, -1, 1))))
         reward += cfg.success_reward * info["success"] - cfg.collision_penalty * info["collision"]
         terminated = info["success"] or info["collision"]
         truncated = not terminated and self.batch >= cfg.batches

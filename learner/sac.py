@@ -19,7 +19,9 @@ from cbl_core.policy import TanhGaussianPolicy
 @dataclass
 class SACConfig:
     """Defaults: Haarnoja et al. 2018 and SAC-GMM's public settings (NOTES section 2)."""
-    lr: float = 3e-4  # actor, critic and temperature (Adam)
+    lr: float = 3e-4  # critic and temperature (Adam)
+    actor_lr: float | None = None  # None: lr
+    policy_delay: int = 1  # critic updates per actor update (TD3's trick when > 1)
     batch_size: int = 256
     gamma: float = 0.99
     tau: float = 0.005  # Polyak factor of the target critics
@@ -58,7 +60,7 @@ class SAC:
         self.q2_target.load_state_dict(self.q2.state_dict())
         self.log_alpha = torch.tensor(np.log(c.init_alpha), device=self.device, requires_grad=True)
         self.target_entropy = -float(act_dim) if c.target_entropy is None else c.target_entropy
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.lr)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr or c.lr)
         self.q_opt = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=c.lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=c.lr)
         self.updates = 0
@@ -86,6 +88,11 @@ class SAC:
         q_loss.backward()
         self.q_opt.step()
 
+        self.updates += 1
+        if self.updates % c.policy_delay:
+            self._soft_update()
+            return {"q_loss": float(q_loss.detach()), "alpha": self.alpha}
+
         # Actor: maximise min Q minus the entropy cost.
         a, logp, _ = self.actor.sample(obs)
         q_pi = torch.min(self.q1(obs, a), self.q2(obs, a))
@@ -100,13 +107,16 @@ class SAC:
         alpha_loss.backward()
         self.alpha_opt.step()
 
-        with torch.no_grad():
-            for net, tgt in ((self.q1, self.q1_target), (self.q2, self.q2_target)):
-                for p, tp in zip(net.parameters(), tgt.parameters()):
-                    tp.mul_(1 - c.tau).add_(p, alpha=c.tau)
-        self.updates += 1
+        self._soft_update()
         return {"q_loss": float(q_loss.detach()), "actor_loss": float(actor_loss.detach()), "alpha": self.alpha,
                 "entropy": float(-logp.mean())}
+
+    @torch.no_grad()
+    def _soft_update(self) -> None:
+        tau = self.config.tau
+        for net, tgt in ((self.q1, self.q1_target), (self.q2, self.q2_target)):
+            for p, tp in zip(net.parameters(), tgt.parameters()):
+                tp.mul_(1 - tau).add_(p, alpha=tau)
 
     def state_dict(self) -> dict:
         return {"actor": self.actor.state_dict(), "q1": self.q1.state_dict(), "q2": self.q2.state_dict(),
