@@ -67,7 +67,7 @@ class SAC:
 
     @property
     def alpha(self) -> float:
-        return float(self.log_alpha.exp())
+        return float(self.log_alpha.detach().exp())
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         return self.actor.act(obs, deterministic)
