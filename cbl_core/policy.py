@@ -10,19 +10,29 @@ import torch
 from torch import nn
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+INIT_STD = 0.1
 
 
 class TanhGaussianPolicy(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, input_scale: float = 1.0):
         super().__init__()
         self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, hidden
+        self.input_scale = float(input_scale)  # fixed, part of the architecture
         self.trunk = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(),
                                    nn.Linear(hidden, hidden), nn.ReLU())
         self.mean = nn.Linear(hidden, act_dim)
         self.log_std = nn.Linear(hidden, act_dim)
+        # Start as "change nothing, a little noise": zero mean and std about INIT_STD. A
+        # refinement policy acts cumulatively on the skill, and a random initial mean
+        # drifts the whole trajectory (into the table) before learning has begun.
+        nn.init.zeros_(self.mean.weight)
+        nn.init.zeros_(self.mean.bias)
+        nn.init.zeros_(self.log_std.weight)
+        u = (np.log(INIT_STD) - LOG_STD_MIN) / (0.5 * (LOG_STD_MAX - LOG_STD_MIN)) - 1
+        nn.init.constant_(self.log_std.bias, float(np.arctanh(np.clip(u, -0.99, 0.99))))
 
     def forward(self, obs: torch.Tensor):
-        h = self.trunk(obs)
+        h = self.trunk(obs * self.input_scale)
         log_std = torch.tanh(self.log_std(h))
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
         return self.mean(h), log_std

@@ -31,19 +31,21 @@ class SACConfig:
     replay_capacity: int = 100_000  # SAC-GMM used 1e4..3e5
     learning_starts: int = 256  # transitions before the first update
     updates_per_transition: float = 1.0
+    input_scale: float = 10.0  # observations are metres (~0.1): scaled to ~1 for the networks
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 class QNetwork(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, input_scale: float = 1.0):
         super().__init__()
+        self.input_scale = input_scale
         self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden), nn.ReLU(),
                                  nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
 
     def forward(self, obs, act):
-        return self.net(torch.cat([obs, act], -1)).squeeze(-1)
+        return self.net(torch.cat([obs * self.input_scale, act], -1)).squeeze(-1)
 
 
 class SAC:
@@ -53,9 +55,10 @@ class SAC:
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         torch.manual_seed(seed)
-        self.actor = TanhGaussianPolicy(obs_dim, act_dim, c.hidden).to(self.device)
-        self.q1, self.q2 = (QNetwork(obs_dim, act_dim, c.hidden).to(self.device) for _ in range(2))
-        self.q1_target, self.q2_target = (QNetwork(obs_dim, act_dim, c.hidden).to(self.device) for _ in range(2))
+        self.actor = TanhGaussianPolicy(obs_dim, act_dim, c.hidden, c.input_scale).to(self.device)
+        self.q1, self.q2 = (QNetwork(obs_dim, act_dim, c.hidden, c.input_scale).to(self.device) for _ in range(2))
+        self.q1_target, self.q2_target = (QNetwork(obs_dim, act_dim, c.hidden, c.input_scale).to(self.device)
+                                          for _ in range(2))
         self.q1_target.load_state_dict(self.q1.state_dict())
         self.q2_target.load_state_dict(self.q2.state_dict())
         self.log_alpha = torch.tensor(np.log(c.init_alpha), device=self.device, requires_grad=True)
@@ -109,7 +112,7 @@ class SAC:
 
         self._soft_update()
         return {"q_loss": float(q_loss.detach()), "actor_loss": float(actor_loss.detach()), "alpha": self.alpha,
-                "entropy": float(-logp.mean())}
+                "entropy": float(-logp.detach().mean())}
 
     @torch.no_grad()
     def _soft_update(self) -> None:
