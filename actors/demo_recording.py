@@ -120,7 +120,6 @@ def load_demo_index(path) -> tuple[Path, dict]:
 def load_demos(path) -> tuple[str, list[Demo]]:
     """(task id, demonstrations) from a trajectory .h5/.json pair or their directory."""
     import h5py
-    from mani_skill.trajectory.utils import index_dict  # noqa: F401  (ManiSkill's own reader API)
 
     h5, meta = load_demo_index(path)
     demos = []

@@ -1,9 +1,11 @@
 """`cbl train --local` and `cbl eval`: one process wires an actor-side environment to the
 learner's SAC. The distributed system reuses the same pieces over Zenoh.
 
-Training: episodes on IC seeds `train_ic_seed(seed, e)`, observation noise on. SAC acts
-from the start, uniformly at random for the first `learning_starts` transitions. It
-updates `updates_per_transition` times per transition once the replay holds a batch.
+Training: episodes on IC seeds `train_ic_seed(seed, e)`, observation noise on. The SAC
+policy acts from the first episode (it starts as "change nothing" plus a little noise; no
+uniformly random warm-up, which would wreck the skill). It updates
+`updates_per_transition` times per transition once the replay holds `learning_starts`
+transitions and a batch.
 Every `log_every` episodes a row goes to `metrics.csv`, and at the end come the checkpoint
 `policy.pt`, the picture `learning_curve.png` and `summary.json`.
 
@@ -41,9 +43,7 @@ def _sac_config(method: str) -> SACConfig:
     if method == "sac":
         # One transition per control step: far more data, so fewer updates per transition.
         return SACConfig(updates_per_transition=0.25, learning_starts=1000)
-    # The policy acts from the first episode: uniformly random theta changes of the warm-up
-    # SAC usually does would wreck most episodes (collisions) and teach little.
-    return SACConfig(updates_per_transition=2.0, learning_starts=0)
+    return SACConfig(updates_per_transition=1.0, learning_starts=500, init_alpha=0.01)
 
 
 def run_episode(env, seed: int, act) -> dict:
@@ -78,7 +78,6 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     sac = SAC(obs_dim, act_dim, sac_cfg, seed=seed) if learning else None
     replay = ReplayBuffer(sac_cfg.replay_capacity, obs_dim, act_dim, seed=seed) if learning else None
-    rng = np.random.default_rng(seed)
     history, rows = [], []
     owed = 0.0
     t0 = time.perf_counter()
@@ -91,8 +90,6 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
             def act(o):
                 if not learning:
                     return np.zeros(act_dim, np.float32)
-                if replay.inserted < sac_cfg.learning_starts:
-                    return rng.uniform(-1, 1, act_dim).astype(np.float32)
                 return sac.act(o)
 
             ep = run_episode(env, train_ic_seed(seed, e), act)

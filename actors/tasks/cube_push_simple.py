@@ -17,7 +17,6 @@ contact with the wall or the table during the episode. Target for x_g: the cube 
 """
 from __future__ import annotations
 
-import numpy as np
 import sapien
 import torch
 

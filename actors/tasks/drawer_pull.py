@@ -19,7 +19,6 @@ x_g: the middle of the handle bar.
 """
 from __future__ import annotations
 
-import numpy as np
 import sapien
 import torch
 

@@ -1,0 +1,251 @@
+"""The `cbl` subcommands' handlers: each turns parsed arguments into one call of a role's
+function and prints the result (JSON with --json). Parsing lives in `cli.py`."""
+from __future__ import annotations
+
+import json
+
+from cbl_core.errors import CBLError
+
+
+def _print(obj, as_json: bool, human: str) -> None:
+    print(json.dumps(obj) if as_json else human)
+
+
+# ----------------------------------------------------------------------------- ur5
+def cmd_ur5_fk(args) -> int:
+    import numpy as np
+    from cbl_core import ur5_kinematics as kin
+
+    q = np.asarray(args.q, float)
+    lo, hi = kin.JOINT_LOWER, kin.JOINT_UPPER
+    if np.any(q < lo) or np.any(q > hi):
+        raise CBLError(f"--q outside the joint limits (elbow +-pi, others +-2pi): {args.q}")
+    pose = kin.fk(q).tolist()
+    _print({"pose": pose}, args.json, "tool0 pose [x y z rx ry rz] (m, axis-angle rad): "
+           + " ".join(f"{v:.6f}" for v in pose))
+    return 0
+
+
+def cmd_ur5_ik(args) -> int:
+    from cbl_core import ur5_kinematics as kin
+
+    sols = kin.ik_solutions(args.pose)
+    result = {"solutions": [s.tolist() for s in sols]}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        if not sols:
+            print("unreachable: no IK solution inside the joint limits")
+        for s in sols:
+            print(" ".join(f"{v:+.6f}" for v in s))
+    return 0
+
+
+def cmd_ur5_urdf(args) -> int:
+    from cbl_core import ur5_model
+    from cbl_core.atomic import atomic_write_text
+
+    atomic_write_text(args.out, ur5_model.urdf_text())
+    print(f"wrote {args.out}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- sim world
+def cmd_demos(args) -> int:
+    from actors.demo_recording import record_demos
+
+    res = record_demos(args.task, args.num, args.seed, args.out, progress=not args.json)
+    human = (f"{res['task']}: demonstrator success rate {res['success_rate']:.1%} "
+             f"({res['saved']} saved of {res['attempts']} ICs; {res['failed']} failed, "
+             f"{res['collided']} collided) -> {res['h5']}")
+    _print(res, args.json, human)
+    return 0
+
+
+def cmd_render(args) -> int:
+    from actors.demo_recording import render_scene
+
+    res = render_scene(args.task, args.seed, args.out)
+    _print(res, args.json, f"rendered {res['task']} seed {res['seed']} -> {res['out']}")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from actors.demo_recording import replay_demo
+
+    res = replay_demo(args.traj, args.episode, args.out, every=args.every, progress=not args.json)
+    human = (f"replayed {res['task']} episode {res['episode']} ({res['frames']} frames, "
+             f"success {res['success']}, recorded {res['recorded_success']}) -> {res['out']}")
+    _print(res, args.json, human)
+    return 0 if res["success"] == res["recorded_success"] else 1
+
+
+def cmd_bench_sim(args) -> int:
+    from actors.bench_sim import bench_sim
+
+    res = bench_sim(steps=args.steps, repeats=args.repeats)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    ref_name, ref = next(iter(res["reference"].items()))
+    print(f"control steps/s, one process, one thread, pd_joint_pos ({res['steps']} steps, best of {res['repeats']})")
+    print(f"{'env':28s} {'steps/s':>9s} {'x ' + ref_name:>16s}  target")
+    for t, v in res["tasks"].items():
+        ok = v >= 600 and res["ratio"][t] >= 0.8
+        print(f"{t:28s} {v:9.0f} {res['ratio'][t]:16.2f}  {'ok' if ok else 'MISSED'} (>=600, >=0.8x)")
+    print(f"{ref_name:28s} {ref:9.0f} {1.0:16.2f}  reference")
+    return 0
+
+
+# ----------------------------------------------------------------------------- learning
+def cmd_train(args) -> int:
+    if not args.local:
+        raise CBLError("only single-process training exists so far: pass --local "
+                       "(the distributed actor-learner comes next)")
+    from .local_training import train_local
+
+    res = train_local(args.task, args.method, args.episodes, args.seed, args.run_dir,
+                      progress=not args.json)
+    _print(res, args.json, f"trained {res['method']} on {res['task']} for {res['episodes']} episodes "
+           f"({res['transitions']} transitions, {res['updates']} updates, {res['seconds']:.0f} s); "
+           f"final training success rate {res['final_success_rate']:.0%} -> {res['checkpoint']}")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from .local_training import evaluate
+
+    res = evaluate(args.task, args.method, args.checkpoint, args.episodes, args.seed,
+                   progress=not args.json)
+    _print(res, args.json, f"{res['method']} on {res['task']}: success {res['success_rate']:.0%}, "
+           f"collision {res['collision_rate']:.0%}, violation {res['violation_rate']:.0%} over "
+           f"{res['episodes']} ICs (mean return {res['mean_return']:.2f})")
+    return 0
+
+
+# ----------------------------------------------------------------------------- hap
+class _StageBars:
+    """One tqdm bar per build stage, fed by hap's progress callback."""
+
+    def __init__(self, enabled: bool):
+        self.enabled, self.bar, self.stage = enabled, None, None
+
+    def __call__(self, stage: str, done: int, total: int):
+        if not self.enabled:
+            return
+        from tqdm import tqdm
+
+        if stage != self.stage:
+            self.close()
+            self.stage, self.bar = stage, tqdm(total=total, desc=stage, unit="step", leave=True)
+        self.bar.total = max(self.bar.total, done)
+        self.bar.n = done
+        self.bar.refresh()
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def _hap_space_and_params(args):
+    from dataclasses import replace
+
+    from actors.hap_spaces import task_space
+    from hap.build import HAPParams
+
+    space = task_space(args.task)
+    if args.resolution is not None:
+        if args.resolution <= 0.005:
+            raise CBLError(f"--resolution must be above 0.005 m, got {args.resolution}")
+        space = replace(space, resolution=args.resolution)
+    params = HAPParams(epsilon=args.epsilon, radius=args.radius, roots=args.roots,
+                       max_subspaces=args.max_subspaces, threshold=args.threshold, seed=args.seed)
+    return space, params
+
+
+def cmd_hap_build(args) -> int:
+    from hap.build import load_or_build
+
+    out = args.out
+    if not str(out).endswith(".npz"):
+        raise CBLError(f"--out must end in .npz, got {out}")
+    space, params = _hap_space_and_params(args)
+    bars = _StageBars(not args.json)
+    try:
+        rm, cached = load_or_build(space, params, force=args.force, progress=bars)
+    finally:
+        bars.close()
+    rm.save(out)
+    info = dict(rm.info(), out=str(out), from_cache=cached)
+    cov = info["coverage"][rm.roadmap_subspace]
+    _print(info, args.json, f"{rm.task}: {info['poses']} poses with valid IK of {info['grid_poses']}, "
+           f"{info['subspaces']} subspaces, roadmap covers {cov['poses']} ({cov['fraction']:.1%}); "
+           f"built in {info['build_time_s']} s{' (from cache)' if cached else ''} -> {out}")
+    return 0
+
+
+def cmd_hap_info(args) -> int:
+    from hap.roadmap import Roadmap
+
+    info = Roadmap.load(args.roadmap).info()
+    if args.json:
+        print(json.dumps(info))
+        return 0
+    print(f"{info['task']}: {info['poses']} poses ({info['grid_poses']} in the grid), {info['edges']} edges, "
+          f"eps {info['epsilon']} rad, radius {info['radius']} m, resolution {info['resolution']} m, "
+          f"built in {info['build_time_s']} s")
+    for k, c in info["coverage"].items():
+        mark = "  <- roadmap" if k == info["roadmap_subspace"] else ""
+        print(f"  subspace {k}: {c['poses']} poses ({c['fraction']:.1%}){mark}")
+    return 0
+
+
+def cmd_hap_plot(args) -> int:
+    from hap.plot import plot_roadmap
+    from hap.roadmap import Roadmap
+
+    if not str(args.out).endswith(".png"):
+        raise CBLError(f"--out must end in .png, got {args.out}")
+    plot_roadmap(Roadmap.load(args.roadmap), args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_hap_coverage(args) -> int:
+    from actors.hap_coverage import demo_coverage
+    from hap.roadmap import Roadmap
+
+    res = demo_coverage(Roadmap.load(args.roadmap), args.demos)
+    _print(res, args.json, f"{res['task']}: {res['poses']} demonstration poses; within "
+           f"{res['hap']['threshold']} m of the HAP roadmap: {res['hap']['fraction_within']:.1%} "
+           f"(max {res['hap']['max_distance']:.3f}); of the baseline poses: "
+           f"{res['baseline']['fraction_within']:.1%}")
+    return 0
+
+
+def cmd_bench_hap(args) -> int:
+    from actors.bench_hap import bench_hap
+
+    res = bench_hap(args.task, queries=args.queries, pairs=args.pairs)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    print(f"HAP roadmap {res['task']}: {res['poses']} poses, roadmap {res['roadmap_poses']} "
+          f"(built in {res['build_time_s']} s{', cached' if res['from_cache'] else ''})")
+    for kind, q in res["query"].items():
+        ok = q["poses_per_s"] >= 100_000
+        print(f"constraint query ({kind}): {q['poses_per_s']:,.0f} poses/s on one core "
+              f"({q['queries']} poses, {q['pass_fraction']:.1%} pass)  {'ok' if ok else 'MISSED'} (>=100,000)")
+    c = res["smoothness"]
+    print(f"straight task-space moves between nearby poses ({c['pairs']} pairs, {c['samples']} samples each):")
+    print(f"  {'method':12s} {'path length rad (mean/median/max)':36s} {'largest joint jump rad (mean/median/max)'}")
+    for k in ("hap", "free_ik", "nearest_ik"):
+        L, J = c[k]["length_rad"], c[k]["max_jump_rad"]
+        print(f"  {k:12s} {L['mean']:8.3f} {L['median']:8.3f} {L['max']:8.3f}            "
+              f"{J['mean']:8.3f} {J['median']:8.3f} {J['max']:8.3f}")
+    verdict = "smoother" if res["hap_smoother"] else "NOT smoother"
+    print(f"HAP is {verdict} than free IK choice over the baseline poses")
+    return 0
+
+
