@@ -39,9 +39,15 @@ def make_env(task: str, control_mode: str = "pd_joint_pos", sim_backend: str = "
 
 
 # Initial conditions by purpose, so training, evaluation and demonstrations never share
-# one: demonstrations use seeds 0..999, training 10^6 + ..., evaluation 5 x 10^7 + ...
+# one: demonstrations use seeds 0..999, training 10^6 + ..., validation 3 x 10^7 + ...,
+# evaluation 5 x 10^7 + ...
 def train_ic_seed(seed: int, episode: int) -> int:
     return (1_000_000 + 100_003 * int(seed) + int(episode)) % (MAX_SEED + 1)
+
+
+def validation_ic_seed(seed: int, i: int) -> int:
+    """ICs for choosing the best policy during training (never evaluation ICs)."""
+    return (30_000_000 + 1_013 * int(seed) + int(i)) % (MAX_SEED + 1)
 
 
 def eval_ic_seed(seed: int, i: int) -> int:

@@ -7,6 +7,7 @@ it loads with weights_only=True):
 - "skill_model" (SkillModel.to_dict);
 - "episode_config" and "sac_config" (dicts);
 - "sac" (SAC.state_dict: networks, optimisers, temperature, update count), absent for gmm;
+- "actor_best" and "selection": the actor with the best validation success, and when;
 - "counters" (episodes, transitions, updates, seconds);
 - optionally "replay" (ReplayBuffer.state_dict).
 It is written atomically: a crash mid-write leaves the previous checkpoint intact.
@@ -59,6 +60,6 @@ def load_checkpoint(path, task: str | None = None, method: str | None = None) ->
         raise CBLError(f"{path} is a checkpoint for {data.get('task')}, not {task}")
     if method is not None and data.get("method") != method:
         raise CBLError(f"{path} is a checkpoint of method {data.get('method')}, not {method}")
-    if not _finite(data.get("sac", {})) or not _finite(data.get("skill_model", {})):
+    if not all(_finite(data.get(k, {})) for k in ("sac", "skill_model", "actor_best")):
         raise CBLError(f"{path} holds NaN or infinite values")
     return data

@@ -1,0 +1,86 @@
+"""`cbl train --local` and `cbl eval` end to end, on tiny budgets (learning itself is
+measured by the runs in the README, not here)."""
+import csv
+import json
+
+import numpy as np
+import pytest
+
+import actors  # noqa: F401
+import actors.hap_spaces as hap_spaces
+from cbl.local_training import METRIC_FIELDS, evaluate, train_local
+from cbl_core.errors import CBLError
+from learner.checkpoint import load_checkpoint
+
+TASK = "CBL-CubePushSimple-v0"
+EVAL_KEYS = {"task", "method", "episodes", "success_rate", "collision_rate", "violation_rate", "mean_return"}
+
+
+@pytest.fixture(autouse=True)
+def small_world(tmp_path_factory, monkeypatch):
+    """A private cache, few demonstrations and a coarse roadmap, so each test takes seconds."""
+    cache = tmp_path_factory.getbasetemp() / "cbl-cache"
+    monkeypatch.setenv("CBL_CACHE", str(cache))
+    monkeypatch.setattr("actors.skills.DEMOS", 6)
+    monkeypatch.setattr(hap_spaces, "RESOLUTION", 0.1)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    import os
+    mp = pytest.MonkeyPatch()
+    mp.setenv("CBL_CACHE", str(tmp_path_factory.getbasetemp() / "cbl-cache"))
+    mp.setattr("actors.skills.DEMOS", 6)
+    run = tmp_path_factory.mktemp("run")
+    res = train_local(TASK, "sac-gmm", episodes=12, seed=0, run_dir=run, progress=False, log_every=4,
+                      validate_every=6, validate_episodes=2)
+    mp.undo()
+    assert os.path.isdir(run)
+    return run, res
+
+
+def test_training_writes_metrics_checkpoint_and_curve(trained):
+    run, res = trained
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    assert list(rows[0].keys()) == METRIC_FIELDS
+    assert [int(r["episodes"]) for r in rows] == [4, 8, 12]
+    assert all(0.0 <= float(r["success_rate"]) <= 1.0 for r in rows)
+    assert int(rows[-1]["transitions"]) >= 12
+    assert (run / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    data = load_checkpoint(run / "policy.pt", task=TASK, method="sac-gmm")
+    assert {"skill_model", "episode_config", "sac_config", "sac", "actor_best", "counters"} <= set(data)
+    assert data["selection"]["episode"] in (6, 12)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["episodes"] == 12 and summary["transitions"] == data["counters"]["transitions"]
+
+
+def test_eval_uses_the_checkpoint_alone(trained):
+    run, _ = trained
+    res = evaluate(TASK, "sac-gmm", run / "policy.pt", episodes=2, seed=3)
+    assert set(res) == EVAL_KEYS and res["episodes"] == 2
+    again = evaluate(TASK, "sac-gmm", run / "policy.pt", episodes=2, seed=3)
+    assert again == res  # ICs and policy are deterministic
+
+
+def test_eval_rejects_wrong_checkpoints(trained):
+    run, _ = trained
+    with pytest.raises(CBLError, match="CBL-CubePushSimple-v0"):
+        evaluate("CBL-DrawerPull-v0", "sac-gmm", run / "policy.pt", episodes=1)
+    with pytest.raises(CBLError, match="method"):
+        evaluate(TASK, "sac-gmm-hap", run / "policy.pt", episodes=1)
+    with pytest.raises(CBLError, match="needs --checkpoint"):
+        evaluate(TASK, "sac-gmm", None, episodes=1)
+
+
+def test_gmm_needs_no_checkpoint_and_never_violates():
+    res = evaluate(TASK, "gmm", None, episodes=2, seed=0)
+    assert set(res) == EVAL_KEYS and res["violation_rate"] == 0.0
+
+
+@pytest.mark.parametrize("method", ["sac", "sac-gmm-hap", "sac-gmm-baseline-poses"])
+def test_every_learning_method_trains_and_evaluates(method, tmp_path):
+    res = train_local(TASK, method, episodes=2, seed=1, run_dir=tmp_path, progress=False, log_every=1,
+                      validate_every=0)
+    assert res["episodes"] == 2 and (tmp_path / "policy.pt").is_file()
+    ev = evaluate(TASK, method, tmp_path / "policy.pt", episodes=1, seed=0)
+    assert set(ev) == EVAL_KEYS and np.isfinite(ev["mean_return"])
