@@ -32,6 +32,7 @@ test: setup
 bench: setup
 	$(CBL) bench sim
 	$(CBL) bench hap
+	$(CBL) bench gmr
 
 # Build (or take from the cache) the HAP roadmap of each task into $(OUT)/.
 roadmaps: setup

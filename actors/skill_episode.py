@@ -45,8 +45,8 @@ from .pose_controller import track_poses
 
 @dataclass
 class EpisodeConfig:
-    batch_steps: int = 20  # N: control steps per decision
-    batches: int = 6  # nu: decisions per episode
+    batch_steps: int = 40  # N: control steps per decision
+    batches: int = 3  # nu: decisions per episode
     obs_noise_std: float = 0.0  # m, on x_o and x_g
     reward: str = "shaped"  # or "sparse"
     success_reward: float = 5.0
@@ -71,11 +71,13 @@ class EpisodeConfig:
         return d
 
 
-# Per task: N x nu covers the demonstrations' length (push ~107 steps, drawer ~145).
+# Per task: N x nu covers the demonstrations' length (push 108 steps, drawer 126). Three
+# decisions per episode: with more, the accumulated theta that the observation does not
+# show makes SAC's value targets noisier (measured: nu = 6 and nu = 2 learned worse).
 TASK_DEFAULTS = {
-    "CBL-DrawerPull-v0": EpisodeConfig(batch_steps=25, batches=6),
-    "CBL-CubePushSimple-v0": EpisodeConfig(batch_steps=20, batches=6),
-    "CBL-CubePushDifficult-v0": EpisodeConfig(batch_steps=20, batches=6),
+    "CBL-DrawerPull-v0": EpisodeConfig(batch_steps=50, batches=3),
+    "CBL-CubePushSimple-v0": EpisodeConfig(batch_steps=40, batches=3),
+    "CBL-CubePushDifficult-v0": EpisodeConfig(batch_steps=40, batches=3),
 }
 TRAIN_NOISE = 0.005  # m: observation noise while training (paper section IV-A)
 

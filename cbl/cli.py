@@ -12,7 +12,7 @@ import sys
 
 from cbl_core.errors import CBLError
 
-from .commands import (cmd_bench_hap, cmd_bench_sim, cmd_demos, cmd_eval, cmd_hap_build,
+from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_sim, cmd_demos, cmd_eval, cmd_hap_build,
                        cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
                        cmd_ur5_fk, cmd_ur5_ik, cmd_ur5_urdf)
 
@@ -186,6 +186,10 @@ def build_parser() -> argparse.ArgumentParser:
     bsim.add_argument("--repeats", type=_positive_int, default=3, help="interleaved rounds; best kept")
     bsim.add_argument("--json", action="store_true")
     bsim.set_defaults(func=cmd_bench_sim)
+    bgmr = bench_sub.add_parser("gmr", help="GMR time for a 200-step trajectory and a single query")
+    bgmr.add_argument("--task", type=_task, default="CBL-CubePushSimple-v0")
+    bgmr.add_argument("--json", action="store_true")
+    bgmr.set_defaults(func=cmd_bench_gmr)
     bhap = bench_sub.add_parser("hap", help="constraint query speed and HAP vs free-IK smoothness")
     bhap.add_argument("--task", type=_task, default="CBL-CubePushDifficult-v0")
     bhap.add_argument("--queries", type=_positive_int, default=200_000, help="poses per timed query")

@@ -224,6 +224,22 @@ def cmd_hap_coverage(args) -> int:
     return 0
 
 
+def cmd_bench_gmr(args) -> int:
+    from actors.bench_gmr import bench_gmr
+
+    res = bench_gmr(args.task)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    print(f"GMR of the {res['task']} skill model (numpy, one thread, best of 3 x {res['repeats']}):")
+    for k, r in res["models"].items():
+        ok = r["trajectory_200_us"] <= 100
+        print(f"  K={k}: 200-step trajectory {r['trajectory_200_us']:6.1f} us  {'ok' if ok else 'MISSED'} (<=100); "
+              f"single query {r['single_query_us']:5.1f} us; plain reference {r['reference_200_us']:8.0f} us; "
+              f"max difference {r['max_abs_diff']:.1e}")
+    return 0
+
+
 def cmd_bench_hap(args) -> int:
     from actors.bench_hap import bench_hap
 

@@ -49,7 +49,11 @@ def _sac_config(method: str) -> SACConfig:
     if method == "sac":
         # One transition per control step: far more data, so fewer updates per transition.
         return SACConfig(updates_per_transition=0.25, learning_starts=1000)
-    return SACConfig(updates_per_transition=1.0, learning_starts=500, init_alpha=0.01)
+    # Measured on CBL-CubePushSimple-v0: with SAC's usual actor rate (3e-4) the 35-dim actor
+    # saturates within a few hundred updates, chasing the critic's extrapolation, and the
+    # skill collapses. A slow actor (1e-5), updated every second critic step, holds on.
+    return SACConfig(updates_per_transition=2.0, learning_starts=400, init_alpha=0.01,
+                     actor_lr=1e-5, policy_delay=2)
 
 
 def run_episode(env, seed: int, act) -> dict:
@@ -68,7 +72,7 @@ def run_episode(env, seed: int, act) -> dict:
 def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progress: bool = True,
                 log_every: int = 10, sac_config: SACConfig | None = None,
                 episode_config: EpisodeConfig | None = None, validate_every: int = 100,
-                validate_episodes: int = 10) -> dict:
+                validate_episodes: int = 20) -> dict:
     from tqdm import tqdm
 
     check_task(task), check_method(method), check_seed(seed)
@@ -135,6 +139,7 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
                 writer.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in row.items()})
                 fcsv.flush()
                 rows.append(row)
+                last_val = float("nan")  # a row shows a validation only where one ran
     env.close()
     if val_env is not None:
         val_env.close()
