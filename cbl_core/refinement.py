@@ -22,10 +22,10 @@ from .skill_model import SkillModel
 @dataclass
 class DeltaThetaConfig:
     prior_step: float = 0.1
-    position_step: float = 0.02  # m per decision
+    position_step: float = 0.03  # m per decision
     rotation_step: float = 0.05  # rad per decision
-    position_bound: float = 0.10  # m from the base means, per component and axis
-    rotation_bound: float = 0.35  # rad
+    position_bound: float = 0.06  # m from the base means, per component and axis
+    rotation_bound: float = 0.2  # rad
     prior_floor: float = 0.01
 
     def to_dict(self) -> dict:

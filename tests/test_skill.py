@@ -266,3 +266,16 @@ def test_checkpoint_round_trip_and_rejections(model, tmp_path):
     save_checkpoint(tmp_path / "nan.pt", bad)
     with pytest.raises(CBLError, match="NaN"):
         load_checkpoint(tmp_path / "nan.pt")
+
+
+def test_wrapper_over_gym_make(model):
+    """The documented way to drive it from any SAC: wrap gym.make's env."""
+    import gymnasium as gym
+    from actors.envs import quiet_maniskill
+    quiet_maniskill()
+    base = gym.make(TASK, sim_backend="physx_cpu")
+    env = SkillRefinementEnv(TASK, model, env=base)
+    obs, _ = env.reset(seed=0)
+    obs, r, term, trunc, info = env.step(np.zeros(env.action_space.shape, np.float32))
+    assert obs.shape == (6,) and np.isfinite(r) and info["steps"] == env.config.batch_steps
+    env.close()

@@ -34,8 +34,10 @@ from ..ur5_agent import UR5Pusher
 # Table top (z = 0) under the robot and the workspace in front of it (+x).
 TABLE_HALF = (0.6, 0.6, 0.02)
 TABLE_CENTRE = (0.35, 0.0, -0.02)
-# Joint noise of the robot start around the rest configuration (rad, uniform).
-ROBOT_START_NOISE = 0.05
+# Joint noise of the robot start around the rest configuration (rad, uniform). Small: the
+# refinement policy sees the target only relative to the TCP (x_g), so a widely varying
+# start would hide where the target is.
+ROBOT_START_NOISE = 0.01
 
 
 def box_closest_point(p: torch.Tensor, centre: torch.Tensor, rot: torch.Tensor,

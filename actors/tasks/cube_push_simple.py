@@ -10,7 +10,7 @@ Initial condition (uniform, by seed; override any entry with
 - `cube_xy`: x in [0.38, 0.48], y = WALL_FACE_Y + half cube + gap, gap in GAP_RANGE
   (simple: 5..8 cm between the wall and the cube's side, so a vertical tool clears it),
 - `goal_xy`: the cube's start plus PUSH_DISTANCE (0.15 m) along +x,
-- `robot_qpos`: the rest configuration plus U(+-0.05) rad on every joint.
+- `robot_qpos`: the rest configuration plus U(+-0.01) rad on every joint.
 
 Success: cube centre within GOAL_TOLERANCE (2.5 cm, in xy) of the goal, with no robot
 contact with the wall or the table during the episode. Target for x_g: the cube centre.

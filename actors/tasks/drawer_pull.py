@@ -11,7 +11,7 @@ Initial condition (uniform, by seed; override with `reset(options={"initial_cond
 {...}})`):
 - `cabinet_xy`: front face at x in [0.50, 0.58], y in [-0.10, 0.10],
 - `cabinet_yaw`: in [-0.2, 0.2] rad about z,
-- `robot_qpos`: rest plus U(+-0.05) rad per joint.
+- `robot_qpos`: rest plus U(+-0.01) rad per joint.
 
 Success: drawer opened by at least OPEN_SUCCESS (0.15 m) with no robot contact with the
 cabinet body or the table (contact with the drawer and handle is the task). Target for
