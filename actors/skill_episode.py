@@ -7,7 +7,7 @@
 `gym`'s view: observation s (6,) = [x_o, x_g] (TCP to obstacle, TCP to target, with
 Gaussian noise of `obs_noise_std` in training); action delta theta in [-1, 1]^(7K)
 (cbl_core.refinement). One step of this env is one batch of N control steps of the
-underlying ManiSkill task, run with the `pd_ee_pose_ik` controller. theta resets to the
+underlying ManiSkill task (tracking below). theta resets to the
 base model at every reset. The constraint hook, if any, is called with the batch's
 predicted tool0 poses before they run: if it says no, the episode ends with a violation
 (counted apart from collisions) and the poses are never executed.
@@ -73,7 +73,7 @@ class EpisodeConfig:
 
 # Per task: N x nu covers the demonstrations' length (push 108 steps, drawer 126). Three
 # decisions per episode: with more, the accumulated theta that the observation does not
-# show makes SAC's value targets noisier (measured: nu = 6 and nu = 2 learned worse).
+# show makes SAC's value targets noisier (in our runs nu = 6 and nu = 2 were less stable).
 TASK_DEFAULTS = {
     "CBL-DrawerPull-v0": EpisodeConfig(batch_steps=50, batches=3),
     "CBL-CubePushSimple-v0": EpisodeConfig(batch_steps=40, batches=3),
