@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from .envs import make_env, quiet_maniskill
+from .envs import make_env
 from .tasks import TASK_IDS
 
 REFERENCE = "PushCube-v1"
@@ -43,7 +43,6 @@ def bench_sim(steps: int = 2000, repeats: int = 3) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    quiet_maniskill()
     envs = {t: make_env(t, control_mode="pd_joint_pos") for t in TASK_IDS}
     envs[REFERENCE] = gym.make(REFERENCE, control_mode="pd_joint_pos", sim_backend="physx_cpu")
     best = {k: 0.0 for k in envs}

@@ -8,10 +8,6 @@ from .tasks import TASK_IDS
 MAX_SEED = 2**31 - 1
 
 
-def quiet_maniskill() -> None:
-    """Kept for callers; the filter installed by `import actors` does the work."""
-
-
 def check_task(task: str) -> str:
     if task not in TASK_IDS:
         raise CBLError(f"unknown task {task!r}; choose one of: {', '.join(TASK_IDS)}")
@@ -29,7 +25,6 @@ def make_env(task: str, control_mode: str = "pd_joint_pos", sim_backend: str = "
     import gymnasium as gym
 
     check_task(task)
-    quiet_maniskill()
     try:
         return gym.make(task, control_mode=control_mode, sim_backend=sim_backend, **kwargs)
     except RuntimeError as e:

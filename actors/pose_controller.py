@@ -65,12 +65,10 @@ def track_poses(poses: np.ndarray, q_start: np.ndarray) -> tuple[np.ndarray, np.
     out = np.empty((len(poses), 6))
     ok = np.zeros(len(poses), bool)
     q = np.asarray(q_start, float)
-    wraps = kin.JOINT_UPPER > np.pi + 1e-9
     for i in range(len(poses)):
         valid = res.valid[i]
         if valid.any():
-            d = res.q[i][valid] - q
-            d = np.where(wraps, (d + np.pi) % (2 * np.pi) - np.pi, d)
+            d = kin.joint_delta(res.q[i][valid], q)
             best = np.argmin(np.abs(d).max(1))
             q_new = q + d[best]
             if np.all((q_new >= kin.JOINT_LOWER) & (q_new <= kin.JOINT_UPPER)):

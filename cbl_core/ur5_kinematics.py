@@ -56,6 +56,16 @@ def wrap_angle(x):
 
 
 # ----------------------------------------------------------------------------- rotations
+# Joints with +-2pi limits may take the short way round; the elbow (+-pi) may not.
+_WRAPS = JOINT_UPPER > np.pi + 1e-9
+
+
+def joint_delta(q_to, q_from):
+    """q_to - q_from, the short way round on the joints whose limits allow it."""
+    d = np.asarray(q_to, dtype=np.float64) - np.asarray(q_from, dtype=np.float64)
+    return np.where(_WRAPS, wrap_angle(d), d)
+
+
 def _skew(v):
     z = np.zeros_like(v[..., 0])
     return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),

@@ -26,14 +26,7 @@ from .pose_set import PoseSet
 
 SEGMENT_SAMPLES = 5
 WRIST_RADIUS = max(c.radius for c in CAPSULES if c.link == "wrist_3_link")
-# Joints with +-2pi limits may take the short way round; the elbow (+-pi) may not.
-WRAPS = kin.JOINT_UPPER > np.pi + 1e-9
-
-
-def joint_delta(q_to: np.ndarray, q_from: np.ndarray) -> np.ndarray:
-    """q_to - q_from, taking the short way round on joints that allow it."""
-    d = q_to - q_from
-    return np.where(WRAPS, (d + np.pi) % (2 * np.pi) - np.pi, d)
+joint_delta = kin.joint_delta  # re-exported: the subspace growth's notion of a joint move
 
 
 def _clearance(points: np.ndarray, boxes: list[Box]) -> np.ndarray:

@@ -271,8 +271,6 @@ def test_checkpoint_round_trip_and_rejections(model, tmp_path):
 def test_wrapper_over_gym_make(model):
     """The documented way to drive it from any SAC: wrap gym.make's env."""
     import gymnasium as gym
-    from actors.envs import quiet_maniskill
-    quiet_maniskill()
     base = gym.make(TASK, sim_backend="physx_cpu")
     env = SkillRefinementEnv(TASK, model, env=base)
     obs, _ = env.reset(seed=0)
