@@ -1,0 +1,157 @@
+"""The wire protocol: round trips, and every kind of bad message rejected and counted,
+also when it arrives through a real Zenoh session on loopback."""
+import logging
+import socket
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from cbl_core import wire
+from cbl_core.wire import RejectCounter, WireError, decode, encode, key
+
+B, OBS, ACT = 4, 6, 35
+
+
+def transitions(**over):
+    f = dict(run="r1", actor_id="a0", episode_ids=np.arange(B, dtype=np.int64), weights_version=3,
+             obs=np.random.rand(B, OBS).astype(np.float32), actions=np.random.rand(B, ACT).astype(np.float32),
+             rewards=np.random.rand(B).astype(np.float32), next_obs=np.random.rand(B, OBS).astype(np.float32),
+             dones=np.zeros(B, np.float32))
+    f.update(over)
+    return f
+
+
+def test_round_trips():
+    f = transitions()
+    m = decode(encode("transitions", "a0", **f), "transitions", dims={"obs": OBS, "actions": ACT})
+    assert m.kind == "transitions" and m.sender == "a0" and m["weights_version"] == 3
+    for k in ("obs", "actions", "rewards", "next_obs", "dones", "episode_ids"):
+        np.testing.assert_array_equal(m[k], f[k])
+        assert m[k].dtype == f[k].dtype
+    w = {"actor.mean.weight": np.random.rand(35, 256).astype(np.float32), "step": np.array([7])}
+    m = decode(encode("weights", "learner", run="r1", version=12, tensors=w), "weights")
+    assert m["version"] == 12 and set(m["tensors"]) == set(w)
+    np.testing.assert_array_equal(m["tensors"]["actor.mean.weight"], w["actor.mean.weight"])
+    stats = dict(run="r1", actor_id="a0", episodes=5, successes=2, collisions=1, violations=0,
+                 steps=600, steps_per_s=812.5, weights_version=3)
+    assert decode(encode("actor_stats", "a0", **stats)).fields == stats
+    assert decode(encode("control", "launcher", run="r1", command="stop"))["command"] == "stop"
+
+
+def test_key_expressions():
+    assert key("run7", "transitions", "a0") == "cbl/run7/transitions/a0"
+    for bad in ("a/b", "*", "", "x y"):
+        with pytest.raises(ValueError):
+            key(bad, "weights")
+
+
+def _raw(**over):
+    d = msgpack.unpackb(encode("transitions", "a0", **transitions()), raw=False)
+    d.update(over)
+    return msgpack.packb(d, use_bin_type=True)
+
+
+@pytest.mark.parametrize("payload, reason", [
+    (b"\xc1\xff garbage", "undecodable"),
+    (msgpack.packb([1, 2, 3]), "not a map"),
+    (_raw(v=2), "protocol version"),
+    (_raw(kind="nonsense"), "unknown kind"),
+    (_raw(sender=""), "no sender"),
+    (_raw(weights_version="3"), "weights_version"),
+    (_raw(weights_version=True), "weights_version"),
+])
+def test_malformed_headers_are_rejected(payload, reason):
+    with pytest.raises(WireError, match=reason):
+        decode(payload, "transitions")
+
+
+@pytest.mark.parametrize("over, reason", [
+    (dict(obs=np.full((B, OBS), np.nan, np.float32)), "NaN"),
+    (dict(rewards=np.array([1, np.inf, 0, 0], np.float32)), "NaN or infinite"),
+    (dict(actions=np.random.rand(B + 1, ACT).astype(np.float32)), "batch"),
+    (dict(obs=np.random.rand(B, OBS + 1).astype(np.float32),
+          next_obs=np.random.rand(B, OBS + 1).astype(np.float32)), "width"),
+    (dict(next_obs=np.random.rand(B, 3).astype(np.float32)), "width"),
+    (dict(obs=np.random.rand(B, OBS).astype(np.complex64)), "dtype"),
+])
+def test_bad_arrays_are_rejected(over, reason):
+    with pytest.raises(WireError, match=reason):
+        decode(encode("transitions", "a0", **transitions(**over)), "transitions", dims={"obs": OBS, "actions": ACT})
+
+
+def test_lying_shapes_and_missing_fields():
+    d = msgpack.unpackb(encode("transitions", "a0", **transitions()), raw=False)
+    d["obs"]["shape"] = [B, OBS + 2]  # bytes no longer match
+    with pytest.raises(WireError, match="bytes"):
+        decode(msgpack.packb(d, use_bin_type=True))
+    d = msgpack.unpackb(encode("transitions", "a0", **transitions()), raw=False)
+    del d["rewards"]
+    with pytest.raises(WireError, match="missing field rewards"):
+        decode(msgpack.packb(d, use_bin_type=True))
+    with pytest.raises(WireError, match="expected"):
+        decode(encode("control", "x", run="r", command="stop"), "transitions")
+    with pytest.raises(WireError, match="control command"):
+        decode(encode("control", "x", run="r", command="self-destruct"))
+
+
+def test_counter_counts_every_reject_and_logs_once_per_sender_and_kind(caplog):
+    c = RejectCounter()
+    with caplog.at_level(logging.WARNING, logger="cbl.wire"):
+        for i in range(500):
+            assert c.decode(b"junk%d" % i, "transitions", "a0") is None
+        for i in range(500):
+            bad = encode("transitions", "a1", **transitions(obs=np.full((B, OBS), np.nan, np.float32)))
+            assert c.decode(bad, "transitions", "a1") is None
+    assert c.total == 1000
+    assert len([r for r in caplog.records if r.name == "cbl.wire"]) == 2
+    assert c.decode(encode("transitions", "a0", **transitions()), "transitions", "a0") is not None
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_through_zenoh_on_loopback():
+    """1,000 malformed messages and a few good ones over a real Zenoh link: only the good
+    ones come out, the rest are counted, and the subscriber's callback never raises."""
+    import zenoh
+
+    port = _free_port()
+
+    def session(**eps):
+        c = zenoh.Config()
+        c.insert_json5("mode", '"peer"')
+        c.insert_json5("scouting/multicast/enabled", "false")
+        for k, v in eps.items():
+            c.insert_json5(f"{k}/endpoints", f'["tcp/127.0.0.1:{v}"]')
+        return zenoh.open(c)
+
+    learner, actor = session(listen=port), session(connect=port)
+    counter, good = RejectCounter(), []
+
+    def on_sample(sample):
+        sender = str(sample.key_expr).rsplit("/", 1)[-1]
+        m = counter.decode(sample.payload.to_bytes(), "transitions", sender, dims={"obs": OBS, "actions": ACT})
+        if m is not None:
+            good.append(m)
+
+    sub = learner.declare_subscriber(key("z", "transitions", "*"), on_sample)
+    pub = actor.declare_publisher(key("z", "transitions", "a0"), congestion_control=zenoh.CongestionControl.BLOCK)
+    time.sleep(0.5)
+    for i in range(1000):
+        pub.put(b"\x00garbage" + bytes([i % 256]))
+        if i % 250 == 0:
+            pub.put(encode("transitions", "a0", **transitions()))
+    deadline = time.time() + 10
+    while counter.total + len(good) < 1004 and time.time() < deadline:
+        time.sleep(0.05)
+    sub.undeclare()
+    actor.close()
+    learner.close()
+    assert len(good) == 4 and counter.total == 1000
+    assert all(m["obs"].shape == (B, OBS) for m in good)
+    assert wire.PROTOCOL_VERSION == 1
