@@ -64,6 +64,7 @@ def _method(text: str) -> str:
     return text
 
 
+
 # ----------------------------------------------------------------------------- parser
 class _Parser(argparse.ArgumentParser):
     """argparse, but a usage error is one line (the usage is in --help)."""
@@ -127,7 +128,13 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="train a refinement policy (Table I methods)",
                         description="Train METHOD on TASK. Writes RUN_DIR/metrics.csv, RUN_DIR/policy.pt "
                         "(policy, skill model, configuration), RUN_DIR/learning_curve.png.")
-    tr.add_argument("--local", action="store_true", help="single process (no Zenoh)")
+    tr.add_argument("--local", action="store_true", help="single process (no Zenoh); uses --episodes")
+    tr.add_argument("--actors", type=_positive_int, default=None,
+                    help="actor processes (default: the cores left after the learner, at least 1)")
+    tr.add_argument("--budget-episodes", type=_positive_int, default=None)
+    tr.add_argument("--budget-updates", type=_positive_int, default=None)
+    tr.add_argument("--budget-seconds", type=_finite_float, default=None)
+    tr.add_argument("--listen", default="tcp/127.0.0.1:7447", help="the learner's Zenoh endpoint")
     tr.add_argument("--task", type=_task, required=True, help=" | ".join(TASKS))
     tr.add_argument("--method", type=_method, required=True, help=" | ".join(METHODS))
     tr.add_argument("--episodes", type=_positive_int, default=1000, help="training episodes (default 1000)")

@@ -100,8 +100,7 @@ def cmd_bench_sim(args) -> int:
 # ----------------------------------------------------------------------------- learning
 def cmd_train(args) -> int:
     if not args.local:
-        raise CBLError("only single-process training exists so far: pass --local "
-                       "(the distributed actor-learner comes next)")
+        return _train_distributed(args)
     from .local_training import train_local
 
     res = train_local(args.task, args.method, args.episodes, args.seed, args.run_dir,
@@ -109,6 +108,23 @@ def cmd_train(args) -> int:
     _print(res, args.json, f"trained {res['method']} on {res['task']} for {res['episodes']} episodes "
            f"({res['transitions']} transitions, {res['updates']} updates, {res['seconds']:.0f} s); "
            f"final training success rate {res['final_success_rate']:.0%} -> {res['checkpoint']}")
+    return 0
+
+
+def _train_distributed(args) -> int:
+    from .launcher import default_actors, train_distributed
+    from .local_training import evaluate
+
+    res = train_distributed(args.task, args.method, args.actors or default_actors(), args.run_dir,
+                            args.budget_episodes, args.budget_updates, args.budget_seconds,
+                            listen=args.listen, seed=args.seed, progress=not args.json)
+    ev = evaluate(args.task, args.method, res["checkpoint"], episodes=20, seed=args.seed)
+    res["evaluation"] = ev
+    _print(res, args.json, f"trained {res['method']} on {res['task']} with {res['actors']} actors: "
+           f"{res['episodes']} episodes, {res['transitions']} transitions, {res['updates']} updates, "
+           f"weights v{res['weights_version']}, {res['actor_restarts']} restarts, {res['rejected_messages']} "
+           f"rejected messages in {res['seconds']:.0f} s; evaluation success {ev['success_rate']:.0%} "
+           f"over {ev['episodes']} ICs -> {res['checkpoint']}")
     return 0
 
 

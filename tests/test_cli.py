@@ -61,7 +61,7 @@ def test_ik_unreachable_is_empty_list(capsys):
     ["eval", "--task", "CBL-CubePushSimple-v0", "--method", "dqn"],
     ["eval", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm"],  # needs --checkpoint
     ["eval", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--checkpoint", "missing.pt"],
-    ["train", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir", "r"],  # no --local yet
+    ["train", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir", "r"],  # no budget
 ])
 def test_bad_values_give_one_line(args):
     assert_one_line_error(*run_cli(*args)[::2])

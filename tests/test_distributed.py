@@ -1,0 +1,45 @@
+"""The distributed actor-learner on real Zenoh sessions over loopback: two actor processes
+and a learner for a short budget."""
+import csv
+import socket
+
+import pytest
+
+from cbl.launcher import train_distributed
+from learner.checkpoint import load_checkpoint
+
+TASK = "CBL-CubePushSimple-v0"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("dist")
+    res = train_distributed(TASK, "sac-gmm", 2, out, budget_seconds=35,
+                            listen=f"tcp/127.0.0.1:{_free_port()}", progress=False, report_every=1.0)
+    return out, res
+
+
+def test_transitions_arrive_and_weights_rise(run):
+    out, res = run
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert list(rows[0]) == ["time", "episodes", "success_rate", "transitions", "updates", "weights_version",
+                             "policy_lag_mean", "rejected_messages", "actor_restarts"]
+    assert res["transitions"] > 100 and res["episodes"] > 30
+    assert res["updates"] > 0 and res["weights_version"] >= 1
+    assert res["rejected_messages"] == 0 and res["actor_restarts"] == 0
+    # Actors acted with broadcast weights: some transition came from a version > 0, so a
+    # finite policy lag was recorded after the first broadcast.
+    lags = [float(r["policy_lag_mean"]) for r in rows if r["policy_lag_mean"] not in ("", "nan")]
+    assert lags and min(lags) >= 0
+
+
+def test_checkpoint_holds_the_trained_policy(run):
+    out, res = run
+    data = load_checkpoint(out / "policy.pt", task=TASK, method="sac-gmm")
+    assert data["counters"]["updates"] == res["updates"] and data["sac"]["updates"] == res["updates"]
