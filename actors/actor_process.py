@@ -28,7 +28,7 @@ def actor_main(run: str, actor_id: str, task: str, method: str, connect: list[st
     import torch
     import zenoh
 
-    import actors  # noqa: F401  (registers the tasks)
+    import actors  # noqa: F401  (registers the tasks with ManiSkill)
     from cbl_core import wire
     from cbl_core.policy import TanhGaussianPolicy
     from cbl_core.skill_model import SkillModel
