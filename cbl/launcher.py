@@ -76,7 +76,12 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
         p.start()
         return p
 
+    def write_pids():
+        # Which process is which actor, for operators (and the supervision test).
+        atomic_write_text(run_dir / "actors.json", json.dumps({p.name: p.pid for p in procs.values()}))
+
     procs = {i: start(i, 0) for i in range(actors)}
+    write_pids()
     generation = {i: 0 for i in range(actors)}
     restart_at: dict = {}
     restarts = 0
@@ -96,10 +101,12 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
                 if not p.is_alive():
                     if i not in restart_at:
                         restart_at[i] = now + min(30.0, 2.0 ** min(generation[i], 5))
-                    elif now >= restart_at.pop(i):
+                    elif now >= restart_at[i]:
+                        del restart_at[i]
                         generation[i] += 1
                         restarts += 1
                         procs[i] = start(i, generation[i])
+                        write_pids()
             tot = learner.totals()
             done = ((budget_episodes is not None and tot["episodes"] >= budget_episodes)
                     or (budget_updates is not None and learner.sac.updates >= budget_updates)

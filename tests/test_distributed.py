@@ -43,3 +43,40 @@ def test_checkpoint_holds_the_trained_policy(run):
     out, res = run
     data = load_checkpoint(out / "policy.pt", task=TASK, method="sac-gmm")
     assert data["counters"]["updates"] == res["updates"] and data["sac"]["updates"] == res["updates"]
+
+
+def test_sigkilled_actor_is_restarted_and_training_goes_on(tmp_path):
+    import json
+    import os
+    import signal
+    import threading
+    import time
+
+    out = {}
+
+    def go():
+        out["res"] = train_distributed(TASK, "sac-gmm", 2, tmp_path, budget_seconds=40,
+                                       listen=f"tcp/127.0.0.1:{_free_port()}", progress=False, report_every=1.0)
+
+    t = threading.Thread(target=go)
+    t.start()
+    pids = tmp_path / "actors.json"
+    deadline = time.time() + 30
+    while time.time() < deadline:  # wait until both actors are producing
+        rows = list(csv.DictReader(open(tmp_path / "metrics.csv"))) if (tmp_path / "metrics.csv").exists() else []
+        if pids.exists() and rows and int(rows[-1]["episodes"]) >= 10:
+            break
+        time.sleep(0.5)
+    victim = json.loads(pids.read_text())["actor0"]
+    os.kill(victim, signal.SIGKILL)
+    killed_at = time.time()
+    t.join(timeout=120)
+    res = out["res"]
+    assert res["actor_restarts"] >= 1
+    assert "actor0r1" in json.loads(pids.read_text())
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
+    # The learner kept training after the kill: updates and episodes still rose.
+    t_kill = killed_at - (time.time() - float(rows[-1]["time"]))  # launcher clock, roughly
+    before = [r for r in rows if float(r["time"]) <= t_kill]
+    assert before and int(rows[-1]["updates"]) > int(before[-1]["updates"])
+    assert int(rows[-1]["episodes"]) > int(before[-1]["episodes"])
