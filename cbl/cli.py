@@ -129,17 +129,19 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Train METHOD on TASK. Writes RUN_DIR/metrics.csv, RUN_DIR/policy.pt "
                         "(policy, skill model, configuration), RUN_DIR/learning_curve.png.")
     tr.add_argument("--local", action="store_true", help="single process (no Zenoh); uses --episodes")
+    tr.add_argument("--resume", metavar="RUN_DIR", default=None,
+                    help="continue a distributed run from RUN_DIR/policy.pt (task and method from it)")
     tr.add_argument("--actors", type=_positive_int, default=None,
                     help="actor processes (default: the cores left after the learner, at least 1)")
     tr.add_argument("--budget-episodes", type=_positive_int, default=None)
     tr.add_argument("--budget-updates", type=_positive_int, default=None)
     tr.add_argument("--budget-seconds", type=_finite_float, default=None)
     tr.add_argument("--listen", default="tcp/127.0.0.1:7447", help="the learner's Zenoh endpoint")
-    tr.add_argument("--task", type=_task, required=True, help=" | ".join(TASKS))
-    tr.add_argument("--method", type=_method, required=True, help=" | ".join(METHODS))
+    tr.add_argument("--task", type=_task, default=None, help=" | ".join(TASKS) + " (required unless --resume)")
+    tr.add_argument("--method", type=_method, default=None, help=" | ".join(METHODS) + " (required unless --resume)")
     tr.add_argument("--episodes", type=_positive_int, default=1000, help="training episodes (default 1000)")
     tr.add_argument("--seed", type=_seed, default=0)
-    tr.add_argument("--run-dir", required=True, help="output directory")
+    tr.add_argument("--run-dir", default=None, help="output directory (required unless --resume)")
     tr.add_argument("--json", action="store_true")
     tr.set_defaults(func=cmd_train)
     ev = sub.add_parser("eval", help="evaluate a method on ICs derived from --seed",

@@ -99,6 +99,17 @@ def cmd_bench_sim(args) -> int:
 
 # ----------------------------------------------------------------------------- learning
 def cmd_train(args) -> int:
+    if args.resume:
+        if args.local:
+            raise CBLError("--resume continues a distributed run; it does not combine with --local")
+        from learner.checkpoint import load_checkpoint
+        from pathlib import Path
+
+        data = load_checkpoint(Path(args.resume) / "policy.pt")
+        args.task, args.method, args.run_dir = data["task"], data["method"], args.resume
+    missing = [n for n in ("task", "method", "run_dir") if getattr(args, n) is None]
+    if missing:
+        raise CBLError("missing " + ", ".join("--" + n.replace("_", "-") for n in missing))
     if not args.local:
         return _train_distributed(args)
     from .local_training import train_local
@@ -117,7 +128,8 @@ def _train_distributed(args) -> int:
 
     res = train_distributed(args.task, args.method, args.actors or default_actors(), args.run_dir,
                             args.budget_episodes, args.budget_updates, args.budget_seconds,
-                            listen=args.listen, seed=args.seed, progress=not args.json)
+                            listen=args.listen, seed=args.seed, progress=not args.json,
+                            resume=bool(args.resume))
     ev = evaluate(args.task, args.method, res["checkpoint"], episodes=20, seed=args.seed)
     res["evaluation"] = ev
     _print(res, args.json, f"trained {res['method']} on {res['task']} with {res['actors']} actors: "

@@ -9,9 +9,12 @@ backoff (1, 2, 4 ... s), counting the restarts. It stops at the first budget rea
 (episodes, updates or seconds), tells the actors to stop, saves `policy.pt`, and
 evaluates.
 
-(Still to come in issue 5: liveliness-based supervision, periodic checkpoints with replay
-and `--resume`, `cbl learner` / `cbl actors` / `cbl router` / `cbl status` for many hosts,
-and `cbl bench pipeline`.)
+Checkpoints (`policy.pt`, atomic) are written every `checkpoint_every` seconds and at the
+end. They hold the networks, optimisers, temperature, counters, weights version and the
+replay buffer, and `resume=True` (`cbl train --resume D`) continues from them.
+
+(Still to come in issue 5: liveliness-based supervision, `cbl learner` / `cbl actors` /
+`cbl router` / `cbl status` for many hosts, and `cbl bench pipeline`.)
 """
 from __future__ import annotations
 
@@ -42,10 +45,20 @@ def default_actors() -> int:
     return max(1, (os.cpu_count() or 2) - 1)
 
 
+def _replay_to_torch(d: dict) -> dict:
+    import torch
+    return {k: (torch.from_numpy(v) if hasattr(v, "dtype") else v) for k, v in d.items()}
+
+
+def _replay_from_torch(d: dict) -> dict:
+    return {k: (v.numpy() if hasattr(v, "numpy") else v) for k, v in d.items()}
+
+
 def train_distributed(task: str, method: str, actors: int, run_dir, budget_episodes: int | None = None,
                       budget_updates: int | None = None, budget_seconds: float | None = None,
                       listen: str = "tcp/127.0.0.1:7447", seed: int = 0, run: str | None = None,
-                      progress: bool = True, report_every: float = 2.0) -> dict:
+                      progress: bool = True, report_every: float = 2.0, checkpoint_every: float = 180.0,
+                      resume: bool = False) -> dict:
     from tqdm import tqdm
 
     check_task(task), check_method(method), check_seed(seed)
@@ -64,6 +77,18 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
     sac_cfg = _sac_config(method)
     obs_dim, act_dim = (9, 6) if method == "sac" else (6, model.theta_dim())
     learner = Learner(run, obs_dim, act_dim, sac_cfg, listen=[listen], seed=seed)
+    episodes_before = 0
+    if resume:
+        from learner.checkpoint import load_checkpoint
+
+        data = load_checkpoint(run_dir / "policy.pt", task=task, method=method)
+        if "replay" not in data:
+            raise CBLError(f"{run_dir / 'policy.pt'} holds no replay buffer to resume from")
+        learner.sac.load_state_dict(data["sac"])
+        learner.replay.load_state_dict(_replay_from_torch(data["replay"]))
+        learner.version = int(data["counters"]["weights_version"])
+        learner.broadcast()  # version + 1: actors start from the resumed weights
+        episodes_before = int(data["counters"]["episodes"])
     connect = [listen.replace("0.0.0.0", "127.0.0.1")]
     ctx = mp.get_context("spawn")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -89,9 +114,21 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
     last_report = 0.0
     rows = []
     bar = tqdm(desc=f"train {method} {task} ({actors} actors)", unit="ep", disable=not progress)
-    fcsv = open(run_dir / "metrics.csv", "w", newline="")
+    fcsv = open(run_dir / "metrics.csv", "a" if resume else "w", newline="")
     writer = csv.DictWriter(fcsv, fieldnames=METRICS)
-    writer.writeheader()
+    if not resume:
+        writer.writeheader()
+    last_checkpoint = 0.0
+
+    def checkpoint():
+        tot = learner.totals()
+        save_checkpoint(run_dir / "policy.pt", {
+            "task": task, "method": method, "skill_model": model.to_dict(), "episode_config": cfg.to_dict(),
+            "sac_config": sac_cfg.to_dict(), "sac": learner.sac.state_dict(), "seed": seed,
+            "replay": _replay_to_torch(learner.replay.state_dict()),
+            "counters": {"episodes": episodes_before + tot["episodes"], "transitions": learner.replay.inserted,
+                         "updates": learner.sac.updates, "seconds": time.perf_counter() - t0,
+                         "weights_version": learner.version, "actor_restarts": restarts}})
     try:
         while True:
             if learner.step() == 0:
@@ -108,6 +145,10 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
                         procs[i] = start(i, generation[i])
                         write_pids()
             tot = learner.totals()
+            tot["episodes"] += episodes_before
+            if now - last_checkpoint >= checkpoint_every:
+                last_checkpoint = now
+                checkpoint()
             done = ((budget_episodes is not None and tot["episodes"] >= budget_episodes)
                     or (budget_updates is not None and learner.sac.updates >= budget_updates)
                     or (budget_seconds is not None and now >= budget_seconds))
@@ -135,14 +176,12 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
             p.join(timeout=10)
             if p.is_alive():
                 p.terminate()
-        payload = {"task": task, "method": method, "skill_model": model.to_dict(), "episode_config": cfg.to_dict(),
-                   "sac_config": sac_cfg.to_dict(), "sac": learner.sac.state_dict(), "seed": seed,
-                   "counters": {"episodes": learner.totals()["episodes"], "transitions": learner.replay.inserted,
-                                "updates": learner.sac.updates, "seconds": time.perf_counter() - t0,
-                                "weights_version": learner.version, "actor_restarts": restarts}}
-        save_checkpoint(run_dir / "policy.pt", payload)
+        checkpoint()
         learner.close()
-    summary = {"task": task, "method": method, "actors": actors, "run": run, **payload["counters"],
+    from learner.checkpoint import load_checkpoint
+
+    counters = load_checkpoint(run_dir / "policy.pt")["counters"]
+    summary = {"task": task, "method": method, "actors": actors, "run": run, **counters,
                "rejected_messages": learner.rejects.total, "checkpoint": str(run_dir / "policy.pt")}
     atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
     return summary

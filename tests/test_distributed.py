@@ -80,3 +80,18 @@ def test_sigkilled_actor_is_restarted_and_training_goes_on(tmp_path):
     before = [r for r in rows if float(r["time"]) <= t_kill]
     assert before and int(rows[-1]["updates"]) > int(before[-1]["updates"])
     assert int(rows[-1]["episodes"]) > int(before[-1]["episodes"])
+
+
+def test_resume_keeps_replay_and_version(tmp_path):
+    port = _free_port()
+    first = train_distributed(TASK, "sac-gmm", 1, tmp_path, budget_seconds=25,
+                              listen=f"tcp/127.0.0.1:{port}", progress=False, report_every=1.0)
+    data = load_checkpoint(tmp_path / "policy.pt")
+    assert int(data["replay"]["size"]) == first["transitions"] > 0
+    second = train_distributed(TASK, "sac-gmm", 1, tmp_path, budget_seconds=15, resume=True,
+                               listen=f"tcp/127.0.0.1:{port}", progress=False, report_every=1.0)
+    assert second["transitions"] >= first["transitions"]  # replay kept, then grew
+    assert second["weights_version"] > first["weights_version"]
+    assert second["updates"] >= first["updates"] and second["episodes"] >= first["episodes"]
+    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))  # appended, one header
+    assert int(rows[-1]["transitions"]) >= first["transitions"]
