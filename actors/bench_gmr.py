@@ -9,12 +9,12 @@ import numpy as np
 from cbl_core.skill_model import fit_skill_model, gmr_reference
 
 from .demo_recording import load_demos
-from .skills import base_skill_model, cache_root
+from .skills import base_skill_model, demos_dir
 
 
 def bench_gmr(task: str, k_values=(5, 8), repeats: int = 2000) -> dict:
     base_skill_model(task)  # records and caches the demonstrations if needed
-    _, demos = load_demos(cache_root() / "demos" / task)
+    _, demos = load_demos(demos_dir(task))
     trajs = [d.tool0_poses for d in demos]
     grid, single = np.linspace(0, 1, 200), np.array([0.37])
     out = {"task": task, "repeats": repeats, "models": {}}
