@@ -10,7 +10,6 @@ joint trajectory and the tool0 pose trajectory (UR base frame) that the skill mo
 """
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -199,7 +198,3 @@ def render_scene(task: str, seed: int, out_file) -> dict:
     with atomic_path(out_file) as tmp:
         imageio.imwrite(tmp, img, format="PNG")
     return {"task": task, "seed": seed, "out": str(out_file), "shape": list(img.shape)}
-
-
-def summary_json(d: dict) -> str:
-    return json.dumps(d, indent=None, sort_keys=False)

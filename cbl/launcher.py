@@ -120,15 +120,17 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
         writer.writeheader()
     last_checkpoint = 0.0
 
-    def checkpoint():
+    def checkpoint() -> dict:
+        """Write policy.pt atomically; returns the counters it holds."""
         tot = learner.totals()
+        counters = {"episodes": episodes_before + tot["episodes"], "transitions": learner.replay.inserted,
+                    "updates": learner.sac.updates, "seconds": time.perf_counter() - t0,
+                    "weights_version": learner.version, "actor_restarts": restarts}
         save_checkpoint(run_dir / "policy.pt", {
             "task": task, "method": method, "skill_model": model.to_dict(), "episode_config": cfg.to_dict(),
             "sac_config": sac_cfg.to_dict(), "sac": learner.sac.state_dict(), "seed": seed,
-            "replay": _replay_to_torch(learner.replay.state_dict()),
-            "counters": {"episodes": episodes_before + tot["episodes"], "transitions": learner.replay.inserted,
-                         "updates": learner.sac.updates, "seconds": time.perf_counter() - t0,
-                         "weights_version": learner.version, "actor_restarts": restarts}})
+            "replay": _replay_to_torch(learner.replay.state_dict()), "counters": counters})
+        return counters
     try:
         while True:
             if learner.step() == 0:
@@ -176,11 +178,8 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
             p.join(timeout=10)
             if p.is_alive():
                 p.terminate()
-        checkpoint()
+        counters = checkpoint()
         learner.close()
-    from learner.checkpoint import load_checkpoint
-
-    counters = load_checkpoint(run_dir / "policy.pt")["counters"]
     summary = {"task": task, "method": method, "actors": actors, "run": run, **counters,
                "rejected_messages": learner.rejects.total, "checkpoint": str(run_dir / "policy.pt")}
     atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))

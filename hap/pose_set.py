@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from cbl_core import ur5_kinematics as kin
-from cbl_core.ur5_collision import Box, UR5CollisionModel
+from cbl_core.ur5_collision import UR5CollisionModel
 
 from .metric import pose_embedding
 
@@ -75,10 +75,3 @@ def build_pose_set(space: TaskSpace, model: UR5CollisionModel | None = None) -> 
     keep = valid.any(1)
     q = np.where(valid[..., None], q, np.nan)[keep]
     return PoseSet(grid[keep], q, valid[keep], len(grid))
-
-
-def task_space_from_json(d: dict) -> TaskSpace:
-    obstacles = [Box(b["name"], tuple(b["centre"]), tuple(b["half"]), np.asarray(b["rot"]))
-                 for b in d.get("obstacles", [])]
-    return TaskSpace(d["task"], tuple(d["lower"]), tuple(d["upper"]), float(d["resolution"]),
-                     [tuple(o) for o in d["orientations"]], obstacles, d.get("notes", ""))

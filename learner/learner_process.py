@@ -136,8 +136,6 @@ class Learner:
         self._token.undeclare()
         self.session.close()
 
-    def actor_state_dict(self) -> dict:
-        return {k: v.detach().clone() for k, v in self.sac.actor.state_dict().items()}
 
 
 def policy_spec(sac: SAC) -> dict:

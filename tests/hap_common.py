@@ -19,6 +19,7 @@ from hap.graph import WRIST_RADIUS, joint_delta, task_space_graph
 from hap.metric import ORIENTATION_WEIGHT, pose_embedding, pose_metric
 from hap.pose_set import build_pose_set
 from hap.roadmap import REQUIRED, Roadmap
+from helpers import assert_one_line_error, run_cli  # noqa: F401  (re-exported to the HAP tests)
 
 TASK = "CBL-CubePushDifficult-v0"
 OTHER_TASK = "CBL-CubePushSimple-v0"
@@ -28,17 +29,8 @@ ARRAYS = ("poses", "q", "subspace", "edges", "ik_q", "ik_valid")
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def run_cli(*args, env=None, timeout=240):
-    p = subprocess.run([sys.executable, "-m", "cbl", *args], capture_output=True, text=True,
-                       timeout=timeout, env=env)
-    return p.returncode, p.stdout, p.stderr
 
 
-def assert_one_line_error(rc, err):
-    assert rc != 0
-    lines = [l for l in err.strip().splitlines() if l.strip()]
-    assert len(lines) == 1, err
-    assert "Traceback" not in err and "error" in lines[0]
 
 
 def coarse_space(resolution=0.08, rolls=ROLLS):

@@ -1,27 +1,16 @@
 """The `cbl` CLI: kinematics commands and clear one-line errors on bad input."""
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from cbl.cli import main
 from cbl_core import ur5_kinematics as kin
+from helpers import assert_one_line_error, run_cli
 
 
-def run_cli(*args, timeout=240):
-    """The real console entry point in a subprocess (what a user sees)."""
-    p = subprocess.run([sys.executable, "-m", "cbl", *args], capture_output=True, text=True,
-                       timeout=timeout)
-    return p.returncode, p.stdout, p.stderr
 
 
-def assert_one_line_error(rc, err):
-    assert rc != 0
-    lines = [l for l in err.strip().splitlines() if l.strip()]
-    assert len(lines) == 1, err
-    assert "Traceback" not in err and "error" in lines[0]
 
 
 def test_fk_json_matches_kinematics(capsys):

@@ -1,27 +1,23 @@
 """The distributed actor-learner on real Zenoh sessions over loopback: two actor processes
 and a learner for a short budget."""
 import csv
-import socket
 
 import pytest
 
 from cbl.launcher import train_distributed
 from learner.checkpoint import load_checkpoint
+from helpers import free_port
 
 TASK = "CBL-CubePushSimple-v0"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("dist")
     res = train_distributed(TASK, "sac-gmm", 2, out, budget_seconds=35,
-                            listen=f"tcp/127.0.0.1:{_free_port()}", progress=False, report_every=1.0)
+                            listen=f"tcp/127.0.0.1:{free_port()}", progress=False, report_every=1.0)
     return out, res
 
 
@@ -56,7 +52,7 @@ def test_sigkilled_actor_is_restarted_and_training_goes_on(tmp_path):
 
     def go():
         out["res"] = train_distributed(TASK, "sac-gmm", 2, tmp_path, budget_seconds=40,
-                                       listen=f"tcp/127.0.0.1:{_free_port()}", progress=False, report_every=1.0)
+                                       listen=f"tcp/127.0.0.1:{free_port()}", progress=False, report_every=1.0)
 
     t = threading.Thread(target=go)
     t.start()
@@ -83,7 +79,7 @@ def test_sigkilled_actor_is_restarted_and_training_goes_on(tmp_path):
 
 
 def test_resume_keeps_replay_and_version(tmp_path):
-    port = _free_port()
+    port = free_port()
     first = train_distributed(TASK, "sac-gmm", 1, tmp_path, budget_seconds=25,
                               listen=f"tcp/127.0.0.1:{port}", progress=False, report_every=1.0)
     data = load_checkpoint(tmp_path / "policy.pt")

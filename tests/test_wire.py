@@ -1,7 +1,6 @@
 """The wire protocol: round trips, and every kind of bad message rejected and counted,
 also when it arrives through a real Zenoh session on loopback."""
 import logging
-import socket
 import time
 
 import msgpack
@@ -10,6 +9,7 @@ import pytest
 
 from cbl_core import wire
 from cbl_core.wire import RejectCounter, WireError, decode, encode, key
+from helpers import free_port
 
 B, OBS, ACT = 4, 6, 35
 
@@ -109,10 +109,6 @@ def test_counter_counts_every_reject_and_logs_once_per_sender_and_kind(caplog):
     assert c.decode(encode("transitions", "a0", **transitions()), "transitions", "a0") is not None
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_through_zenoh_on_loopback():
@@ -120,7 +116,7 @@ def test_through_zenoh_on_loopback():
     ones come out, the rest are counted, and the subscriber's callback never raises."""
     import zenoh
 
-    port = _free_port()
+    port = free_port()
 
     def session(**eps):
         c = zenoh.Config()
