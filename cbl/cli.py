@@ -12,6 +12,7 @@ import sys
 
 from cbl_core.errors import CBLError
 
+from .roles import cmd_actors, cmd_learner, cmd_router, cmd_status
 from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_sim, cmd_demos, cmd_eval, cmd_hap_build,
                        cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
                        cmd_ur5_fk, cmd_ur5_ik, cmd_ur5_urdf)
@@ -53,6 +54,61 @@ def _task(text: str) -> str:
     if text not in TASKS:
         raise argparse.ArgumentTypeError(f"unknown task {text!r}; choose one of: {', '.join(TASKS)}")
     return text
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be at least 0, got {v}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    v = _finite_float(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return v
+
+
+def _endpoint(text: str) -> str:
+    """A Zenoh locator, e.g. tcp/127.0.0.1:7447 or tcp/[::1]:7447."""
+    proto, _, addr = text.partition("/")
+    host, _, port = addr.rpartition(":")
+    if proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream") or not host:
+        raise argparse.ArgumentTypeError(f"bad Zenoh endpoint {text!r} (expected e.g. tcp/127.0.0.1:7447)")
+    if not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"bad port in Zenoh endpoint {text!r}")
+    return text
+
+
+def _key_part(text: str) -> str:
+    """A run id or actor id prefix: one chunk of a Zenoh key expression."""
+    import re
+
+    if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", text):
+        raise argparse.ArgumentTypeError(f"{text!r}: use 1-64 letters, digits, '_', '.' or '-'")
+    return text
+
+
+def _existing_file(text: str) -> str:
+    if not os.path.isfile(text):
+        raise argparse.ArgumentTypeError(f"no such file: {text}")
+    return text
+
+
+LISTEN_HELP = "Zenoh endpoint the learner listens on (default tcp/127.0.0.1:7447; tcp/0.0.0.0:7447 for other hosts)"
+ZENOH_CONFIG_HELP = "a Zenoh JSON5 config file (deploy/zenoh/*.json5); the endpoint options override it"
+
+
+def _add_budgets(p) -> None:
+    p.add_argument("--budget-episodes", type=_positive_int, default=None, help="stop after this many episodes")
+    p.add_argument("--budget-updates", type=_positive_int, default=None, help="stop after this many SAC updates")
+    p.add_argument("--budget-seconds", type=_positive_float, default=None, help="stop after this many seconds")
+    p.add_argument("--eval-episodes", type=_nonneg_int, default=20,
+                   help="evaluation ICs at the end (default 20; 0 skips it, e.g. on a host without Vulkan)")
 
 
 METHODS = ("gmm", "sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap")
@@ -133,10 +189,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="continue a distributed run from RUN_DIR/policy.pt (task and method from it)")
     tr.add_argument("--actors", type=_positive_int, default=None,
                     help="actor processes (default: the cores left after the learner, at least 1)")
-    tr.add_argument("--budget-episodes", type=_positive_int, default=None)
-    tr.add_argument("--budget-updates", type=_positive_int, default=None)
-    tr.add_argument("--budget-seconds", type=_finite_float, default=None)
-    tr.add_argument("--listen", default="tcp/127.0.0.1:7447", help="the learner's Zenoh endpoint")
+    _add_budgets(tr)
+    tr.add_argument("--listen", type=_endpoint, default="tcp/127.0.0.1:7447", help=LISTEN_HELP)
     tr.add_argument("--task", type=_task, default=None, help=" | ".join(TASKS) + " (required unless --resume)")
     tr.add_argument("--method", type=_method, default=None, help=" | ".join(METHODS) + " (required unless --resume)")
     tr.add_argument("--episodes", type=_positive_int, default=1000, help="training episodes (default 1000)")
@@ -154,6 +208,52 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=_seed, default=0)
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=cmd_eval)
+
+    ln = sub.add_parser("learner", help="the learner role alone (actors join it from other hosts)",
+                        description="Serve a run: SAC updates on what the actors publish, weights "
+                        "broadcast, metrics.csv and checkpoints in RUN_DIR, stop at a budget, evaluate.")
+    ln.add_argument("--task", type=_task, default=None, help=" | ".join(TASKS) + " (required unless --resume)")
+    ln.add_argument("--method", type=_method, default=None, help=" | ".join(METHODS) + " (required unless --resume)")
+    ln.add_argument("--run-dir", default=None, help="output directory (required unless --resume)")
+    ln.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue the run in RUN_DIR/policy.pt")
+    _add_budgets(ln)
+    ln.add_argument("--listen", type=_endpoint, default="tcp/127.0.0.1:7447", help=LISTEN_HELP)
+    ln.add_argument("--connect", type=_endpoint, default=None, help="also connect to a router (cbl router)")
+    ln.add_argument("--run", type=_key_part, default=None, help="run id in the key expressions (default: RUN_DIR's name)")
+    ln.add_argument("--seed", type=_seed, default=0)
+    ln.add_argument("--zenoh-config", type=_existing_file, default=None, help=ZENOH_CONFIG_HELP)
+    ln.add_argument("--json", action="store_true")
+    ln.set_defaults(func=cmd_learner)
+    ac = sub.add_parser("actors", help="N supervised actor processes joining a learner",
+                        description="Ask the learner at ENDPOINT for the run's configuration, start N "
+                        "actor processes and restart any that exits or loses its liveliness token. "
+                        "Stops when the learner stops the run, or on Ctrl-C.")
+    ac.add_argument("--connect", type=_endpoint, required=True, help="the learner's (or a router's) endpoint")
+    ac.add_argument("--num", type=_positive_int, default=max(1, os.cpu_count() or 1),
+                    help="actor processes (default: one per core)")
+    ac.add_argument("--run", type=_key_part, default=None, help="run id (default: the only live run)")
+    ac.add_argument("--seed", type=_seed, default=None, help="seed of the IC streams (default from the pid)")
+    ac.add_argument("--id-prefix", type=_key_part, default=None, help="actor id prefix (default HOST-PID-actor)")
+    ac.add_argument("--wait", type=_positive_float, default=120.0, help="seconds to wait for the learner")
+    ac.add_argument("--zenoh-config", type=_existing_file, default=None, help=ZENOH_CONFIG_HELP)
+    ac.add_argument("--json", action="store_true")
+    ac.set_defaults(func=cmd_actors)
+    ro = sub.add_parser("router", help="a Zenoh router (Python session in router mode) for many hosts",
+                        description="Learner and actors on several hosts can all connect to one router "
+                        "instead of to each other.")
+    ro.add_argument("--listen", type=_endpoint, default="tcp/0.0.0.0:7447")
+    ro.add_argument("--seconds", type=_positive_float, default=None, help="stop after this long (default: never)")
+    ro.add_argument("--zenoh-config", type=_existing_file, default=None, help=ZENOH_CONFIG_HELP)
+    ro.set_defaults(func=cmd_router)
+    st = sub.add_parser("status", help="a live run: actors, learner version, transitions, lag",
+                        description="Live actors (from liveliness), learner version, transitions "
+                        "received, rejected messages and policy lag of the run at ENDPOINT.")
+    st.add_argument("--connect", type=_endpoint, required=True)
+    st.add_argument("--run", type=_key_part, default=None, help="run id (default: the only live run)")
+    st.add_argument("--timeout", type=_positive_float, default=3.0, help="seconds to wait for answers")
+    st.add_argument("--zenoh-config", type=_existing_file, default=None, help=ZENOH_CONFIG_HELP)
+    st.add_argument("--json", action="store_true")
+    st.set_defaults(func=cmd_status)
 
     hap = sub.add_parser("hap", help="HAP roadmaps: build, inspect, plot, check coverage",
                          description="The Hausdorff approximation planner's task-space subspaces; the "

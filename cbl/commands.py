@@ -130,14 +130,22 @@ def _train_distributed(args) -> int:
                             args.budget_episodes, args.budget_updates, args.budget_seconds,
                             listen=args.listen, seed=args.seed, progress=not args.json,
                             resume=bool(args.resume))
-    ev = evaluate(args.task, args.method, res["checkpoint"], episodes=20, seed=args.seed)
-    res["evaluation"] = ev
-    _print(res, args.json, f"trained {res['method']} on {res['task']} with {res['actors']} actors: "
+    if args.eval_episodes:
+        res["evaluation"] = evaluate(res["task"], res["method"], res["checkpoint"], args.eval_episodes, args.seed)
+    print_training_result(res, args.json)
+    return 0
+
+
+def print_training_result(res: dict, as_json: bool) -> None:
+    """The end of a distributed run (cbl train, cbl learner)."""
+    ev = res.get("evaluation")
+    actors = f" with {res['actors']} actors" if "actors" in res else ""
+    _print(res, as_json, f"trained {res['method']} on {res['task']}{actors}: "
            f"{res['episodes']} episodes, {res['transitions']} transitions, {res['updates']} updates, "
            f"weights v{res['weights_version']}, {res['actor_restarts']} restarts, {res['rejected_messages']} "
-           f"rejected messages in {res['seconds']:.0f} s; evaluation success {ev['success_rate']:.0%} "
-           f"over {ev['episodes']} ICs -> {res['checkpoint']}")
-    return 0
+           f"rejected messages in {res['seconds']:.0f} s"
+           + (f"; evaluation success {ev['success_rate']:.0%} over {ev['episodes']} ICs" if ev else "")
+           + f" -> {res['checkpoint']}")
 
 
 def cmd_eval(args) -> int:

@@ -76,11 +76,19 @@ SCHEMAS = {
     "transitions": {"run": str, "actor_id": str, "episode_ids": "array", "weights_version": int,
                     "obs": "array", "actions": "array", "rewards": "array", "next_obs": "array",
                     "dones": "array"},
-    "weights": {"run": str, "version": int, "tensors": dict},
+    "weights": {"run": str, "version": int, "sent_at": float, "tensors": dict},
     "actor_stats": {"run": str, "actor_id": str, "episodes": int, "successes": int,
                     "collisions": int, "violations": int, "steps": int, "steps_per_s": float,
-                    "weights_version": int},
+                    "weights_version": int, "weights_received": int, "weights_latency_s": float},
     "control": {"run": str, "command": str},
+    "run_config": {"run": str, "task": str, "method": str, "seed": int, "skill_model": dict,
+                   "episode_config": dict, "policy_spec": dict, "validation": dict},
+    "learner_status": {"run": str, "version": int, "updates": int, "transitions": int,
+                       "replay_size": int, "episodes": int, "successes": int, "rejected_messages": int,
+                       "actor_restarts": int, "policy_lag": dict, "uptime_s": float},
+    "supervisor_stats": {"run": str, "supervisor_id": str, "actors": int, "restarts": int},
+    "validation": {"run": str, "actor_id": str, "weights_version": int, "episodes": int,
+                   "successes": int},
 }
 CONTROL_COMMANDS = {"stop", "checkpoint"}
 

@@ -31,13 +31,19 @@ def test_round_trips():
         np.testing.assert_array_equal(m[k], f[k])
         assert m[k].dtype == f[k].dtype
     w = {"actor.mean.weight": np.random.rand(35, 256).astype(np.float32), "step": np.array([7])}
-    m = decode(encode("weights", "learner", run="r1", version=12, tensors=w), "weights")
+    m = decode(encode("weights", "learner", run="r1", version=12, sent_at=time.time(), tensors=w), "weights")
     assert m["version"] == 12 and set(m["tensors"]) == set(w)
     np.testing.assert_array_equal(m["tensors"]["actor.mean.weight"], w["actor.mean.weight"])
     stats = dict(run="r1", actor_id="a0", episodes=5, successes=2, collisions=1, violations=0,
-                 steps=600, steps_per_s=812.5, weights_version=3)
+                 steps=600, steps_per_s=812.5, weights_version=3, weights_received=4, weights_latency_s=0.002)
     assert decode(encode("actor_stats", "a0", **stats)).fields == stats
     assert decode(encode("control", "launcher", run="r1", command="stop"))["command"] == "stop"
+    status = dict(run="r1", version=3, updates=150, transitions=90, replay_size=90, episodes=30, successes=12,
+                  rejected_messages=0, actor_restarts=1, policy_lag={"min": 0.0, "mean": 0.5, "max": 1.0},
+                  uptime_s=12.5)
+    assert decode(encode("learner_status", "learner", **status), "learner_status").fields == status
+    val = dict(run="r1", actor_id="a0", weights_version=3, episodes=20, successes=11)
+    assert decode(encode("validation", "a0", **val), "validation").fields == val
 
 
 def test_key_expressions():

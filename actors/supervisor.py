@@ -1,0 +1,197 @@
+"""The actor supervisor: `cbl actors`, and the actor side of `cbl train`.
+
+It asks the learner for the run's `run_config` (waiting until a learner answers), starts
+`num` actor processes with the `spawn` start method and keeps them running:
+- an actor whose process exits, whose liveliness token `cbl/<run>/alive/actor/<id>` is
+  lost while its process still runs (a hung or cut-off actor), or whose token does not
+  appear within `startup_timeout` seconds, is killed if need be and restarted after a
+  backoff (1, 2, 4 ... 30 s) under a new id (`<id>r<n>`) and seed;
+- restarts are counted and published as `supervisor_stats` every second, so the learner's
+  metrics carry them;
+- the first actor of each supervisor validates (see actors/actor_process.py).
+It stops on the learner's `control` `stop`, when `should_stop()` says so, or on Ctrl-C,
+and then stops its actors.
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import threading
+import time
+from pathlib import Path
+
+from cbl_core import wire
+from cbl_core.atomic import atomic_write_text
+from cbl_core.errors import CBLError
+from cbl_core.zenoh_session import open_session
+
+STARTUP_TIMEOUT = 180.0  # s: building the env (and loading the HAP cache) takes ~10 s here
+
+
+def discover_runs(session, timeout: float = 2.0) -> list[str]:
+    """Runs whose learner is alive, from its liveliness token."""
+    runs = set()
+    for reply in session.liveliness().get("cbl/*/alive/learner", timeout=timeout):
+        if reply.ok is not None:
+            runs.add(str(reply.ok.key_expr).split("/")[1])
+    return sorted(runs)
+
+
+def fetch_run_config(session, run: str | None, wait: float = 60.0, abort=lambda: False) -> tuple[str, dict]:
+    """(run, run_config) from the learner's queryable; `run=None` picks the only live run.
+    Waits up to `wait` s for a learner to answer, or until `abort()` is true."""
+    deadline = time.monotonic() + wait
+    rejects = wire.RejectCounter()
+    while True:
+        runs = [run] if run else discover_runs(session)
+        if len(runs) > 1:
+            raise CBLError(f"several runs are live ({', '.join(runs)}); choose one with --run")
+        if runs:
+            for reply in session.get(wire.key(runs[0], "run_config"), timeout=5.0):
+                if reply.ok is not None:
+                    m = rejects.decode(reply.ok.payload.to_bytes(), "run_config", "learner")
+                    if m is not None:
+                        cfg = dict(m.fields)
+                        cfg.pop("run")
+                        return runs[0], cfg
+        if abort():
+            raise CBLError("the learner stopped before it served the run's configuration")
+        if time.monotonic() > deadline:
+            what = f"run {run}" if run else "any run"
+            raise CBLError(f"no learner answered for {what} within {wait:.0f} s (is cbl learner running "
+                           "and reachable at the --connect endpoint?)")
+        time.sleep(0.5)
+
+
+class ActorSupervisor:
+    def __init__(self, zenoh_args: dict, num: int, run: str | None = None, id_prefix: str = "actor",
+                 base_seed: int = 0, run_dir=None, supervisor_id: str | None = None,
+                 wait_for_learner: float = 120.0, startup_timeout: float = STARTUP_TIMEOUT,
+                 abort=lambda: False):
+        if num < 1:
+            raise CBLError(f"--num must be at least 1, got {num}")
+        self.zenoh_args, self.num, self.id_prefix, self.base_seed = zenoh_args, num, id_prefix, base_seed
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+        self.supervisor_id = supervisor_id or f"{id_prefix}-sup"
+        self.startup_timeout = startup_timeout
+        self.session = open_session(**zenoh_args)
+        try:
+            self.run, self.run_config = fetch_run_config(self.session, run, wait_for_learner, abort)
+        except BaseException:
+            self.session.close()
+            raise
+        self.restarts = 0
+        self._alive: set = set()
+        self._lost: set = set()
+        self._lock = threading.Lock()
+        self.stopped = threading.Event()
+        self._rejects = wire.RejectCounter()
+        self._subs = [
+            self.session.liveliness().declare_subscriber(
+                wire.key(self.run, "alive", "actor", "*"), self._on_liveliness, history=True),
+            self.session.declare_subscriber(wire.key(self.run, "control"), self._on_control)]
+        self._stats_pub = self.session.declare_publisher(wire.key(self.run, "stats", "supervisor",
+                                                                  self.supervisor_id))
+        self._ctx = mp.get_context("spawn")
+
+    def _on_liveliness(self, sample):
+        import zenoh
+
+        aid = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(aid)
+            else:
+                self._alive.discard(aid)
+                self._lost.add(aid)
+
+    def _on_control(self, sample):
+        m = self._rejects.decode(sample.payload.to_bytes(), "control", "learner")
+        if m is not None and m["run"] == self.run and m["command"] == "stop":
+            self.stopped.set()
+
+    def _start(self, slot: int, generation: int):
+        aid = f"{self.id_prefix}{slot}" + (f"r{generation}" if generation else "")
+        with self._lock:
+            self._lost.discard(aid)
+        p = self._ctx.Process(target=_actor_entry, daemon=True, name=aid, args=(
+            self.run, aid, self.zenoh_args, self.base_seed * 1000 + slot * 100 + generation, self.run_config,
+            slot == 0))
+        p.start()
+        return {"proc": p, "id": aid, "started": time.monotonic(), "generation": generation, "restart_at": None}
+
+    def _write_pids(self, slots: dict) -> None:
+        if self.run_dir is not None:  # which process is which actor, for operators (and tests)
+            atomic_write_text(self.run_dir / "actors.json",
+                              json.dumps({s["id"]: s["proc"].pid for s in slots.values()}))
+
+    def _unhealthy(self, s: dict) -> str | None:
+        aid, p = s["id"], s["proc"]
+        if not p.is_alive():
+            return "exited"
+        with self._lock:
+            lost, alive = aid in self._lost, aid in self._alive
+        if lost:
+            return "lost its liveliness token"
+        if not alive and time.monotonic() - s["started"] > self.startup_timeout:
+            return f"no liveliness token after {self.startup_timeout:.0f} s"
+        return None
+
+    def run_until_stopped(self, should_stop=lambda: False, log=print) -> int:
+        """Supervise until stopped; returns the number of restarts."""
+        slots = {i: self._start(i, 0) for i in range(self.num)}
+        self._write_pids(slots)
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        last_stats = 0.0
+        try:
+            while not self.stopped.is_set() and not should_stop():
+                now = time.monotonic()
+                for i, s in slots.items():
+                    if s["restart_at"] is None:
+                        why = self._unhealthy(s)
+                        if why is not None:
+                            if s["proc"].is_alive():  # SIGKILL: a stopped process ignores SIGTERM
+                                s["proc"].kill()
+                                s["proc"].join(timeout=5)
+                            s["restart_at"] = now + min(30.0, 2.0 ** min(s["generation"], 5))
+                            log(f"actor {s['id']} {why}; restarting in {s['restart_at'] - now:.0f} s")
+                    elif now >= s["restart_at"]:
+                        self.restarts += 1
+                        slots[i] = self._start(i, s["generation"] + 1)
+                        self._write_pids(slots)
+                if now - last_stats >= 1.0:
+                    last_stats = now
+                    self._publish_stats()
+                time.sleep(0.1)
+        finally:
+            self._publish_stats()
+            for s in slots.values():
+                s["proc"].join(timeout=10)
+                _kill(s["proc"])
+        return self.restarts
+
+    def _publish_stats(self) -> None:
+        self._stats_pub.put(wire.encode("supervisor_stats", self.supervisor_id, run=self.run,
+                                        supervisor_id=self.supervisor_id, actors=self.num,
+                                        restarts=self.restarts))
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _kill(p) -> None:
+    if p.is_alive():
+        p.terminate()
+        p.join(timeout=5)
+    if p.is_alive():
+        p.kill()
+        p.join(timeout=5)
+
+
+def _actor_entry(*args):
+    from .actor_process import actor_main
+
+    actor_main(*args)

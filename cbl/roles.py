@@ -1,0 +1,159 @@
+"""`cbl learner`, `cbl actors`, `cbl router` and `cbl status`: the roles of a run spread
+over several hosts (README, "Many hosts"). Each handler only wires a role to its endpoints;
+the roles themselves live in learner/ and actors/."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import sys
+import time
+
+from cbl_core.errors import CBLError
+
+
+def _zenoh_args(args, listen_default=None) -> dict:
+    out = {"config_file": getattr(args, "zenoh_config", None)}
+    listen = getattr(args, "listen", None) or listen_default
+    if listen:
+        out["listen"] = [listen]
+    if getattr(args, "connect", None):
+        out["connect"] = [args.connect]
+    return out
+
+
+def _interrupt(*_):
+    raise KeyboardInterrupt
+
+
+def _stop_on_sigterm() -> None:
+    # A service manager stops roles with SIGTERM: end as on Ctrl-C (clean undeclare, checkpoint).
+    signal.signal(signal.SIGTERM, _interrupt)
+
+
+# ----------------------------------------------------------------------------- learner
+def cmd_learner(args) -> int:
+    from learner.training_loop import check_budgets, run_learner
+
+    from .commands import print_training_result
+    from .launcher import make_run_config, resume_checkpoint, run_id_for
+    from .local_training import evaluate
+
+    check_budgets(args.budget_episodes, args.budget_updates, args.budget_seconds)
+    checkpoint = None
+    if args.resume:
+        checkpoint = resume_checkpoint(args.resume)
+        args.task, args.method, args.run_dir = checkpoint["task"], checkpoint["method"], args.resume
+    missing = [n for n in ("task", "method", "run_dir") if getattr(args, n) is None]
+    if missing:
+        raise CBLError("missing " + ", ".join("--" + n.replace("_", "-") for n in missing))
+    run_config, sac_cfg = make_run_config(args.task, args.method, args.seed, not args.json, checkpoint)
+    run = args.run or run_id_for(args.run_dir)
+    _stop_on_sigterm()
+    if not args.json:
+        print(f"learner of run {run} listening on {args.listen}"
+              + (f", connected to {args.connect}" if args.connect else "")
+              + f"; join it with: cbl actors --connect {args.listen.replace('0.0.0.0', socket.gethostname())}",
+              file=sys.stderr)
+    res = run_learner(run, run_config, sac_cfg, args.run_dir, args.budget_episodes, args.budget_updates,
+                      args.budget_seconds, zenoh_args=_zenoh_args(args), resume=bool(args.resume),
+                      progress=not args.json)
+    if args.eval_episodes:
+        res["evaluation"] = evaluate(res["task"], res["method"], res["checkpoint"], args.eval_episodes, args.seed)
+    print_training_result(res, args.json)
+    return 0
+
+
+# ----------------------------------------------------------------------------- actors
+def cmd_actors(args) -> int:
+    from actors.supervisor import ActorSupervisor
+
+    prefix = args.id_prefix or f"{socket.gethostname()}-{os.getpid()}-actor"
+    seed = args.seed if args.seed is not None else (os.getpid() * 7919) % 100_000
+    _stop_on_sigterm()
+    sup = ActorSupervisor(_zenoh_args(args), args.num, run=args.run, id_prefix=prefix, base_seed=seed,
+                          supervisor_id=prefix + "-sup", wait_for_learner=args.wait)
+    print(f"{args.num} actors ({prefix}0..) joining run {sup.run} "
+          f"({sup.run_config['method']} on {sup.run_config['task']}) at {args.connect}", file=sys.stderr)
+    try:
+        restarts = sup.run_until_stopped(log=lambda m: print(m, file=sys.stderr))
+    except KeyboardInterrupt:
+        restarts = sup.restarts
+    finally:
+        sup.close()
+    print(json.dumps({"run": sup.run, "actors": args.num, "restarts": restarts}) if args.json
+          else f"actors stopped ({restarts} restarts)")
+    return 0
+
+
+# ----------------------------------------------------------------------------- router
+def cmd_router(args) -> int:
+    from cbl_core.zenoh_session import open_session
+
+    session = open_session(mode="router", listen=[args.listen], config_file=args.zenoh_config)
+    _stop_on_sigterm()
+    print(f"Zenoh router listening on {args.listen} (zid {session.zid()}); Ctrl-C stops it", file=sys.stderr)
+    t0 = time.monotonic()
+    try:
+        while args.seconds is None or time.monotonic() - t0 < args.seconds:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        session.close()
+    return 0
+
+
+# ----------------------------------------------------------------------------- status
+def query_status(zenoh_args: dict, run: str | None = None, timeout: float = 3.0) -> dict:
+    """A live run's state: actors from liveliness, counters from the learner's queryable."""
+    from cbl_core import wire
+    from cbl_core.zenoh_session import open_session
+
+    from actors.supervisor import discover_runs
+
+    session = open_session(**zenoh_args)
+    try:
+        time.sleep(0.3)  # let the links come up before asking
+        runs = [run] if run else discover_runs(session, timeout)
+        if not runs:
+            raise CBLError("no live cbl run (no learner liveliness token) via "
+                           + " ".join(zenoh_args.get("connect") or zenoh_args.get("listen") or ["the config"]))
+        if len(runs) > 1:
+            raise CBLError(f"several runs are live ({', '.join(runs)}); choose one with --run")
+        run = runs[0]
+        actors = sorted(str(r.ok.key_expr).rsplit("/", 1)[-1] for r in
+                        session.liveliness().get(wire.key(run, "alive", "actor", "*"), timeout=timeout)
+                        if r.ok is not None)
+        learner_alive = any(r.ok is not None for r in
+                            session.liveliness().get(wire.key(run, "alive", "learner"), timeout=timeout))
+        rejects = wire.RejectCounter()
+        st = None
+        for r in session.get(wire.key(run, "status"), timeout=timeout):
+            if r.ok is not None:
+                st = rejects.decode(r.ok.payload.to_bytes(), "learner_status", "learner") or st
+    finally:
+        session.close()
+    out = {"run": run, "learner_alive": learner_alive, "live_actors": len(actors), "actors": actors}
+    if st is None:
+        return {**out, "learner_version": None, "transitions": None, "rejected_messages": None,
+                "policy_lag": None}
+    f = st.fields
+    return {**out, "learner_version": f["version"], "transitions": f["transitions"], "updates": f["updates"],
+            "replay_size": f["replay_size"], "episodes": f["episodes"],
+            "success_rate": f["successes"] / max(1, f["episodes"]), "rejected_messages": f["rejected_messages"],
+            "actor_restarts": f["actor_restarts"], "policy_lag": f["policy_lag"], "uptime_s": f["uptime_s"]}
+
+
+def cmd_status(args) -> int:
+    st = query_status(_zenoh_args(args), args.run, args.timeout)
+    if args.json:
+        print(json.dumps(st))
+        return 0
+    lag = st["policy_lag"] or {}
+    print(f"run {st['run']}: learner {'alive' if st['learner_alive'] else 'gone'}, "
+          f"weights v{st['learner_version']}, {st['transitions']} transitions, "
+          f"{st['rejected_messages']} rejected messages, policy lag mean {lag.get('mean')}\n"
+          f"{st['live_actors']} live actors: {' '.join(st['actors']) or '-'}")
+    return 0

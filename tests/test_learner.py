@@ -1,0 +1,129 @@
+"""The learner role over a real Zenoh session on loopback, without a simulator: its
+queryables (newest weights for late joiners, run configuration, status), the rate
+limiter, validation-based policy selection and counting of bad messages."""
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from cbl_core import wire
+from cbl_core.zenoh_session import open_session
+from helpers import free_port
+from learner.learner_process import Learner, policy_spec
+from learner.sac import SACConfig
+from learner.training_loop import SuccessWindow
+
+OBS, ACT = 6, 5
+CFG = SACConfig(hidden=32, batch_size=16, learning_starts=16, updates_per_transition=2.0)
+RUN_CONFIG = {"task": "CBL-CubePushSimple-v0", "method": "sac-gmm", "seed": 0, "skill_model": {"k": 5},
+              "episode_config": {"batch_steps": 40}, "policy_spec": policy_spec(OBS, ACT, CFG),
+              "validation": {"every": 50, "episodes": 20}}
+
+
+@pytest.fixture
+def pair():
+    port = free_port()
+    learner = Learner("t1", RUN_CONFIG, CFG, {"listen": [f"tcp/127.0.0.1:{port}"]}, broadcast_every=10)
+    peer = open_session(connect=[f"tcp/127.0.0.1:{port}"])
+    time.sleep(0.5)
+    yield learner, peer
+    peer.close()
+    learner.close()
+
+
+def _get(peer, *parts, kind):
+    for r in peer.get(wire.key("t1", *parts), timeout=5.0):
+        if r.ok is not None:
+            return wire.decode(r.ok.payload.to_bytes(), kind)
+    raise AssertionError(f"no reply on {parts}")
+
+
+def _transitions(n, version=0, **over):
+    f = dict(run="t1", actor_id="a0", episode_ids=np.zeros(n, np.int64), weights_version=version,
+             obs=np.random.rand(n, OBS).astype(np.float32), actions=np.random.rand(n, ACT).astype(np.float32),
+             rewards=np.random.rand(n).astype(np.float32), next_obs=np.random.rand(n, OBS).astype(np.float32),
+             dones=np.zeros(n, np.float32))
+    f.update(over)
+    return wire.encode("transitions", "a0", **f)
+
+
+def _wait(cond, seconds=10.0):
+    deadline = time.time() + seconds
+    while not cond() and time.time() < deadline:
+        time.sleep(0.02)
+    return cond()
+
+
+def test_late_joiner_gets_the_newest_weights_and_run_config(pair):
+    learner, peer = pair
+    for _ in range(3):
+        learner.broadcast()
+    m = _get(peer, "weights", "latest", kind="weights")
+    assert m["version"] == 3 == learner.version
+    for k, v in learner.sac.actor.state_dict().items():
+        np.testing.assert_array_equal(m["tensors"][k], v.numpy())
+    cfg = _get(peer, "run_config", kind="run_config")
+    assert {k: cfg[k] for k in RUN_CONFIG} == RUN_CONFIG
+
+
+def test_rate_limiter_status_and_lag(pair):
+    learner, peer = pair
+    pub = peer.declare_publisher(wire.key("t1", "transitions", "a0"), congestion_control=zenoh.CongestionControl.BLOCK)
+    pub.put(_transitions(8))
+    assert _wait(lambda: learner.ingest() or learner.replay.inserted == 8)
+    assert learner.updates_allowed() == 0  # below learning_starts: collect only
+    learner.version = 4
+    pub.put(_transitions(24, version=1))
+    assert _wait(lambda: learner.ingest() or learner.replay.inserted == 32)
+    # samples per insert = 2 updates per transition: 32 * 2 = 64 updates, never more.
+    assert learner.updates_allowed() == 64
+    while learner.step(max_updates=50):
+        pass
+    assert learner.sac.updates == 64 and learner.updates_allowed() == 0
+    assert learner.version == 4 + 6  # a broadcast every 10 updates
+    lag = learner.policy_lag()
+    assert lag == {"min": 0.0, "mean": (8 * 0 + 24 * 3) / 32, "max": 3.0}
+    st = _get(peer, "status", kind="learner_status")
+    assert st["transitions"] == 32 and st["updates"] == 64 and st["version"] == 10
+    assert st["policy_lag"]["max"] == 3.0 and st["rejected_messages"] == 0
+
+
+def test_bad_messages_are_counted_and_never_stored(pair):
+    learner, peer = pair
+    pub = peer.declare_publisher(wire.key("t1", "transitions", "evil"), congestion_control=zenoh.CongestionControl.BLOCK)
+    bad = [b"garbage", _transitions(4, obs=np.full((4, OBS), np.nan, np.float32)),
+           _transitions(4, actions=np.zeros((4, ACT + 1), np.float32)), _transitions(4, run="other")]
+    for b in bad:
+        pub.put(b)
+    assert _wait(lambda: learner.rejects.total == len(bad))
+    learner.ingest()
+    assert learner.replay.inserted == 0
+
+
+def test_validation_keeps_the_best_broadcast_weights(pair):
+    learner, peer = pair
+    learner.broadcast()
+    v_good = learner.version
+    good = {k: v.numpy().copy() for k, v in learner.sac.actor.state_dict().items()}
+    with np.errstate(all="ignore"):
+        for p in learner.sac.actor.parameters():
+            p.data += 1.0
+    learner.broadcast()
+    pub = peer.declare_publisher(wire.key("t1", "validation", "a0"), congestion_control=zenoh.CongestionControl.BLOCK)
+    for version, ok in ((v_good, 12), (learner.version, 7), (999, 20)):  # 999: never broadcast
+        pub.put(wire.encode("validation", "a0", run="t1", actor_id="a0", weights_version=version,
+                            episodes=20, successes=ok))
+    assert _wait(lambda: learner.best["version"] == v_good)
+    time.sleep(0.3)
+    assert learner.best["version"] == v_good and learner.best["success"] == 0.6
+    for k, v in good.items():
+        np.testing.assert_array_equal(learner.best["actor"][k], v)
+
+
+def test_success_window():
+    w = SuccessWindow(50)
+    assert w.rate(20, 10) == 0.5  # fewer than 50 episodes: since the start
+    assert w.rate(100, 50) == 0.5
+    assert w.rate(130, 80) == pytest.approx(70 / 110)  # since the newest mark >= 50 back: (20, 10)
+    assert w.rate(160, 90) == pytest.approx(40 / 60)  # now (100, 50)
