@@ -51,6 +51,20 @@ def test_ik_unreachable_is_empty_list(capsys):
     ["eval", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm"],  # needs --checkpoint
     ["eval", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--checkpoint", "missing.pt"],
     ["train", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir", "r"],  # no budget
+    ["train", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir", "r", "--budget-seconds", "-5"],
+    ["train", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir", "r", "--budget-seconds", "9",
+     "--listen", "tcp/127.0.0.1:70000"],
+    ["learner", "--task", "CBL-CubePushSimple-v0", "--method", "gmm", "--run-dir", "r", "--budget-seconds", "5"],
+    ["learner", "--resume", "no-such-run", "--budget-seconds", "5"],
+    ["learner", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir", "r", "--budget-seconds",
+     "5", "--run", "a/b"],
+    ["learner", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir", "r", "--budget-seconds",
+     "5", "--zenoh-config", "missing.json5"],
+    ["actors", "--connect", "foo"],
+    ["actors", "--connect", "tcp/127.0.0.1:9", "--num", "0"],
+    ["actors", "--connect", "tcp/127.0.0.1:9", "--wait", "2"],  # nobody answers
+    ["status", "--connect", "tcp/127.0.0.1:9", "--timeout", "1"],  # no live run
+    ["router", "--listen", "carrier-pigeon/somewhere"],
 ])
 def test_bad_values_give_one_line(args):
     assert_one_line_error(*run_cli(*args)[::2])
@@ -76,7 +90,8 @@ def test_render_rejects_wrong_suffix(tmp_path):
 def test_help_on_every_subcommand():
     for args in (["--help"], ["ur5", "--help"], ["ur5", "fk", "--help"], ["ur5", "ik", "--help"],
                  ["demos", "--help"], ["render", "--help"], ["replay", "--help"],
-                 ["bench", "--help"], ["bench", "sim", "--help"]):
+                 ["bench", "--help"], ["bench", "sim", "--help"], ["learner", "--help"], ["actors", "--help"],
+                 ["router", "--help"], ["status", "--help"], ["train", "--help"]):
         with pytest.raises(SystemExit) as e:
             main(args)
         assert e.value.code == 0

@@ -1,16 +1,32 @@
-"""The distributed actor-learner on real Zenoh sessions over loopback: two actor processes
-and a learner for a short budget."""
+"""The distributed actor-learner on real Zenoh sessions over loopback: `cbl train` with two
+actor processes and a learner process for short budgets, faults injected into a running
+system, resume, and the roles started one by one from the CLI through a router."""
 import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
 
+import msgpack
+import numpy as np
 import pytest
 
-from cbl.launcher import train_distributed
-from learner.checkpoint import load_checkpoint
+from cbl.launcher import run_id_for, train_distributed
+from cbl_core import wire
+from cbl_core.zenoh_session import open_session
 from helpers import free_port
+from learner.checkpoint import load_checkpoint
 
 TASK = "CBL-CubePushSimple-v0"
 
 
+def rows_of(d):
+    p = d / "metrics.csv"
+    return list(csv.DictReader(open(p))) if p.exists() else []
 
 
 @pytest.fixture(scope="module")
@@ -23,71 +39,136 @@ def run(tmp_path_factory):
 
 def test_transitions_arrive_and_weights_rise(run):
     out, res = run
-    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    rows = rows_of(out)
     assert list(rows[0]) == ["time", "episodes", "success_rate", "transitions", "updates", "weights_version",
                              "policy_lag_mean", "rejected_messages", "actor_restarts"]
-    assert res["transitions"] > 100 and res["episodes"] > 30
-    assert res["updates"] > 0 and res["weights_version"] >= 1
+    assert res["transitions"] > 100 and res["episodes"] > 30 and res["actors_seen"] == 2
+    assert res["updates"] > 0 and res["weights_version"] >= 2
     assert res["rejected_messages"] == 0 and res["actor_restarts"] == 0
-    # Actors acted with broadcast weights: some transition came from a version > 0, so a
-    # finite policy lag was recorded after the first broadcast.
-    lags = [float(r["policy_lag_mean"]) for r in rows if r["policy_lag_mean"] not in ("", "nan")]
-    assert lags and min(lags) >= 0
+    versions = [int(r["weights_version"]) for r in rows]
+    assert versions == sorted(versions) and versions[-1] > versions[0]
+    # Actors acted with broadcast weights: lag is measured against the acting version, so a
+    # recorded lag of a few versions while the learner is many versions on means they follow.
+    lags = [float(r["policy_lag_mean"]) for r in rows if r["policy_lag_mean"] != ""]
+    assert lags and min(lags) >= 0 and max(lags) < 5 < versions[-1]
 
 
-def test_checkpoint_holds_the_trained_policy(run):
+def test_checkpoint_holds_the_trained_and_the_selected_policy(run):
     out, res = run
     data = load_checkpoint(out / "policy.pt", task=TASK, method="sac-gmm")
     assert data["counters"]["updates"] == res["updates"] and data["sac"]["updates"] == res["updates"]
+    # actor0 validated (every 50 of its episodes) and the learner kept that version's weights.
+    assert res["selection"] is not None and "actor_best" in data
+    assert set(data["actor_best"]) == set(data["sac"]["actor"])
 
 
-def test_sigkilled_actor_is_restarted_and_training_goes_on(tmp_path):
-    import json
-    import os
-    import signal
-    import threading
-    import time
-
-    out = {}
-
-    def go():
-        out["res"] = train_distributed(TASK, "sac-gmm", 2, tmp_path, budget_seconds=40,
-                                       listen=f"tcp/127.0.0.1:{free_port()}", progress=False, report_every=1.0)
-
-    t = threading.Thread(target=go)
-    t.start()
-    pids = tmp_path / "actors.json"
-    deadline = time.time() + 30
-    while time.time() < deadline:  # wait until both actors are producing
-        rows = list(csv.DictReader(open(tmp_path / "metrics.csv"))) if (tmp_path / "metrics.csv").exists() else []
-        if pids.exists() and rows and int(rows[-1]["episodes"]) >= 10:
-            break
-        time.sleep(0.5)
-    victim = json.loads(pids.read_text())["actor0"]
-    os.kill(victim, signal.SIGKILL)
-    killed_at = time.time()
-    t.join(timeout=120)
-    res = out["res"]
-    assert res["actor_restarts"] >= 1
-    assert "actor0r1" in json.loads(pids.read_text())
-    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))
-    # The learner kept training after the kill: updates and episodes still rose.
-    t_kill = killed_at - (time.time() - float(rows[-1]["time"]))  # launcher clock, roughly
-    before = [r for r in rows if float(r["time"]) <= t_kill]
-    assert before and int(rows[-1]["updates"]) > int(before[-1]["updates"])
-    assert int(rows[-1]["episodes"]) > int(before[-1]["episodes"])
-
-
-def test_resume_keeps_replay_and_version(tmp_path):
-    port = free_port()
-    first = train_distributed(TASK, "sac-gmm", 1, tmp_path, budget_seconds=25,
-                              listen=f"tcp/127.0.0.1:{port}", progress=False, report_every=1.0)
+def test_resume_keeps_replay_and_version(run, tmp_path):
+    out, first = run
+    shutil.copytree(out, tmp_path, dirs_exist_ok=True)
     data = load_checkpoint(tmp_path / "policy.pt")
     assert int(data["replay"]["size"]) == first["transitions"] > 0
     second = train_distributed(TASK, "sac-gmm", 1, tmp_path, budget_seconds=15, resume=True,
-                               listen=f"tcp/127.0.0.1:{port}", progress=False, report_every=1.0)
-    assert second["transitions"] >= first["transitions"]  # replay kept, then grew
+                               listen=f"tcp/127.0.0.1:{free_port()}", progress=False, report_every=1.0)
+    assert second["transitions"] > first["transitions"]  # replay kept, then grew
     assert second["weights_version"] > first["weights_version"]
-    assert second["updates"] >= first["updates"] and second["episodes"] >= first["episodes"]
-    rows = list(csv.DictReader(open(tmp_path / "metrics.csv")))  # appended, one header
-    assert int(rows[-1]["transitions"]) >= first["transitions"]
+    assert second["updates"] > first["updates"] and second["episodes"] > first["episodes"]
+    rows = rows_of(tmp_path)  # appended, one header
+    assert sum(1 for r in rows if r["time"] == "time") == 0 and int(rows[-1]["transitions"]) == second["transitions"]
+
+
+def _malformed(run: str, n: int) -> list:
+    """n bad payloads of every sort the protocol names."""
+    good = dict(run=run, actor_id="evil", episode_ids=np.zeros(2, np.int64), weights_version=0,
+                obs=np.zeros((2, 6), np.float32), actions=np.zeros((2, 35), np.float32),
+                rewards=np.zeros(2, np.float32), next_obs=np.zeros((2, 6), np.float32), dones=np.zeros(2, np.float32))
+    other_version = dict(msgpack.unpackb(wire.encode("transitions", "evil", **good)), v=99)
+    kinds = [b"\xc1 not msgpack", msgpack.packb(other_version, use_bin_type=True),
+             wire.encode("transitions", "evil", **dict(good, obs=np.full((2, 6), np.nan, np.float32))),
+             wire.encode("transitions", "evil", **dict(good, actions=np.zeros((2, 7), np.float32))),
+             wire.encode("transitions", "evil", **dict(good, rewards=np.zeros(2, np.float64) + np.inf)),
+             wire.encode("transitions", "evil", **dict(good, dones=np.zeros(3, np.float32))),
+             wire.encode("actor_stats", "evil", run=run, actor_id="evil", episodes=1, successes=1, collisions=0,
+                         violations=0, steps=1, steps_per_s=1.0, weights_version=0, weights_received=0,
+                         weights_latency_s=0.0)]
+    return [kinds[i % len(kinds)] for i in range(n)]
+
+
+def test_faults_in_a_running_system(tmp_path):
+    """SIGKILL one actor, SIGSTOP the other (its liveliness token lapses with the Zenoh
+    lease), and send 1,000 malformed messages on the transition key: both actors are
+    restarted, every bad message is counted, and the learner trains on throughout."""
+    port = free_port()
+    out = {}
+    t = threading.Thread(target=lambda: out.update(res=train_distributed(
+        TASK, "sac-gmm", 2, tmp_path, budget_seconds=60, listen=f"tcp/127.0.0.1:{port}", progress=False,
+        report_every=1.0)))
+    t.start()
+    deadline = time.time() + 40
+    while time.time() < deadline and not (rows_of(tmp_path) and int(rows_of(tmp_path)[-1]["episodes"]) >= 10):
+        time.sleep(0.5)
+    pids = json.loads((tmp_path / "actors.json").read_text())
+    fault_time = float(rows_of(tmp_path)[-1]["time"])
+    os.kill(pids["actor0"], signal.SIGKILL)
+    os.kill(pids["actor1"], signal.SIGSTOP)
+    evil = open_session(connect=[f"tcp/127.0.0.1:{port}"])
+    import zenoh
+    pub = evil.declare_publisher(wire.key(run_id_for(tmp_path), "transitions", "evil"),
+                                 congestion_control=zenoh.CongestionControl.BLOCK)
+    time.sleep(0.5)
+    for payload in _malformed(run_id_for(tmp_path), 1000):
+        pub.put(payload)
+    evil.close()
+    t.join(timeout=180)
+    res = out["res"]
+    assert res["rejected_messages"] == 1000
+    assert res["actor_restarts"] >= 2
+    assert {"actor0r1", "actor1r1"} <= set(json.loads((tmp_path / "actors.json").read_text()))
+    rows = rows_of(tmp_path)
+    before = [r for r in rows if float(r["time"]) <= fault_time][-1]
+    assert int(rows[-1]["updates"]) > int(before["updates"]) and int(rows[-1]["episodes"]) > int(before["episodes"])
+    # Training went on while the 1000 were counted (rows between the first and last count).
+    counting = [r for r in rows if 0 < int(r["rejected_messages"]) ]
+    assert counting and int(counting[-1]["updates"]) >= int(counting[0]["updates"])
+    assert int(rows[-1]["actor_restarts"]) >= 2
+
+
+def _cbl(*args):
+    return subprocess.Popen([sys.executable, "-m", "cbl", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def test_roles_on_their_own_through_a_router(tmp_path):
+    """cbl router, cbl learner --connect ROUTER, cbl actors --connect ROUTER, cbl status."""
+    router_ep, learner_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    router = _cbl("router", "--listen", router_ep, "--seconds", "120")
+    time.sleep(1.5)
+    learner = _cbl("learner", "--task", TASK, "--method", "sac-gmm", "--run-dir", str(tmp_path / "lr"),
+                   "--listen", learner_ep, "--connect", router_ep, "--budget-seconds", "30", "--eval-episodes", "1",
+                   "--json")
+    actors = _cbl("actors", "--connect", router_ep, "--num", "1", "--id-prefix", "hostA-actor", "--json")
+    try:
+        status = None
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            time.sleep(2)
+            p = subprocess.run([sys.executable, "-m", "cbl", "status", "--connect", router_ep, "--json"],
+                               capture_output=True, text=True, timeout=60)
+            if p.returncode == 0:
+                status = json.loads(p.stdout)
+                if status["transitions"] and status["live_actors"] == 1:
+                    break
+        assert status is not None and status["run"] == "lr" and status["learner_alive"]
+        assert status["actors"] == ["hostA-actor0"] and status["transitions"] > 0
+        assert status["learner_version"] >= 1 and status["rejected_messages"] == 0
+        assert set(status["policy_lag"]) == {"min", "mean", "max"}
+        lout, lerr = learner.communicate(timeout=150)
+        assert learner.returncode == 0, lerr
+        res = json.loads(lout)
+        assert res["transitions"] > 0 and res["actors_seen"] == 1 and res["evaluation"]["episodes"] == 1
+        aout, aerr = actors.communicate(timeout=60)  # the learner's stop ends the actors
+        assert actors.returncode == 0, aerr
+        assert json.loads(aout) == {"run": "lr", "actors": 1, "restarts": 0}
+    finally:
+        for p in (learner, actors, router):
+            if p.poll() is None:
+                p.kill()
