@@ -33,7 +33,9 @@ class WeightFollower:
         self.version, self.tensors = -1, None
         self.received, self.latency_sum = 0, 0.0
 
-    def take(self, payload: bytes, sender: str = "learner") -> None:
+    def take(self, payload: bytes, sender: str = "learner", timed: bool = True) -> None:
+        """Keep `payload` if it is newer; `timed`: count its latency (broadcasts, not replies
+        to the start-up query, whose weights may have been encoded long before)."""
         from cbl_core import wire
 
         m = self.rejects.decode(payload, "weights", sender)
@@ -42,9 +44,9 @@ class WeightFollower:
         with self.lock:
             if m["version"] > self.version:
                 self.version, self.tensors = m["version"], m["tensors"]
-                self.received += 1
-                # Publish-to-decode time; meaningful where sender and receiver share a clock.
-                self.latency_sum += max(0.0, time.time() - m["sent_at"])
+                if timed:  # publish-to-decode time; meaningful where both share a clock
+                    self.received += 1
+                    self.latency_sum += max(0.0, time.time() - m["sent_at"])
 
     def newer_than(self, version: int):
         with self.lock:
@@ -109,7 +111,7 @@ def actor_main(run: str, actor_id: str, zenoh_args: dict, seed: int, run_config:
     session.declare_subscriber(wire.key(run, "control"), on_control)
     for reply in session.get(wire.key(run, "weights", "latest"), timeout=5.0):
         if reply.ok is not None:
-            weights.take(reply.ok.payload.to_bytes())
+            weights.take(reply.ok.payload.to_bytes(), timed=False)
 
     task, method = run_config["task"], run_config["method"]
     model = SkillModel.from_dict(run_config["skill_model"])

@@ -13,7 +13,7 @@ import sys
 from cbl_core.errors import CBLError
 
 from .roles import cmd_actors, cmd_learner, cmd_router, cmd_status
-from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_sim, cmd_demos, cmd_eval, cmd_hap_build,
+from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_hap_build,
                        cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
                        cmd_ur5_fk, cmd_ur5_ik, cmd_ur5_urdf)
 
@@ -305,6 +305,13 @@ def build_parser() -> argparse.ArgumentParser:
     bhap.add_argument("--pairs", type=_positive_int, default=300, help="pose pairs for the comparison")
     bhap.add_argument("--json", action="store_true")
     bhap.set_defaults(func=cmd_bench_hap)
+    bpipe = bench_sub.add_parser("pipeline", help="actor overhead, 1 vs 2 actors, learner updates/s, "
+                                 "broadcast latency, peak memory")
+    bpipe.add_argument("--task", type=_task, default="CBL-CubePushSimple-v0")
+    bpipe.add_argument("--method", type=_method, default="sac-gmm-hap")
+    bpipe.add_argument("--seconds", type=_positive_float, default=15.0, help="steady-state window per phase")
+    bpipe.add_argument("--json", action="store_true")
+    bpipe.set_defaults(func=cmd_bench_pipeline)
     return p
 
 

@@ -301,3 +301,31 @@ def cmd_bench_hap(args) -> int:
     return 0
 
 
+
+
+def cmd_bench_pipeline(args) -> int:
+    from .bench_pipeline import bench_pipeline
+
+    r = bench_pipeline(args.task, args.method, args.seconds, progress=not args.json)
+    if args.json:
+        print(json.dumps(r))
+        return 0
+    ok = r["actor_overhead_ratio"] >= 0.95
+    lat = r["broadcast_latency_ms"]
+    mem = r["peak_memory_mib"]
+    print(f"pipeline, {r['method']} on {r['task']}, {r['seconds']:.0f} s steady-state windows")
+    print(f"{'measure':44s} {'value':>12s}")
+    for name, v in [
+        ("bare environment, control steps/s", f"{r['bare_steps_per_s']:.0f}"),
+        ("1 actor (policy + publishing), control steps/s", f"{r['actor_steps_per_s']:.0f}"),
+        ("  actor / bare" + ("" if ok else "  MISSED (>= 0.95)"), f"{r['actor_overhead_ratio']:.3f}"),
+        ("1 actor, transitions/s", f"{r['one_actor']['transitions_per_s']:.1f}"),
+        ("2 actors, control steps/s", f"{r['two_actors']['steps_per_s']:.0f}"),
+        ("2 actors, transitions/s", f"{r['two_actors']['transitions_per_s']:.1f}"),
+        ("  scaling 2 / 1 actors", f"{r['scaling_2_over_1']:.2f}x"),
+        (f"learner updates/s, batch 256 ({r['learner_device']})", f"{r['learner_updates_per_s_batch256']:.0f}"),
+        ("weight broadcast latency to 2 actors, ms", " / ".join(f"{x:.2f}" for x in lat)),
+        ("peak memory, learner process, MiB", f"{mem['learner_process']:.0f}"),
+        ("peak memory, actors, MiB", " / ".join(f"{x:.0f}" for x in mem["actors"]))]:
+        print(f"{name:44s} {v:>12s}")
+    return 0

@@ -15,7 +15,7 @@ def zenoh_config(mode: str = "peer", listen: list[str] | None = None, connect: l
         try:
             cfg = zenoh.Config.from_file(config_file)
         except Exception as e:  # zenoh raises its own error type for bad files
-            raise CBLError(f"bad Zenoh config {config_file}: {e}") from None
+            raise CBLError(f"bad Zenoh config {config_file}: {_one_line(e)}") from None
     else:
         cfg = zenoh.Config()
         cfg.insert_json5("scouting/multicast/enabled", "false")
@@ -37,4 +37,21 @@ def open_session(**kwargs):
     except CBLError:
         raise
     except Exception as e:
-        raise CBLError(f"cannot open a Zenoh session ({kwargs}): {e}") from None
+        raise CBLError(f"cannot open a Zenoh session ({kwargs}): {_one_line(e)}") from None
+
+
+def _one_line(e: Exception) -> str:
+    return " ".join(str(e).split())[:300]
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port nobody listens on right now (for benchmarks and tests on loopback)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def free_local_endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"

@@ -1,5 +1,4 @@
 """Helpers shared by several test files."""
-import socket
 import subprocess
 import sys
 
@@ -18,7 +17,4 @@ def assert_one_line_error(rc, err):
     assert "Traceback" not in err and "error" in lines[0]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from cbl_core.zenoh_session import free_port  # noqa: E402,F401  (re-exported for the tests)

@@ -82,6 +82,14 @@ def test_missing_and_corrupt_demonstrations(tmp_path):
     assert not list(tmp_path.glob(".*partial*"))
 
 
+def test_bad_zenoh_config_file(tmp_path):
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    rc, _, err = run_cli("status", "--connect", "tcp/127.0.0.1:9", "--zenoh-config", str(bad))
+    assert_one_line_error(rc, err)
+    assert "bad Zenoh config" in err
+
+
 def test_render_rejects_wrong_suffix(tmp_path):
     rc, _, err = run_cli("render", "--task", "CBL-CubePushSimple-v0", "--out", str(tmp_path / "x.txt"))
     assert_one_line_error(rc, err)
