@@ -7,6 +7,7 @@ TASKS   := CBL-DrawerPull-v0 CBL-CubePushSimple-v0 CBL-CubePushDifficult-v0
 OUT     ?= out
 DEMOS   ?= demos
 NUM     ?= 30
+TRAIN_SECONDS ?= 240
 
 .PHONY: setup demo test bench roadmaps clean
 
@@ -16,7 +17,9 @@ $(STAMP): pyproject.toml deploy/setup.sh deploy/setup-vulkan.sh
 	bash deploy/setup.sh
 	touch $(STAMP)
 
-# Render each task, record NUM demonstrations of it and replay one into a GIF.
+# Render each task, record NUM demonstrations of it and replay one into a GIF; then train
+# SAC-GMM-HAP on the difficult push with the distributed system for TRAIN_SECONDS and
+# print its evaluation (20 ICs) beside the GMM's on the same ICs.
 demo: setup
 	@mkdir -p $(OUT)
 	@for t in $(TASKS); do \
@@ -24,7 +27,10 @@ demo: setup
 	  $(CBL) demos --task $$t --num $(NUM) --seed 0 --out $(DEMOS)/$$t || exit 1; \
 	  $(CBL) replay --traj $(DEMOS)/$$t --episode 0 --out $(OUT)/$$t.gif || exit 1; \
 	done
-	@echo "pictures in $(OUT)/, demonstrations in $(DEMOS)/"
+	$(CBL) train --task CBL-CubePushDifficult-v0 --method sac-gmm-hap --budget-seconds $(TRAIN_SECONDS) \
+	  --run-dir $(OUT)/train-difficult-sac-gmm-hap
+	$(CBL) eval --task CBL-CubePushDifficult-v0 --method gmm --episodes 20 --seed 0
+	@echo "pictures in $(OUT)/, demonstrations in $(DEMOS)/, training run in $(OUT)/train-difficult-sac-gmm-hap/"
 
 test: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests
@@ -33,6 +39,7 @@ bench: setup
 	$(CBL) bench sim
 	$(CBL) bench hap
 	$(CBL) bench gmr
+	$(CBL) bench pipeline
 
 # Build (or take from the cache) the HAP roadmap of each task into $(OUT)/.
 roadmaps: setup

@@ -40,30 +40,25 @@ def _seed(text: str) -> int:
     return v
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {v}")
-    return v
+def _int_at_least(lo: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be at least {lo}, got {v}")
+        return v
+    return parse
+
+
+_positive_int, _nonneg_int = _int_at_least(1), _int_at_least(0)
 
 
 def _task(text: str) -> str:
     if text not in TASKS:
         raise argparse.ArgumentTypeError(f"unknown task {text!r}; choose one of: {', '.join(TASKS)}")
     return text
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be at least 0, got {v}")
-    return v
 
 
 def _positive_float(text: str) -> float:
@@ -217,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     ln.add_argument("--run-dir", default=None, help="output directory (required unless --resume)")
     ln.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue the run in RUN_DIR/policy.pt")
     _add_budgets(ln)
-    ln.add_argument("--listen", type=_endpoint, default="tcp/127.0.0.1:7447", help=LISTEN_HELP)
+    ln.add_argument("--listen", type=_endpoint, default=None, help=LISTEN_HELP)
     ln.add_argument("--connect", type=_endpoint, default=None, help="also connect to a router (cbl router)")
     ln.add_argument("--run", type=_key_part, default=None, help="run id in the key expressions (default: RUN_DIR's name)")
     ln.add_argument("--seed", type=_seed, default=0)
@@ -228,7 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Ask the learner at ENDPOINT for the run's configuration, start N "
                         "actor processes and restart any that exits or loses its liveliness token. "
                         "Stops when the learner stops the run, or on Ctrl-C.")
-    ac.add_argument("--connect", type=_endpoint, required=True, help="the learner's (or a router's) endpoint")
+    ac.add_argument("--connect", type=_endpoint, default=None,
+                    help="the learner's (or a router's) endpoint (required unless --zenoh-config gives one)")
     ac.add_argument("--num", type=_positive_int, default=max(1, os.cpu_count() or 1),
                     help="actor processes (default: one per core)")
     ac.add_argument("--run", type=_key_part, default=None, help="run id (default: the only live run)")
@@ -241,14 +237,15 @@ def build_parser() -> argparse.ArgumentParser:
     ro = sub.add_parser("router", help="a Zenoh router (Python session in router mode) for many hosts",
                         description="Learner and actors on several hosts can all connect to one router "
                         "instead of to each other.")
-    ro.add_argument("--listen", type=_endpoint, default="tcp/0.0.0.0:7447")
+    ro.add_argument("--listen", type=_endpoint, default=None, help="default tcp/0.0.0.0:7447 (or the config file's)")
     ro.add_argument("--seconds", type=_positive_float, default=None, help="stop after this long (default: never)")
     ro.add_argument("--zenoh-config", type=_existing_file, default=None, help=ZENOH_CONFIG_HELP)
     ro.set_defaults(func=cmd_router)
     st = sub.add_parser("status", help="a live run: actors, learner version, transitions, lag",
                         description="Live actors (from liveliness), learner version, transitions "
                         "received, rejected messages and policy lag of the run at ENDPOINT.")
-    st.add_argument("--connect", type=_endpoint, required=True)
+    st.add_argument("--connect", type=_endpoint, default=None,
+                    help="the learner's or a router's endpoint (required unless --zenoh-config gives one)")
     st.add_argument("--run", type=_key_part, default=None, help="run id (default: the only live run)")
     st.add_argument("--timeout", type=_positive_float, default=3.0, help="seconds to wait for answers")
     st.add_argument("--zenoh-config", type=_existing_file, default=None, help=ZENOH_CONFIG_HELP)

@@ -121,7 +121,36 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
         raise CBLError(f"the learner process failed (exit code {learner.exitcode}); its message is above")
     summary = json.loads((run_dir / "summary.json").read_text())
     summary["actors"] = actors
+    plot_run(run_dir, f"{method} on {task}, {actors} actors")
     return summary
+
+
+def plot_run(run_dir, title: str) -> None:
+    """RUN_DIR/learning_curve.png from the distributed metrics.csv: training success (moving
+    50 episodes) against episodes, and updates and weights version against time."""
+    import csv
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cbl_core.atomic import atomic_path
+
+    rows = list(csv.DictReader(open(Path(run_dir) / "metrics.csv")))
+    if not rows:
+        return
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6), dpi=110)
+    a.plot([int(r["episodes"]) for r in rows], [float(r["success_rate"]) for r in rows])
+    a.set_xlabel("training episodes (all actors)"), a.set_ylabel("success (moving 50 episodes)")
+    a.set_ylim(-0.02, 1.02), a.grid(alpha=0.3)
+    t = [float(r["time"]) for r in rows]
+    b.plot(t, [int(r["updates"]) for r in rows], label="SAC updates")
+    b.plot(t, [int(r["transitions"]) for r in rows], label="transitions")
+    b.set_xlabel("seconds"), b.grid(alpha=0.3), b.legend(fontsize=8)
+    fig.suptitle(title)
+    with atomic_path(Path(run_dir) / "learning_curve.png") as tmp:
+        fig.savefig(tmp, format="png", bbox_inches="tight")
+    plt.close(fig)
 
 
 def _learner_entry(threads: int, **kwargs) -> None:

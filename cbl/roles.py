@@ -14,13 +14,20 @@ from cbl_core.errors import CBLError
 
 
 def _zenoh_args(args, listen_default=None) -> dict:
+    """Session options from --zenoh-config, --listen and --connect; the endpoint options
+    override the file's, and `listen_default` applies only without a file."""
     out = {"config_file": getattr(args, "zenoh_config", None)}
-    listen = getattr(args, "listen", None) or listen_default
+    listen = getattr(args, "listen", None) or (None if out["config_file"] else listen_default)
     if listen:
         out["listen"] = [listen]
     if getattr(args, "connect", None):
         out["connect"] = [args.connect]
     return out
+
+
+def _need_connect(args) -> None:
+    if not args.connect and not args.zenoh_config:
+        raise CBLError("give --connect ENDPOINT (e.g. tcp/learner-host:7447), or a --zenoh-config that connects")
 
 
 def _interrupt(*_):
@@ -37,7 +44,7 @@ def cmd_learner(args) -> int:
     from learner.training_loop import check_budgets, run_learner
 
     from .commands import print_training_result
-    from .launcher import make_run_config, resume_checkpoint, run_id_for
+    from .launcher import DEFAULT_LISTEN, make_run_config, plot_run, resume_checkpoint, run_id_for
     from .local_training import evaluate
 
     check_budgets(args.budget_episodes, args.budget_updates, args.budget_seconds)
@@ -50,15 +57,18 @@ def cmd_learner(args) -> int:
         raise CBLError("missing " + ", ".join("--" + n.replace("_", "-") for n in missing))
     run_config, sac_cfg = make_run_config(args.task, args.method, args.seed, not args.json, checkpoint)
     run = args.run or run_id_for(args.run_dir)
+    zargs = _zenoh_args(args, DEFAULT_LISTEN)
     _stop_on_sigterm()
     if not args.json:
-        print(f"learner of run {run} listening on {args.listen}"
+        where = " ".join(zargs.get("listen", [])) or f"the endpoints of {zargs['config_file']}"
+        print(f"learner of run {run} listening on {where}"
               + (f", connected to {args.connect}" if args.connect else "")
-              + f"; join it with: cbl actors --connect {args.listen.replace('0.0.0.0', socket.gethostname())}",
+              + f"; join it with: cbl actors --connect {where.replace('0.0.0.0', socket.gethostname())}",
               file=sys.stderr)
     res = run_learner(run, run_config, sac_cfg, args.run_dir, args.budget_episodes, args.budget_updates,
-                      args.budget_seconds, zenoh_args=_zenoh_args(args), resume=bool(args.resume),
+                      args.budget_seconds, zenoh_args=zargs, resume=bool(args.resume),
                       progress=not args.json)
+    plot_run(args.run_dir, f"{res['method']} on {res['task']}")
     if args.eval_episodes:
         res["evaluation"] = evaluate(res["task"], res["method"], res["checkpoint"], args.eval_episodes, args.seed)
     print_training_result(res, args.json)
@@ -69,13 +79,14 @@ def cmd_learner(args) -> int:
 def cmd_actors(args) -> int:
     from actors.supervisor import ActorSupervisor
 
+    _need_connect(args)
     prefix = args.id_prefix or f"{socket.gethostname()}-{os.getpid()}-actor"
     seed = args.seed if args.seed is not None else (os.getpid() * 7919) % 100_000
     _stop_on_sigterm()
     sup = ActorSupervisor(_zenoh_args(args), args.num, run=args.run, id_prefix=prefix, base_seed=seed,
                           supervisor_id=prefix + "-sup", wait_for_learner=args.wait)
     print(f"{args.num} actors ({prefix}0..) joining run {sup.run} "
-          f"({sup.run_config['method']} on {sup.run_config['task']}) at {args.connect}", file=sys.stderr)
+          f"({sup.run_config['method']} on {sup.run_config['task']}) at {args.connect or args.zenoh_config}", file=sys.stderr)
     try:
         restarts = sup.run_until_stopped(log=lambda m: print(m, file=sys.stderr))
     except KeyboardInterrupt:
@@ -91,9 +102,11 @@ def cmd_actors(args) -> int:
 def cmd_router(args) -> int:
     from cbl_core.zenoh_session import open_session
 
-    session = open_session(mode="router", listen=[args.listen], config_file=args.zenoh_config)
+    zargs = _zenoh_args(args, "tcp/0.0.0.0:7447")
+    session = open_session(mode="router", **zargs)
     _stop_on_sigterm()
-    print(f"Zenoh router listening on {args.listen} (zid {session.zid()}); Ctrl-C stops it", file=sys.stderr)
+    where = " ".join(zargs.get("listen", [])) or f"the endpoints of {args.zenoh_config}"
+    print(f"Zenoh router listening on {where} (zid {session.zid()}); Ctrl-C stops it", file=sys.stderr)
     t0 = time.monotonic()
     try:
         while args.seconds is None or time.monotonic() - t0 < args.seconds:
@@ -147,6 +160,7 @@ def query_status(zenoh_args: dict, run: str | None = None, timeout: float = 3.0)
 
 
 def cmd_status(args) -> int:
+    _need_connect(args)
     st = query_status(_zenoh_args(args), args.run, args.timeout)
     if args.json:
         print(json.dumps(st))

@@ -7,7 +7,7 @@ import json
 from .errors import CBLError
 
 
-def zenoh_config(mode: str = "peer", listen: list[str] | None = None, connect: list[str] | None = None,
+def zenoh_config(mode: str | None = None, listen: list[str] | None = None, connect: list[str] | None = None,
                  config_file: str | None = None):
     import zenoh
 
@@ -19,7 +19,8 @@ def zenoh_config(mode: str = "peer", listen: list[str] | None = None, connect: l
     else:
         cfg = zenoh.Config()
         cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("mode", json.dumps(mode))
+    if mode or not config_file:  # a config file's own mode stands unless one is asked for
+        cfg.insert_json5("mode", json.dumps(mode or "peer"))
     for name, eps in (("listen", listen), ("connect", connect)):
         if eps:
             for e in eps:

@@ -103,3 +103,18 @@ def test_help_on_every_subcommand():
         with pytest.raises(SystemExit) as e:
             main(args)
         assert e.value.code == 0
+
+
+def test_deploy_zenoh_configs_parse():
+    """Every role's config in deploy/zenoh opens as a Zenoh config, keeping its own mode."""
+    import json
+    from pathlib import Path
+
+    from cbl_core.zenoh_session import zenoh_config
+
+    files = sorted(Path(__file__).parents[1].glob("deploy/zenoh/*.json5"))
+    assert {f.stem for f in files} >= {"learner", "actor", "router"}
+    for f in files:
+        cfg = zenoh_config(config_file=str(f), connect=["tcp/127.0.0.1:7447"])
+        assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(zenoh_config(config_file=str(files[[f.stem for f in files].index("router")])).get_json("mode")) == "router"
