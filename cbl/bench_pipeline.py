@@ -2,17 +2,17 @@
 
 1. Actor overhead: control steps/s of one actor process (policy inference, Zenoh
    publishing, weight following) against the same episode environment stepped bare (zero
-   Δθ, nothing sent) in a process of its own. Target: at least 0.95x.
+   Δθ, nothing sent) in a process of its own. The two run at the same time, one per core,
+   over the same window, so the shared machine's drift hits both alike. Target: ≥ 0.95x.
 2. Scaling: control steps/s and transitions/s with 1 and with 2 actor processes.
 3. Learner: SAC updates/s at batch 256 on a filled replay buffer.
-4. Weight broadcast latency: publish-to-decode time of broadcasts to 2 actors (the actors
-   report the mean over the broadcasts they received).
+4. Weight broadcast latency: publish-to-decode time of broadcasts (every 0.5 s) to 2
+   actors; each actor reports the mean over the broadcasts it received.
 5. Peak memory (VmHWM) of each actor process and of this process, which hosts the learner.
 
-Rates are taken in steady state: between two readings of the actors' running counts
-`seconds` apart, after every actor has finished an episode. While actors run, the learner
-here only ingests (no SAC updates), so the figures are the pipeline's own, not the
-learner's competition for the same cores.
+Rates are taken in steady state, between two readings of running counts `seconds` apart,
+after every process has finished an episode. While actors run, the learner here only
+ingests (no SAC updates), so the figures are the pipeline's own.
 """
 from __future__ import annotations
 
@@ -33,8 +33,9 @@ def _peak_mib(pid: int | None = None) -> float:
     return float("nan")
 
 
-def _bare_entry(run_config: dict, seconds: float, out) -> None:
-    """The actor's environment stepped with zero Δθ, nothing published: steps/s."""
+def _bare_entry(run_config: dict, steps, stop) -> None:
+    """The actor's environment stepped with zero Δθ, nothing published; `steps` counts
+    control steps after the first (warm-up) episode."""
     import os
 
     os.environ["OMP_NUM_THREADS"] = "1"
@@ -50,63 +51,71 @@ def _bare_entry(run_config: dict, seconds: float, out) -> None:
     env = make_method_env(task, method, SkillModel.from_dict(run_config["skill_model"]),
                           EpisodeConfig(**run_config["episode_config"]), constraint_for(task, method))
     zero = np.zeros(env.action_space.shape, np.float32)
-    steps, t_start, episode = 0, None, 0
-    while t_start is None or time.perf_counter() - t_start < seconds:
+    episode = 0
+    while not stop.is_set():
         env.reset(seed=1000 + episode)
         done = False
         while not done:
             _, _, term, trunc, info = env.step(zero)
             done = term or trunc
-            if t_start is not None:
-                steps += info.get("steps", 1)
+            if episode > 0:
+                with steps.get_lock():
+                    steps.value += info.get("steps", 1)
         episode += 1
-        if t_start is None:
-            t_start = time.perf_counter()  # the first episode warms up
-    out.put(steps / (time.perf_counter() - t_start))
     env.close()
 
 
-def _run_actors(learner, run: str, zenoh_args: dict, run_config: dict, n: int, seconds: float,
-                broadcast_every_s: float | None = None) -> dict:
-    from actors.supervisor import _actor_entry
+class _Actors:
+    """Actor processes against the in-process learner, read through their actor_stats."""
 
-    ctx = mp.get_context("spawn")
-    ids = [f"bench{n}a{i}" for i in range(n)]
-    procs = [ctx.Process(target=_actor_entry, daemon=True, args=(run, aid, zenoh_args, 7 + i, run_config, False))
-             for i, aid in enumerate(ids)]
-    for p in procs:
+    def __init__(self, learner, run: str, zenoh_args: dict, run_config: dict):
+        self.learner, self.run, self.zenoh_args, self.run_config = learner, run, zenoh_args, run_config
+        self.procs: dict = {}
+
+    def start(self, aid: str) -> None:
+        from actors.supervisor import _actor_entry
+
+        p = mp.get_context("spawn").Process(target=_actor_entry, daemon=True, args=(
+            self.run, aid, self.zenoh_args, 7 + len(self.procs), self.run_config, False))
         p.start()
+        self.procs[aid] = p
 
-    def reading():
-        learner.ingest()
-        with learner._lock:
-            return {a: dict(learner.actor_stats[a]) for a in ids if a in learner.actor_stats}
+    def stats(self) -> dict:
+        self.learner.ingest()
+        with self.learner._lock:
+            return {a: dict(self.learner.actor_stats[a]) for a in self.procs if a in self.learner.actor_stats}
 
-    deadline = time.monotonic() + 180
-    while len(reading()) < n:  # every actor has finished an episode
-        if time.monotonic() > deadline:
-            raise RuntimeError("actors did not start within 180 s")
-        time.sleep(0.05)
-    first, t1, inserted1 = reading(), time.perf_counter(), learner.replay.inserted
-    last_broadcast = 0.0
-    while time.perf_counter() - t1 < seconds:
-        learner.ingest()
-        if broadcast_every_s and time.perf_counter() - last_broadcast >= broadcast_every_s:
-            last_broadcast = time.perf_counter()
-            learner.broadcast()
-        time.sleep(0.005)
-    last, t2 = reading(), time.perf_counter()
-    mem = [_peak_mib(p.pid) for p in procs]
-    learner.send_control("stop")
-    for p in procs:
-        p.join(timeout=20)
-        if p.is_alive():
-            p.kill()
-    dt = t2 - t1
-    return {"steps_per_s": sum(last[a]["steps"] - first[a]["steps"] for a in ids) / dt,
-            "transitions_per_s": (learner.replay.inserted - inserted1) / dt,
-            "latency_s": [last[a]["weights_latency_s"] for a in ids],
-            "broadcasts_received": [last[a]["weights_received"] for a in ids], "peak_mib": mem}
+    def wait_ready(self, extra=lambda: True, timeout: float = 180) -> None:
+        deadline = time.monotonic() + timeout
+        while len(self.stats()) < len(self.procs) or not extra():  # every process finished an episode
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"actors did not start within {timeout:.0f} s")
+            time.sleep(0.05)
+
+    def window(self, seconds: float, broadcast_every_s: float | None = None, bare=None) -> dict:
+        first, b1, n1, t1 = self.stats(), (bare.value if bare else 0), self.learner.replay.inserted, time.perf_counter()
+        last_broadcast = 0.0
+        while time.perf_counter() - t1 < seconds:
+            self.learner.ingest()
+            if broadcast_every_s and time.perf_counter() - last_broadcast >= broadcast_every_s:
+                last_broadcast = time.perf_counter()
+                self.learner.broadcast()
+            time.sleep(0.005)
+        last, b2, t2 = self.stats(), (bare.value if bare else 0), time.perf_counter()
+        dt = t2 - t1
+        return {"steps_per_s": sum(last[a]["steps"] - first[a]["steps"] for a in self.procs) / dt,
+                "transitions_per_s": (self.learner.replay.inserted - n1) / dt, "bare_steps_per_s": (b2 - b1) / dt,
+                "latency_ms": [1000 * last[a]["weights_latency_s"] for a in self.procs],
+                "broadcasts_received": [last[a]["weights_received"] for a in self.procs]}
+
+    def stop(self) -> list:
+        mem = [_peak_mib(p.pid) for p in self.procs.values()]
+        self.learner.send_control("stop")
+        for p in self.procs.values():
+            p.join(timeout=20)
+            if p.is_alive():
+                p.kill()
+        return mem
 
 
 def _updates_per_s(obs_dim: int, act_dim: int, batch: int = 256, updates: int = 200) -> float:
@@ -141,32 +150,41 @@ def bench_pipeline(task: str, method: str, seconds: float = 15.0, progress: bool
     run_config, sac_cfg = make_run_config(task, method, 0, progress)
     torch.set_num_threads(1)
     ctx = mp.get_context("spawn")
-    say(f"[1/4] bare environment, {seconds:.0f} s ...")
-    q = ctx.Queue()
-    p = ctx.Process(target=_bare_entry, args=(run_config, seconds, q))
-    p.start()
-    bare = q.get(timeout=seconds + 240)
-    p.join()
-    endpoint = free_local_endpoint()
-    run = "bench"
+    endpoint, run = free_local_endpoint(), "bench"
     learner = Learner(run, run_config, sac_cfg, {"listen": [endpoint]})
     learner.broadcast()
+    pool = _Actors(learner, run, {"connect": [endpoint]}, run_config)
+    bare_steps, bare_stop = ctx.Value("q", 0), ctx.Event()
+    bare = ctx.Process(target=_bare_entry, args=(run_config, bare_steps, bare_stop))
     try:
-        say(f"[2/4] 1 actor with policy and publishing, {seconds:.0f} s ...")
-        one = _run_actors(learner, run, {"connect": [endpoint]}, run_config, 1, seconds)
+        say("starting a bare environment and one actor ...")
+        bare.start()
+        pool.start("bench-a0")
+        pool.wait_ready(extra=lambda: bare_steps.value > 0)
+        say(f"[1/4] bare environment and 1 actor side by side, {seconds:.0f} s ...")
+        side = pool.window(seconds, bare=bare_steps)
+        bare_stop.set()
+        bare.join(timeout=30)
+        say(f"[2/4] 1 actor alone, {seconds:.0f} s ...")
+        one = pool.window(seconds)
+        pool.start("bench-a1")
+        pool.wait_ready()
         say(f"[3/4] 2 actors, weights broadcast every 0.5 s, {seconds:.0f} s ...")
-        two = _run_actors(learner, run, {"connect": [endpoint]}, run_config, 2, seconds, broadcast_every_s=0.5)
+        two = pool.window(seconds, broadcast_every_s=0.5)
+        actor_mem = pool.stop()
     finally:
+        if bare.is_alive():
+            bare.kill()
         learner.close()
     say("[4/4] learner updates at batch 256 ...")
     spec = run_config["policy_spec"]
     ups = _updates_per_s(spec["obs_dim"], spec["act_dim"])
-    return {"task": task, "method": method, "seconds": seconds, "bare_steps_per_s": bare,
-            "actor_steps_per_s": one["steps_per_s"], "actor_overhead_ratio": one["steps_per_s"] / bare,
+    return {"task": task, "method": method, "seconds": seconds, "bare_steps_per_s": side["bare_steps_per_s"],
+            "actor_steps_per_s": side["steps_per_s"],
+            "actor_overhead_ratio": side["steps_per_s"] / side["bare_steps_per_s"],
             "one_actor": {"steps_per_s": one["steps_per_s"], "transitions_per_s": one["transitions_per_s"]},
             "two_actors": {"steps_per_s": two["steps_per_s"], "transitions_per_s": two["transitions_per_s"]},
             "scaling_2_over_1": two["steps_per_s"] / one["steps_per_s"],
             "learner_updates_per_s_batch256": ups, "learner_device": "cuda" if torch.cuda.is_available() else "cpu",
-            "broadcast_latency_ms": [1000 * x for x in two["latency_s"]],
-            "broadcasts_received": two["broadcasts_received"],
-            "peak_memory_mib": {"learner_process": _peak_mib(), "actors": one["peak_mib"] + two["peak_mib"]}}
+            "broadcast_latency_ms": two["latency_ms"], "broadcasts_received": two["broadcasts_received"],
+            "peak_memory_mib": {"learner_process": _peak_mib(), "actors": actor_mem}}

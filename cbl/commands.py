@@ -317,9 +317,10 @@ def cmd_bench_pipeline(args) -> int:
     print(f"{'measure':44s} {'value':>12s}")
     for name, v in [
         ("bare environment, control steps/s", f"{r['bare_steps_per_s']:.0f}"),
-        ("1 actor (policy + publishing), control steps/s", f"{r['actor_steps_per_s']:.0f}"),
+        ("1 actor beside it (policy, publishing), steps/s", f"{r['actor_steps_per_s']:.0f}"),
         ("  actor / bare" + ("" if ok else "  MISSED (>= 0.95)"), f"{r['actor_overhead_ratio']:.3f}"),
-        ("1 actor, transitions/s", f"{r['one_actor']['transitions_per_s']:.1f}"),
+        ("1 actor alone, control steps/s", f"{r['one_actor']['steps_per_s']:.0f}"),
+        ("1 actor alone, transitions/s", f"{r['one_actor']['transitions_per_s']:.1f}"),
         ("2 actors, control steps/s", f"{r['two_actors']['steps_per_s']:.0f}"),
         ("2 actors, transitions/s", f"{r['two_actors']['transitions_per_s']:.1f}"),
         ("  scaling 2 / 1 actors", f"{r['scaling_2_over_1']:.2f}x"),
