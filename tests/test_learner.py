@@ -127,3 +127,25 @@ def test_success_window():
     assert w.rate(100, 50) == 0.5
     assert w.rate(130, 80) == pytest.approx(70 / 110)  # since the newest mark >= 50 back: (20, 10)
     assert w.rate(160, 90) == pytest.approx(40 / 60)  # now (100, 50)
+
+
+def test_a_crash_mid_checkpoint_leaves_the_previous_one(tmp_path):
+    """A learner killed while writing policy.pt: the previous checkpoint still loads."""
+    import subprocess
+    import sys
+
+    from learner.checkpoint import load_checkpoint, save_checkpoint
+
+    path = tmp_path / "policy.pt"
+    save_checkpoint(path, {"task": "t", "method": "m", "counters": {"updates": 1}})
+    code = (
+        "import os, signal, torch\n"
+        "from learner import checkpoint\n"
+        "def dying_save(obj, f):\n"
+        "    open(f, 'wb').write(b'half a checkpoint')\n"
+        "    os.kill(os.getpid(), signal.SIGKILL)\n"
+        "torch.save = dying_save\n"
+        f"checkpoint.save_checkpoint({str(path)!r}, {{'task': 't', 'method': 'm', 'counters': {{'updates': 2}}}})\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=120)
+    assert p.returncode == -9
+    assert load_checkpoint(path)["counters"]["updates"] == 1
