@@ -26,6 +26,8 @@ from cbl_core.atomic import atomic_write_text
 from cbl_core.errors import CBLError
 from cbl_core.zenoh_session import open_session
 
+from .actor_process import actor_main  # light at import: the heavy imports happen in the child
+
 STARTUP_TIMEOUT = 180.0  # s: building the env (and loading the HAP cache) takes ~10 s here
 
 
@@ -115,7 +117,7 @@ class ActorSupervisor:
         aid = f"{self.id_prefix}{slot}" + (f"r{generation}" if generation else "")
         with self._lock:
             self._lost.discard(aid)
-        p = self._ctx.Process(target=_actor_entry, daemon=True, name=aid, args=(
+        p = self._ctx.Process(target=actor_main, daemon=True, name=aid, args=(
             self.run, aid, self.zenoh_args, self.base_seed * 1000 + slot * 100 + generation, self.run_config,
             slot == 0))
         p.start()
@@ -189,9 +191,3 @@ def _kill(p) -> None:
     if p.is_alive():
         p.kill()
         p.join(timeout=5)
-
-
-def _actor_entry(*args):
-    from .actor_process import actor_main
-
-    actor_main(*args)

@@ -73,17 +73,17 @@ class _Actors:
         self.procs: dict = {}
 
     def start(self, aid: str) -> None:
-        from actors.supervisor import _actor_entry
+        from actors.actor_process import actor_main
 
-        p = mp.get_context("spawn").Process(target=_actor_entry, daemon=True, args=(
+        p = mp.get_context("spawn").Process(target=actor_main, daemon=True, args=(
             self.run, aid, self.zenoh_args, 7 + len(self.procs), self.run_config, False))
         p.start()
         self.procs[aid] = p
 
     def stats(self) -> dict:
         self.learner.ingest()
-        with self.learner._lock:
-            return {a: dict(self.learner.actor_stats[a]) for a in self.procs if a in self.learner.actor_stats}
+        stats = self.learner.actor_stats_copy()
+        return {a: stats[a] for a in self.procs if a in stats}
 
     def wait_ready(self, extra=lambda: True, timeout: float = 180) -> None:
         deadline = time.monotonic() + timeout

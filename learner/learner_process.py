@@ -190,6 +190,11 @@ class Learner:
             self.last_lag = {"min": None, "mean": None, "max": None}
         return self.last_lag
 
+    def actor_stats_copy(self) -> dict:
+        """actor id -> the newest actor_stats fields it sent."""
+        with self._lock:
+            return {a: dict(f) for a, f in self.actor_stats.items()}
+
     def totals(self) -> dict:
         with self._lock:
             stats = list(self.actor_stats.values())
