@@ -139,7 +139,8 @@ def _train_distributed(args) -> int:
 def print_training_result(res: dict, as_json: bool) -> None:
     """The end of a distributed run (cbl train, cbl learner)."""
     ev = res.get("evaluation")
-    actors = f" with {res['actors']} actors" if "actors" in res else ""
+    n = res.get("actors")
+    actors = f" with {n} actor{'' if n == 1 else 's'}" if n else ""
     _print(res, as_json, f"trained {res['method']} on {res['task']}{actors}: "
            f"{res['episodes']} episodes, {res['transitions']} transitions, {res['updates']} updates, "
            f"weights v{res['weights_version']}, {res['actor_restarts']} restarts, {res['rejected_messages']} "

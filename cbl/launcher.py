@@ -121,7 +121,7 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
         raise CBLError(f"the learner process failed (exit code {learner.exitcode}); its message is above")
     summary = json.loads((run_dir / "summary.json").read_text())
     summary["actors"] = actors
-    plot_run(run_dir, f"{method} on {task}, {actors} actors")
+    plot_run(run_dir, f"{method} on {task}, {actors} actor{'' if actors == 1 else 's'}")
     return summary
 
 
