@@ -5,7 +5,8 @@ It asks the learner for the run's `run_config` (waiting until a learner answers)
 - an actor whose process exits, whose liveliness token `cbl/<run>/alive/actor/<id>` is
   lost while its process still runs (a hung or cut-off actor), or whose token does not
   appear within `startup_timeout` seconds, is killed if need be and restarted after a
-  backoff (1, 2, 4 ... 30 s) under a new id (`<id>r<n>`) and seed;
+  backoff (1, 2, 4 ... 30 s for failures in a row; back to 1 s after a minute's run)
+  under a new id (`<id>r<n>`) and seed;
 - restarts are counted and published as `supervisor_stats` every second, so the learner's
   metrics carry them;
 - the first actor of each supervisor validates (see actors/actor_process.py).
@@ -29,6 +30,12 @@ from cbl_core.zenoh_session import open_session
 from .actor_process import actor_main  # light at import: the heavy imports happen in the child
 
 STARTUP_TIMEOUT = 180.0  # s: building the env (and loading the HAP cache) takes ~10 s here
+STABLE_AFTER = 60.0  # s: an actor that ran this long before failing restarts after 1 s again
+
+
+def backoff_s(failures: int) -> float:
+    """Seconds before restarting an actor after `failures` failures in a row (>= 1)."""
+    return min(30.0, 2.0 ** (min(max(failures, 1), 6) - 1))
 
 
 def discover_runs(session, timeout: float = 2.0) -> list[str]:
@@ -113,7 +120,7 @@ class ActorSupervisor:
         if m is not None and m["run"] == self.run and m["command"] == "stop":
             self.stopped.set()
 
-    def _start(self, slot: int, generation: int):
+    def _start(self, slot: int, generation: int, failures: int = 0):
         aid = f"{self.id_prefix}{slot}" + (f"r{generation}" if generation else "")
         with self._lock:
             self._lost.discard(aid)
@@ -121,7 +128,8 @@ class ActorSupervisor:
             self.run, aid, self.zenoh_args, self.base_seed * 1000 + slot * 100 + generation, self.run_config,
             slot == 0))
         p.start()
-        return {"proc": p, "id": aid, "started": time.monotonic(), "generation": generation, "restart_at": None}
+        return {"proc": p, "id": aid, "started": time.monotonic(), "generation": generation, "restart_at": None,
+                "failures": failures}
 
     def _write_pids(self, slots: dict) -> None:
         if self.run_dir is not None:  # which process is which actor, for operators (and tests)
@@ -156,11 +164,13 @@ class ActorSupervisor:
                             if s["proc"].is_alive():  # SIGKILL: a stopped process ignores SIGTERM
                                 s["proc"].kill()
                                 s["proc"].join(timeout=5)
-                            s["restart_at"] = now + min(30.0, 2.0 ** min(s["generation"], 5))
+                            # Backoff doubles with failures in a row; a run of a minute resets it.
+                            s["failures"] = s["failures"] + 1 if now - s["started"] < STABLE_AFTER else 1
+                            s["restart_at"] = now + backoff_s(s["failures"])
                             log(f"actor {s['id']} {why}; restarting in {s['restart_at'] - now:.0f} s")
                     elif now >= s["restart_at"]:
                         self.restarts += 1
-                        slots[i] = self._start(i, s["generation"] + 1)
+                        slots[i] = self._start(i, s["generation"] + 1, s["failures"])
                         self._write_pids(slots)
                 if now - last_stats >= 1.0:
                     last_stats = now

@@ -100,8 +100,10 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
         run=run, run_config=run_config, sac_config=sac_cfg, run_dir=str(run_dir),
         budget_episodes=budget_episodes, budget_updates=budget_updates, budget_seconds=budget_seconds,
         zenoh_args={"listen": [listen]}, resume=resume, progress=progress, report_every=report_every,
-        checkpoint_every=checkpoint_every, threads=max(1, (os.cpu_count() or 2) - actors)))
-    (run_dir / "summary.json").unlink(missing_ok=True)
+        checkpoint_every=checkpoint_every, threads=max(1, (os.cpu_count() or 2) - actors),
+        error_file=str(run_dir / ".learner-error")))
+    for stale in ("summary.json", ".learner-error"):
+        (run_dir / stale).unlink(missing_ok=True)
     learner.start()
     try:
         sup = ActorSupervisor({"connect": [listen.replace("0.0.0.0", "127.0.0.1")]}, actors, run=run, id_prefix="actor",
@@ -113,12 +115,20 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
         finally:
             sup.close()
         learner.join(timeout=120)
+    except CBLError:
+        learner.join(timeout=10)
+        if learner.exitcode in (None, 0):
+            raise
+        # The learner failed first (the supervisor only saw it go): its reason is the one to give.
     finally:
         if learner.is_alive():
             learner.terminate()
             learner.join(timeout=10)
     if learner.exitcode != 0:
-        raise CBLError(f"the learner process failed (exit code {learner.exitcode}); its message is above")
+        err = run_dir / ".learner-error"
+        why = err.read_text().strip() if err.exists() else f"exit code {learner.exitcode}"
+        err.unlink(missing_ok=True)
+        raise CBLError(f"the learner failed: {why}")
     summary = json.loads((run_dir / "summary.json").read_text())
     summary["actors"] = actors
     plot_run(run_dir, f"{method} on {task}, {actors} actor{'' if actors == 1 else 's'}")
@@ -153,8 +163,9 @@ def plot_run(run_dir, title: str) -> None:
     plt.close(fig)
 
 
-def _learner_entry(threads: int, **kwargs) -> None:
-    """The learner child: one-line errors, exit code 2, like the CLI."""
+def _learner_entry(threads: int, error_file: str, **kwargs) -> None:
+    """The learner child. Its one-line reason for failing goes to `error_file`, and the
+    launcher reports it (so the user sees one line, not one per process)."""
     import torch
 
     from learner.training_loop import run_learner
@@ -162,8 +173,9 @@ def _learner_entry(threads: int, **kwargs) -> None:
     torch.set_num_threads(threads)
     try:
         run_learner(**kwargs)
-    except CBLError as e:
-        print(f"cbl learner: error: {e}", file=sys.stderr)
+    except Exception as e:  # noqa: BLE001 - the launcher turns it into the CLI's one line
+        msg = str(e) if isinstance(e, CBLError) else f"{e.__class__.__name__}: {e}"
+        Path(error_file).write_text(" ".join(msg.split()))
         sys.exit(2)
     except KeyboardInterrupt:
         sys.exit(130)

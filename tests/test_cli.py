@@ -118,3 +118,18 @@ def test_deploy_zenoh_configs_parse():
         cfg = zenoh_config(config_file=str(f), connect=["tcp/127.0.0.1:7447"])
         assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
     assert json.loads(zenoh_config(config_file=str(files[[f.stem for f in files].index("router")])).get_json("mode")) == "router"
+
+
+def test_learner_that_cannot_listen_gives_one_line(tmp_path):
+    """The port is taken: the learner child fails, and the user reads its reason once."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        rc, _, err = run_cli("train", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir",
+                             str(tmp_path / "r"), "--budget-seconds", "5", "--listen", f"tcp/127.0.0.1:{port}",
+                             "--json")
+    assert_one_line_error(rc, err)
+    assert "learner failed" in err and "Zenoh" in err

@@ -132,6 +132,12 @@ def test_faults_in_a_running_system(tmp_path):
     assert int(rows[-1]["actor_restarts"]) >= 2
 
 
+def test_restart_backoff():
+    from actors.supervisor import backoff_s
+
+    assert [backoff_s(n) for n in range(1, 8)] == [1, 2, 4, 8, 16, 30, 30]
+
+
 def _cbl(*args):
     return subprocess.Popen([sys.executable, "-m", "cbl", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
