@@ -52,8 +52,10 @@ def _sac_config(method: str) -> SACConfig:
     # Measured on CBL-CubePushSimple-v0: with SAC's usual actor rate (3e-4) the 35-dim actor
     # saturates within a few hundred updates, chasing the critic's extrapolation, and the
     # skill collapses. A slow actor (1e-5), updated every second critic step, holds on.
+    # mean_reg 0.1 (SACConfig): with it, sac-gmm-hap on the simple push evaluated at 50% and
+    # 85% (seeds 0, 1) against 35% and 70% without, same 1000-episode budget (README).
     return SACConfig(updates_per_transition=2.0, learning_starts=400, init_alpha=0.01,
-                     actor_lr=1e-5, policy_delay=2)
+                     actor_lr=1e-5, policy_delay=2, mean_reg=0.1)
 
 
 def run_episode(env, seed: int, act) -> dict:

@@ -15,9 +15,12 @@ I/O (every key expression and message: docs/wire-protocol.md):
 
 Rate limiter (the samples-per-insert idea of Reverb): an update samples `batch_size`
 transitions, and the learner runs updates only while
-updates * batch_size <= samples_per_insert * inserted. Faster actors therefore cannot
-starve it of work, and it never trains many times on data that is not there. Until
-`learning_starts` transitions have arrived it only collects.
+updates * batch_size <= samples_per_insert * (inserted - learning_starts). Faster actors
+therefore cannot starve it of work, and it never trains many times on data that is not
+there. Until `learning_starts` transitions have arrived it only collects; counting inserts
+from there (as `cbl train --local` does) avoids a burst of samples_per_insert x
+learning_starts updates on the first few hundred transitions (in a measured run the skill
+collapsed right after such a burst).
 
 Policy lag is the learner's version minus the version that acted. It is recorded for
 every incoming transition and reported as min / mean / max since the last report.
@@ -168,7 +171,8 @@ class Learner:
         c = self.config
         if self.replay.inserted < max(c.learning_starts, c.batch_size):
             return 0
-        budget = self.samples_per_insert * self.replay.inserted / c.batch_size
+        start = max(c.learning_starts, c.batch_size)
+        budget = self.samples_per_insert * (self.replay.inserted - start) / c.batch_size
         return max(0, int(budget) - self.sac.updates)
 
     def step(self, max_updates: int = 8) -> int:

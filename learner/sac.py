@@ -32,6 +32,10 @@ class SACConfig:
     learning_starts: int = 256  # transitions before the first update
     updates_per_transition: float = 1.0
     input_scale: float = 10.0  # observations are metres (~0.1): scaled to ~1 for the networks
+    # L2 penalty on the actor's pre-tanh mean, as the original SAC implementation had (1e-3
+    # on mean and log-std). Where tanh saturates, Q's gradient vanishes and nothing else
+    # pulls a saturated refinement back (README, "Skill refinement").
+    mean_reg: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -100,6 +104,8 @@ class SAC:
         a, logp, _ = self.actor.sample(obs)
         q_pi = torch.min(self.q1(obs, a), self.q2(obs, a))
         actor_loss = (alpha * logp - q_pi).mean()
+        if c.mean_reg:
+            actor_loss = actor_loss + 0.5 * c.mean_reg * self.actor(obs)[0].pow(2).sum(-1).mean()
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()

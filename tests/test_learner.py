@@ -76,16 +76,17 @@ def test_rate_limiter_status_and_lag(pair):
     learner.version = 4
     pub.put(_transitions(24, version=1))
     assert _wait(lambda: learner.ingest() or learner.replay.inserted == 32)
-    # samples per insert = 2 updates per transition: 32 * 2 = 64 updates, never more.
-    assert learner.updates_allowed() == 64
+    # samples per insert = 2 updates per transition, counted from learning_starts (16):
+    # (32 - 16) * 2 = 32 updates, never more.
+    assert learner.updates_allowed() == 32
     while learner.step(max_updates=50):
         pass
-    assert learner.sac.updates == 64 and learner.updates_allowed() == 0
-    assert learner.version == 4 + 6  # a broadcast every 10 updates
+    assert learner.sac.updates == 32 and learner.updates_allowed() == 0
+    assert learner.version == 4 + 3  # a broadcast every 10 updates
     lag = learner.policy_lag()
     assert lag == {"min": 0.0, "mean": (8 * 0 + 24 * 3) / 32, "max": 3.0}
     st = _get(peer, "status", kind="learner_status")
-    assert st["transitions"] == 32 and st["updates"] == 64 and st["version"] == 10
+    assert st["transitions"] == 32 and st["updates"] == 32 and st["version"] == 7
     assert st["policy_lag"]["max"] == 3.0 and st["rejected_messages"] == 0
 
 
