@@ -98,6 +98,15 @@ LISTEN_HELP = "Zenoh endpoint the learner listens on (default tcp/127.0.0.1:7447
 ZENOH_CONFIG_HELP = "a Zenoh JSON5 config file (deploy/zenoh/*.json5); the endpoint options override it"
 
 
+def _add_joiner(p) -> None:
+    """What a process joining a live run needs: cbl actors, cbl status."""
+    p.add_argument("--connect", type=_endpoint, default=None, metavar="ENDPOINT",
+                   help="the learner's or a router's endpoint (required unless --zenoh-config gives one)")
+    p.add_argument("--run", type=_key_part, default=None, help="run id (default: the only live run)")
+    p.add_argument("--zenoh-config", type=_existing_file, default=None, help=ZENOH_CONFIG_HELP)
+    p.add_argument("--json", action="store_true")
+
+
 def _add_budgets(p) -> None:
     p.add_argument("--budget-episodes", type=_positive_int, default=None, help="stop after this many episodes")
     p.add_argument("--budget-updates", type=_positive_int, default=None, help="stop after this many SAC updates")
@@ -223,16 +232,12 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Ask the learner at ENDPOINT for the run's configuration, start N "
                         "actor processes and restart any that exits or loses its liveliness token. "
                         "Stops when the learner stops the run, or on Ctrl-C.")
-    ac.add_argument("--connect", type=_endpoint, default=None,
-                    help="the learner's (or a router's) endpoint (required unless --zenoh-config gives one)")
+    _add_joiner(ac)
     ac.add_argument("--num", type=_positive_int, default=max(1, os.cpu_count() or 1),
                     help="actor processes (default: one per core)")
-    ac.add_argument("--run", type=_key_part, default=None, help="run id (default: the only live run)")
     ac.add_argument("--seed", type=_seed, default=None, help="seed of the IC streams (default from the pid)")
     ac.add_argument("--id-prefix", type=_key_part, default=None, help="actor id prefix (default HOST-PID-actor)")
     ac.add_argument("--wait", type=_positive_float, default=120.0, help="seconds to wait for the learner")
-    ac.add_argument("--zenoh-config", type=_existing_file, default=None, help=ZENOH_CONFIG_HELP)
-    ac.add_argument("--json", action="store_true")
     ac.set_defaults(func=cmd_actors)
     ro = sub.add_parser("router", help="a Zenoh router (Python session in router mode) for many hosts",
                         description="Learner and actors on several hosts can all connect to one router "
@@ -244,12 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
     st = sub.add_parser("status", help="a live run: actors, learner version, transitions, lag",
                         description="Live actors (from liveliness), learner version, transitions "
                         "received, rejected messages and policy lag of the run at ENDPOINT.")
-    st.add_argument("--connect", type=_endpoint, default=None,
-                    help="the learner's or a router's endpoint (required unless --zenoh-config gives one)")
-    st.add_argument("--run", type=_key_part, default=None, help="run id (default: the only live run)")
+    _add_joiner(st)
     st.add_argument("--timeout", type=_positive_float, default=3.0, help="seconds to wait for answers")
-    st.add_argument("--zenoh-config", type=_existing_file, default=None, help=ZENOH_CONFIG_HELP)
-    st.add_argument("--json", action="store_true")
     st.set_defaults(func=cmd_status)
 
     hap = sub.add_parser("hap", help="HAP roadmaps: build, inspect, plot, check coverage",

@@ -124,23 +124,22 @@ def query_status(zenoh_args: dict, run: str | None = None, timeout: float = 3.0)
     from cbl_core import wire
     from cbl_core.zenoh_session import open_session
 
-    from actors.supervisor import discover_runs
-
     session = open_session(**zenoh_args)
     try:
         time.sleep(0.3)  # let the links come up before asking
-        runs = [run] if run else discover_runs(session, timeout)
-        if not runs:
-            raise CBLError("no live cbl run (no learner liveliness token) via "
-                           + " ".join(zenoh_args.get("connect") or zenoh_args.get("listen") or ["the config"]))
-        if len(runs) > 1:
-            raise CBLError(f"several runs are live ({', '.join(runs)}); choose one with --run")
-        run = runs[0]
-        actors = sorted(str(r.ok.key_expr).rsplit("/", 1)[-1] for r in
-                        session.liveliness().get(wire.key(run, "alive", "actor", "*"), timeout=timeout)
-                        if r.ok is not None)
-        learner_alive = any(r.ok is not None for r in
-                            session.liveliness().get(wire.key(run, "alive", "learner"), timeout=timeout))
+        # One liveliness snapshot for runs, learner and actors, so they cannot disagree.
+        tokens = [str(r.ok.key_expr).split("/") for r in
+                  session.liveliness().get("cbl/*/alive/**", timeout=timeout) if r.ok is not None]
+        runs = sorted({t[1] for t in tokens if t[2:] == ["alive", "learner"]})
+        if run is None:
+            if not runs:
+                raise CBLError("no live cbl run (no learner liveliness token) via "
+                               + " ".join(zenoh_args.get("connect") or zenoh_args.get("listen") or ["the config"]))
+            if len(runs) > 1:
+                raise CBLError(f"several runs are live ({', '.join(runs)}); choose one with --run")
+            run = runs[0]
+        actors = sorted(t[4] for t in tokens if t[1] == run and len(t) == 5 and t[2:4] == ["alive", "actor"])
+        learner_alive = run in runs
         rejects = wire.RejectCounter()
         st = None
         for r in session.get(wire.key(run, "status"), timeout=timeout):

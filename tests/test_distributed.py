@@ -149,7 +149,7 @@ def test_roles_on_their_own_through_a_router(tmp_path):
     router = _cbl("router", "--listen", router_ep, "--seconds", "120")
     time.sleep(1.5)
     learner = _cbl("learner", "--task", TASK, "--method", "sac-gmm", "--run-dir", str(tmp_path / "lr"),
-                   "--listen", learner_ep, "--connect", router_ep, "--budget-seconds", "30", "--eval-episodes", "1",
+                   "--listen", learner_ep, "--connect", router_ep, "--budget-seconds", "45", "--eval-episodes", "1",
                    "--json")
     actors = _cbl("actors", "--connect", router_ep, "--num", "1", "--id-prefix", "hostA-actor", "--json")
     try:
@@ -161,7 +161,7 @@ def test_roles_on_their_own_through_a_router(tmp_path):
                                capture_output=True, text=True, timeout=60)
             if p.returncode == 0:
                 status = json.loads(p.stdout)
-                if status["transitions"] and status["live_actors"] == 1:
+                if status["transitions"] and status["live_actors"] == 1 and status["learner_alive"]:
                     break
         assert status is not None and status["run"] == "lr" and status["learner_alive"]
         assert status["actors"] == ["hostA-actor0"] and status["transitions"] > 0
