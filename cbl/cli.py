@@ -111,6 +111,8 @@ def _add_budgets(p) -> None:
     p.add_argument("--budget-episodes", type=_positive_int, default=None, help="stop after this many episodes")
     p.add_argument("--budget-updates", type=_positive_int, default=None, help="stop after this many SAC updates")
     p.add_argument("--budget-seconds", type=_positive_float, default=None, help="stop after this many seconds")
+    p.add_argument("--broadcast-every", type=_positive_int, default=50,
+                   help="SAC updates between weight broadcasts (default 50; fewer: less policy lag)")
     p.add_argument("--eval-episodes", type=_nonneg_int, default=20,
                    help="evaluation ICs at the end (default 20; 0 skips it, e.g. on a host without Vulkan)")
 

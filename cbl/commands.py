@@ -129,7 +129,7 @@ def _train_distributed(args) -> int:
     res = train_distributed(args.task, args.method, args.actors or default_actors(), args.run_dir,
                             args.budget_episodes, args.budget_updates, args.budget_seconds,
                             listen=args.listen, seed=args.seed, progress=not args.json,
-                            resume=bool(args.resume))
+                            resume=bool(args.resume), broadcast_every=args.broadcast_every)
     if args.eval_episodes:
         res["evaluation"] = evaluate(res["task"], res["method"], res["checkpoint"], args.eval_episodes, args.seed)
     print_training_result(res, args.json)

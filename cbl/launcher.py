@@ -82,7 +82,7 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
                       budget_updates: int | None = None, budget_seconds: float | None = None,
                       listen: str = DEFAULT_LISTEN, seed: int = 0, run: str | None = None,
                       progress: bool = True, report_every: float = 2.0, checkpoint_every: float = 180.0,
-                      resume: bool = False) -> dict:
+                      resume: bool = False, broadcast_every: int = 50) -> dict:
     from actors.supervisor import ActorSupervisor
 
     if actors < 1:
@@ -100,7 +100,7 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
         run=run, run_config=run_config, sac_config=sac_cfg, run_dir=str(run_dir),
         budget_episodes=budget_episodes, budget_updates=budget_updates, budget_seconds=budget_seconds,
         zenoh_args={"listen": [listen]}, resume=resume, progress=progress, report_every=report_every,
-        checkpoint_every=checkpoint_every, threads=max(1, (os.cpu_count() or 2) - actors),
+        checkpoint_every=checkpoint_every, broadcast_every=broadcast_every, threads=max(1, (os.cpu_count() or 2) - actors),
         error_file=str(run_dir / ".learner-error")))
     for stale in ("summary.json", ".learner-error"):
         (run_dir / stale).unlink(missing_ok=True)

@@ -67,7 +67,7 @@ def cmd_learner(args) -> int:
               file=sys.stderr)
     res = run_learner(run, run_config, sac_cfg, args.run_dir, args.budget_episodes, args.budget_updates,
                       args.budget_seconds, zenoh_args=zargs, resume=bool(args.resume),
-                      progress=not args.json)
+                      progress=not args.json, broadcast_every=args.broadcast_every)
     plot_run(args.run_dir, f"{res['method']} on {res['task']}")
     if args.eval_episodes:
         res["evaluation"] = evaluate(res["task"], res["method"], res["checkpoint"], args.eval_episodes, args.seed)

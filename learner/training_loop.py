@@ -63,7 +63,8 @@ def check_budgets(budget_episodes, budget_updates, budget_seconds) -> None:
 def run_learner(run: str, run_config: dict, sac_config: SACConfig, run_dir, budget_episodes: int | None = None,
                 budget_updates: int | None = None, budget_seconds: float | None = None,
                 zenoh_args: dict | None = None, resume: bool = False,
-                progress: bool = True, report_every: float = 2.0, checkpoint_every: float = 180.0) -> dict:
+                progress: bool = True, report_every: float = 2.0, checkpoint_every: float = 180.0,
+                broadcast_every: int = 50) -> dict:
     from tqdm import tqdm
 
     check_budgets(budget_episodes, budget_updates, budget_seconds)
@@ -75,7 +76,7 @@ def run_learner(run: str, run_config: dict, sac_config: SACConfig, run_dir, budg
         data = load_checkpoint(run_dir / "policy.pt", task=task, method=method)
         if "replay" not in data:
             raise CBLError(f"{run_dir / 'policy.pt'} holds no replay buffer to resume from")
-    learner = Learner(run, run_config, sac_config, zenoh_args or {}, seed=seed)
+    learner = Learner(run, run_config, sac_config, zenoh_args or {}, broadcast_every=broadcast_every, seed=seed)
     seconds_before = 0.0
     if data is not None:
         learner.sac.load_state_dict(data["sac"])

@@ -60,6 +60,8 @@ def test_ik_unreachable_is_empty_list(capsys):
      "5", "--run", "a/b"],
     ["learner", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir", "r", "--budget-seconds",
      "5", "--zenoh-config", "missing.json5"],
+    ["train", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir", "r", "--budget-seconds", "9",
+     "--broadcast-every", "0"],
     ["actors", "--connect", "foo"],
     ["actors", "--connect", "tcp/127.0.0.1:9", "--num", "0"],
     ["actors", "--connect", "tcp/127.0.0.1:9", "--wait", "2"],  # nobody answers
