@@ -98,20 +98,37 @@ def cmd_bench_sim(args) -> int:
 
 
 # ----------------------------------------------------------------------------- learning
-def cmd_train(args) -> int:
+def resolve_run_args(args):
+    """--resume RUN_DIR fills --task, --method and --run-dir from its checkpoint (returned,
+    else None); then all three must be there. For cbl train and cbl learner."""
+    checkpoint = None
     if args.resume:
-        if args.local:
-            raise CBLError("--resume continues a distributed run; it does not combine with --local")
-        from learner.checkpoint import load_checkpoint
-        from pathlib import Path
+        from .launcher import resume_checkpoint
 
-        data = load_checkpoint(Path(args.resume) / "policy.pt")
-        args.task, args.method, args.run_dir = data["task"], data["method"], args.resume
+        checkpoint = resume_checkpoint(args.resume)
+        args.task, args.method, args.run_dir = checkpoint["task"], checkpoint["method"], args.resume
     missing = [n for n in ("task", "method", "run_dir") if getattr(args, n) is None]
     if missing:
         raise CBLError("missing " + ", ".join("--" + n.replace("_", "-") for n in missing))
+    return checkpoint
+
+
+def finish_distributed(res: dict, args) -> int:
+    """Evaluate (unless --eval-episodes 0) and print the end of a distributed run."""
+    from .local_training import evaluate
+
+    if args.eval_episodes:
+        res["evaluation"] = evaluate(res["task"], res["method"], res["checkpoint"], args.eval_episodes, args.seed)
+    print_training_result(res, args.json)
+    return 0
+
+
+def cmd_train(args) -> int:
+    if args.resume and args.local:
+        raise CBLError("--resume continues a distributed run; it does not combine with --local")
+    checkpoint = resolve_run_args(args)
     if not args.local:
-        return _train_distributed(args)
+        return _train_distributed(args, checkpoint)
     from .local_training import train_local
 
     res = train_local(args.task, args.method, args.episodes, args.seed, args.run_dir,
@@ -122,18 +139,15 @@ def cmd_train(args) -> int:
     return 0
 
 
-def _train_distributed(args) -> int:
+def _train_distributed(args, checkpoint) -> int:
     from .launcher import default_actors, train_distributed
-    from .local_training import evaluate
 
     res = train_distributed(args.task, args.method, args.actors or default_actors(), args.run_dir,
                             args.budget_episodes, args.budget_updates, args.budget_seconds,
                             listen=args.listen, seed=args.seed, progress=not args.json,
-                            resume=bool(args.resume), broadcast_every=args.broadcast_every)
-    if args.eval_episodes:
-        res["evaluation"] = evaluate(res["task"], res["method"], res["checkpoint"], args.eval_episodes, args.seed)
-    print_training_result(res, args.json)
-    return 0
+                            resume=bool(args.resume), broadcast_every=args.broadcast_every,
+                            checkpoint=checkpoint)
+    return finish_distributed(res, args)
 
 
 def print_training_result(res: dict, as_json: bool) -> None:

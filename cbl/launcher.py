@@ -82,14 +82,17 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
                       budget_updates: int | None = None, budget_seconds: float | None = None,
                       listen: str = DEFAULT_LISTEN, seed: int = 0, run: str | None = None,
                       progress: bool = True, report_every: float = 2.0, checkpoint_every: float = 180.0,
-                      resume: bool = False, broadcast_every: int = 50) -> dict:
+                      resume: bool = False, broadcast_every: int = 50, checkpoint: dict | None = None) -> dict:
     from actors.supervisor import ActorSupervisor
 
     if actors < 1:
         raise CBLError(f"--actors must be at least 1, got {actors}")
     check_budgets(budget_episodes, budget_updates, budget_seconds)
     run_dir = Path(run_dir)
-    checkpoint = resume_checkpoint(run_dir) if resume else None
+    if not resume:
+        checkpoint = None
+    elif checkpoint is None:  # the CLI passes the one it already read
+        checkpoint = resume_checkpoint(run_dir)
     if checkpoint is not None:
         task, method, seed = checkpoint["task"], checkpoint["method"], int(checkpoint.get("seed", seed))
     run_config, sac_cfg = make_run_config(task, method, seed, progress, checkpoint)

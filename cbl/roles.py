@@ -43,18 +43,11 @@ def _stop_on_sigterm() -> None:
 def cmd_learner(args) -> int:
     from learner.training_loop import check_budgets, run_learner
 
-    from .commands import print_training_result
-    from .launcher import DEFAULT_LISTEN, make_run_config, plot_run, resume_checkpoint, run_id_for
-    from .local_training import evaluate
+    from .commands import finish_distributed, resolve_run_args
+    from .launcher import DEFAULT_LISTEN, make_run_config, plot_run, run_id_for
 
     check_budgets(args.budget_episodes, args.budget_updates, args.budget_seconds)
-    checkpoint = None
-    if args.resume:
-        checkpoint = resume_checkpoint(args.resume)
-        args.task, args.method, args.run_dir = checkpoint["task"], checkpoint["method"], args.resume
-    missing = [n for n in ("task", "method", "run_dir") if getattr(args, n) is None]
-    if missing:
-        raise CBLError("missing " + ", ".join("--" + n.replace("_", "-") for n in missing))
+    checkpoint = resolve_run_args(args)
     run_config, sac_cfg = make_run_config(args.task, args.method, args.seed, not args.json, checkpoint)
     run = args.run or run_id_for(args.run_dir)
     zargs = _zenoh_args(args, DEFAULT_LISTEN)
@@ -69,10 +62,7 @@ def cmd_learner(args) -> int:
                       args.budget_seconds, zenoh_args=zargs, resume=bool(args.resume),
                       progress=not args.json, broadcast_every=args.broadcast_every)
     plot_run(args.run_dir, f"{res['method']} on {res['task']}")
-    if args.eval_episodes:
-        res["evaluation"] = evaluate(res["task"], res["method"], res["checkpoint"], args.eval_episodes, args.seed)
-    print_training_result(res, args.json)
-    return 0
+    return finish_distributed(res, args)
 
 
 # ----------------------------------------------------------------------------- actors
