@@ -36,17 +36,20 @@ class SACConfig:
     # on mean and log-std). Where tanh saturates, Q's gradient vanishes and nothing else
     # pulls a saturated refinement back (README, "Skill refinement").
     mean_reg: float = 0.0
+    critic_layer_norm: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 class QNetwork(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int, input_scale: float = 1.0):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, input_scale: float = 1.0,
+                 layer_norm: bool = False):
         super().__init__()
         self.input_scale = input_scale
-        self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+        def block(n_in):  # LayerNorm only where asked: plain critics keep their state-dict keys
+            return [nn.Linear(n_in, hidden)] + ([nn.LayerNorm(hidden)] if layer_norm else []) + [nn.ReLU()]
+        self.net = nn.Sequential(*block(obs_dim + act_dim), *block(hidden), nn.Linear(hidden, 1))
 
     def forward(self, obs, act):
         return self.net(torch.cat([obs * self.input_scale, act], -1)).squeeze(-1)
@@ -60,8 +63,8 @@ class SAC:
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         torch.manual_seed(seed)
         self.actor = TanhGaussianPolicy(obs_dim, act_dim, c.hidden, c.input_scale).to(self.device)
-        self.q1, self.q2 = (QNetwork(obs_dim, act_dim, c.hidden, c.input_scale).to(self.device) for _ in range(2))
-        self.q1_target, self.q2_target = (QNetwork(obs_dim, act_dim, c.hidden, c.input_scale).to(self.device)
+        self.q1, self.q2 = (QNetwork(obs_dim, act_dim, c.hidden, c.input_scale, c.critic_layer_norm).to(self.device) for _ in range(2))
+        self.q1_target, self.q2_target = (QNetwork(obs_dim, act_dim, c.hidden, c.input_scale, c.critic_layer_norm).to(self.device)
                                           for _ in range(2))
         self.q1_target.load_state_dict(self.q1.state_dict())
         self.q2_target.load_state_dict(self.q2.state_dict())
