@@ -54,8 +54,12 @@ def _sac_config(method: str) -> SACConfig:
     # skill collapses. A slow actor (1e-5), updated every second critic step, holds on.
     # mean_reg 0.1 (SACConfig): with it, sac-gmm-hap on the simple push evaluated at 50% and
     # 85% (seeds 0, 1) against 35% and 70% without, same 1000-episode budget (README).
+    # LayerNorm critics (as in RLPD, Ball et al. 2023) bound the critic's extrapolation to
+    # unseen Δθ: over episodes 500-1000 the training success of seeds 0 and 2 never fell
+    # below 30%, against 14% and 8% without (README, "Skill refinement"). A faster actor
+    # (3e-5) was worse (19% and 24% mean training success against 56% and 27%).
     return SACConfig(updates_per_transition=2.0, learning_starts=400, init_alpha=0.01,
-                     actor_lr=1e-5, policy_delay=2, mean_reg=0.1)
+                     actor_lr=1e-5, policy_delay=2, mean_reg=0.1, critic_layer_norm=True)
 
 
 def run_episode(env, seed: int, act) -> dict:
