@@ -152,6 +152,9 @@ def test_episode_lasts_nu_batches_with_zero_action(skill_env):
         n += 1
         done = term or trunc
     assert n == skill_env.config.batches or info["success"]
+    # The skill's end is terminal (paper eq. 2 sums over the nu batches), never a truncation
+    # that SAC would bootstrap past.
+    assert term and not trunc
 
 
 def test_episode_ends_on_collision(skill_env):
