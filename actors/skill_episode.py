@@ -167,11 +167,10 @@ class SkillRefinementEnv(gym.Env):
         reward += cfg.success_reward * info["success"] - cfg.collision_penalty * info["collision"]
         # The skill's last batch is a terminal state of this MDP, not a time limit: the
         # paper's objective (eq. 2) sums over the nu batches only, and after the last one
-        # the trajectory is over. Marked as a truncation (as it once
-        # was), SAC bootstrapped past it, so an episode that merely ran out was worth about
-        # r / (1 - gamma) = 100 x its dense reward, more than a success; in our runs the
-        # policy then learned to park the tool away from the cube and avoid every
-        # termination (README, "Skill refinement").
+        # the trajectory is over. Marked as a truncation (as it once was), SAC bootstrapped
+        # past it, so an episode that merely ran out was worth about r / (1 - gamma) = 100 x
+        # its dense reward, more than a success; in our runs the policy then learned to park
+        # the tool away from the cube and avoid every termination (README, "Skill refinement").
         terminated = info["success"] or info["collision"] or self.batch >= cfg.batches
         truncated = False
         self._last = self._obs(ms_info)

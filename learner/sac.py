@@ -1,7 +1,8 @@
 """Soft actor-critic in plain torch, readable top to bottom (CleanRL style).
 
-Tanh-Gaussian actor (cbl_core.policy), twin Q networks with Polyak-averaged targets, and
-an entropy temperature tuned automatically towards a target entropy of -|A|.
+Tanh-Gaussian actor (cbl_core.policy), twin Q networks (optionally with LayerNorm) with
+Polyak-averaged targets, and an entropy temperature tuned automatically towards a target
+entropy of -|A|.
 Hyper-parameters and their sources are in `SACConfig`.
 """
 from __future__ import annotations
@@ -36,6 +37,8 @@ class SACConfig:
     # on mean and log-std). Where tanh saturates, Q's gradient vanishes and nothing else
     # pulls a saturated refinement back (README, "Skill refinement").
     mean_reg: float = 0.0
+    # LayerNorm after each hidden layer of the critics (RLPD, Ball et al. 2023): it bounds
+    # Q's extrapolation to actions the replay never saw. Off by default, on for SAC-GMM.
     critic_layer_norm: bool = False
 
     def to_dict(self) -> dict:
@@ -63,9 +66,9 @@ class SAC:
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         torch.manual_seed(seed)
         self.actor = TanhGaussianPolicy(obs_dim, act_dim, c.hidden, c.input_scale).to(self.device)
-        self.q1, self.q2 = (QNetwork(obs_dim, act_dim, c.hidden, c.input_scale, c.critic_layer_norm).to(self.device) for _ in range(2))
-        self.q1_target, self.q2_target = (QNetwork(obs_dim, act_dim, c.hidden, c.input_scale, c.critic_layer_norm).to(self.device)
-                                          for _ in range(2))
+        def critic():
+            return QNetwork(obs_dim, act_dim, c.hidden, c.input_scale, c.critic_layer_norm).to(self.device)
+        self.q1, self.q2, self.q1_target, self.q2_target = critic(), critic(), critic(), critic()
         self.q1_target.load_state_dict(self.q1.state_dict())
         self.q2_target.load_state_dict(self.q2.state_dict())
         self.log_alpha = torch.tensor(np.log(c.init_alpha), device=self.device, requires_grad=True)
