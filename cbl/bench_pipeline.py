@@ -5,7 +5,8 @@
    Δθ, nothing sent) in a process of its own. The two run at the same time, one per core,
    over the same window, so the shared machine's drift hits both alike. Target: ≥ 0.95x.
 2. Scaling: control steps/s and transitions/s with 1 and with 2 actor processes.
-3. Learner: SAC updates/s at batch 256 on a filled replay buffer.
+3. Learner: SAC updates/s at batch 256 on a filled replay buffer, with the method's SAC
+   settings (as the run's learner has them).
 4. Weight broadcast latency: publish-to-decode time of broadcasts (every 0.5 s) to 2
    actors; each actor reports the mean over the broadcasts it received.
 5. Peak memory (VmHWM) of each actor process and of this process, which hosts the learner.
@@ -118,12 +119,14 @@ class _Actors:
         return mem
 
 
-def _updates_per_s(obs_dim: int, act_dim: int, batch: int = 256, updates: int = 200) -> float:
-    from learner.replay import ReplayBuffer
-    from learner.sac import SAC, SACConfig
+def _updates_per_s(obs_dim: int, act_dim: int, sac_cfg, batch: int = 256, updates: int = 200) -> float:
+    """SAC updates/s of the run's own learner settings (critics, policy delay) at `batch`."""
+    from dataclasses import replace
 
-    cfg = SACConfig(batch_size=batch)
-    sac = SAC(obs_dim, act_dim, cfg, seed=0)
+    from learner.replay import ReplayBuffer
+    from learner.sac import SAC
+
+    sac = SAC(obs_dim, act_dim, replace(sac_cfg, batch_size=batch), seed=0)
     rb = ReplayBuffer(20_000, obs_dim, act_dim, seed=0)
     rng = np.random.default_rng(0)
     n = 10_000
@@ -178,7 +181,7 @@ def bench_pipeline(task: str, method: str, seconds: float = 15.0, progress: bool
         learner.close()
     say("[4/4] learner updates at batch 256 ...")
     spec = run_config["policy_spec"]
-    ups = _updates_per_s(spec["obs_dim"], spec["act_dim"])
+    ups = _updates_per_s(spec["obs_dim"], spec["act_dim"], sac_cfg)
     return {"task": task, "method": method, "seconds": seconds, "bare_steps_per_s": side["bare_steps_per_s"],
             "actor_steps_per_s": side["steps_per_s"],
             "actor_overhead_ratio": side["steps_per_s"] / side["bare_steps_per_s"],

@@ -316,8 +316,6 @@ def cmd_bench_hap(args) -> int:
     return 0
 
 
-
-
 def cmd_bench_pipeline(args) -> int:
     from .bench_pipeline import bench_pipeline
 

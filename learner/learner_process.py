@@ -169,9 +169,9 @@ class Learner:
 
     def updates_allowed(self) -> int:
         c = self.config
-        if self.replay.inserted < max(c.learning_starts, c.batch_size):
-            return 0
         start = max(c.learning_starts, c.batch_size)
+        if self.replay.inserted < start:
+            return 0
         budget = self.samples_per_insert * (self.replay.inserted - start) / c.batch_size
         return max(0, int(budget) - self.sac.updates)
 
