@@ -62,21 +62,15 @@ def _validate(env, policy, seed_stream, episodes: int) -> int:
     from dataclasses import replace
 
     from .envs import validation_ic_seed
+    from .episode_rollout import run_episode
 
     train_cfg = env.config
     env.config = replace(train_cfg, obs_noise_std=0.0)
-    successes = 0
     try:
-        for i in range(episodes):
-            obs, _ = env.reset(seed=validation_ic_seed(seed_stream, i))
-            done, info = False, {}
-            while not done:
-                obs, _, term, trunc, info = env.step(policy.act(obs, deterministic=True))
-                done = term or trunc
-            successes += int(bool(info.get("success")))
+        return sum(run_episode(env, validation_ic_seed(seed_stream, i), lambda o: policy.act(o, deterministic=True))
+                   ["success"] for i in range(episodes))
     finally:
         env.config = train_cfg
-    return successes
 
 
 def actor_main(run: str, actor_id: str, zenoh_args: dict, seed: int, run_config: dict,

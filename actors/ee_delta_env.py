@@ -3,9 +3,13 @@ control step, observing the end-effector position, x_o and x_g (paper section V-
 
 Action a in [-1, 1]^6: the tool0 target moves by a[:3] * POSITION_STEP (m) and turns by
 a[3:] * ROTATION_STEP (rad, a rotation vector in the base frame) per control step,
-tracked through the closed-form IK. Observation (9,): tool0 position, x_o, x_g.
+tracked through the closed-form IK. Observation (10,): tool0 position, x_o, x_g and the
+fraction of the horizon left (times 0.1, the metre scale of the rest).
 Reward per step: ManiSkill's normalised dense reward, plus `success_reward` on success and
-minus `collision_penalty` on collision. The episode lasts the skill's N x nu steps.
+minus `collision_penalty` on collision. The episode lasts the skill's N x nu steps, and
+its end is terminal, as the skill episode's is (paper eq. 2 sums over a finite horizon):
+SAC does not bootstrap past it, and the time left in s keeps the state Markov (Pardo et
+al. 2018, "Time limits in reinforcement learning").
 """
 from __future__ import annotations
 
@@ -20,22 +24,24 @@ from .skill_episode import EpisodeConfig
 
 POSITION_STEP = 0.01
 ROTATION_STEP = 0.05
+OBS_DIM, ACT_DIM = 10, 6
 
 
 class EEDeltaEnv(gym.Env):
     def __init__(self, task: str, config: EpisodeConfig, env=None):
         self.task, self.config = task, config
         self.env = env or make_env(task, control_mode="pd_joint_pos", obs_mode="none")
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (9,), np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)
         self.max_steps = config.batch_steps * config.batches
         self._noise = np.random.default_rng(0)
 
     def _obs(self, info) -> np.ndarray:
         xo, xg = info["x_o"][0].cpu().numpy(), info["x_g"][0].cpu().numpy()
-        s = np.concatenate([self._pose[:3], xo, xg]).astype(np.float64)
+        left = 0.1 * (1.0 - self.steps / self.max_steps)
+        s = np.concatenate([self._pose[:3], xo, xg, [left]]).astype(np.float64)
         if self.config.obs_noise_std > 0:
-            s[3:] += self._noise.normal(0.0, self.config.obs_noise_std, size=6)
+            s[3:9] += self._noise.normal(0.0, self.config.obs_noise_std, size=6)
         return s.astype(np.float32)
 
     def reset(self, *, seed=None, options=None):
@@ -59,9 +65,8 @@ class EEDeltaEnv(gym.Env):
         self.steps += 1
         success, collision = bool(info["success"]), bool(info["collision"])
         reward = float(r) + self.config.success_reward * success - self.config.collision_penalty * collision
-        terminated = success or collision
-        truncated = not terminated and self.steps >= self.max_steps
-        return self._obs(info), reward, terminated, truncated, {
+        terminated = success or collision or self.steps >= self.max_steps
+        return self._obs(info), reward, terminated, False, {
             "success": success, "collision": collision, "violation": False}
 
     def close(self):

@@ -53,6 +53,10 @@ class EpisodeConfig:
     collision_penalty: float = 2.0
     violation_penalty: float = 2.0
     action_penalty: float = 0.0  # times mean(a^2): keeps refinements near the demonstrations
+    # s also holds the episode's progress: the batch index over nu and the accumulated delta
+    # theta (each entry over its bound), both times 0.1 to sit on the metre scale of x_o and
+    # x_g. Without them the value of s depends on what s does not show.
+    progress_obs: bool = False
     delta: DeltaThetaConfig = None
 
     def __post_init__(self):
@@ -109,7 +113,8 @@ class SkillRefinementEnv(gym.Env):
         self.refinement = ThetaRefinement(model, self.config.delta)
         n = self.config.batch_steps * self.config.batches
         self._phases = np.linspace(0.0, 1.0, n)
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (6,), np.float32)
+        obs_dim = 6 + (1 + self.refinement.action_dim if self.config.progress_obs else 0)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.refinement.action_dim,), np.float32)
         self.render_mode = render_mode
 
@@ -118,6 +123,9 @@ class SkillRefinementEnv(gym.Env):
         s = np.concatenate([info["x_o"][0].cpu().numpy(), info["x_g"][0].cpu().numpy()]).astype(np.float64)
         if self.config.obs_noise_std > 0:
             s = s + self._noise.normal(0.0, self.config.obs_noise_std, size=6)
+        if self.config.progress_obs:
+            s = np.concatenate([s, [0.1 * self.batch / self.config.batches],
+                                0.1 * self.refinement.progress()])
         return s.astype(np.float32)
 
     def _qpos(self) -> np.ndarray:

@@ -13,7 +13,7 @@ import sys
 from cbl_core.errors import CBLError
 
 from .roles import cmd_actors, cmd_learner, cmd_router, cmd_status
-from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_hap_build,
+from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_refine, cmd_hap_build,
                        cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
                        cmd_ur5_fk, cmd_ur5_ik, cmd_ur5_urdf)
 
@@ -214,6 +214,21 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=_seed, default=0)
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=cmd_eval)
+    rf = sub.add_parser("refine", help="few-shot refinement of a policy on one IC (paper section IV-C)",
+                        description="Refines the checkpoint's policy on the IC of --ic-seed for --episodes "
+                        "refinement episodes (each: a few stochastic rollouts in simulation, SAC updates, then "
+                        "one deterministic execution whose success is reported). Prints task, ic_seed, "
+                        "episodes, success_by_episode, first_success (1-based, or null) and seconds. "
+                        "Without --checkpoint it starts from an untrained policy: the GMM.")
+    rf.add_argument("--task", type=_task, required=True, help=" | ".join(TASKS))
+    rf.add_argument("--checkpoint", default=None, help="policy.pt of a sac-gmm method (default: none, the GMM)")
+    rf.add_argument("--method", type=_method, default="sac-gmm-hap",
+                    help="the method to refine without --checkpoint (default sac-gmm-hap)")
+    rf.add_argument("--ic-seed", type=_seed, required=True, help="the IC to adapt to (as env.reset(seed=...))")
+    rf.add_argument("--episodes", type=_positive_int, default=5, help="refinement episodes (default 5)")
+    rf.add_argument("--seed", type=_seed, default=0, help="seed of the refinement's own randomness")
+    rf.add_argument("--json", action="store_true")
+    rf.set_defaults(func=cmd_refine)
 
     ln = sub.add_parser("learner", help="the learner role alone (actors join it from other hosts)",
                         description="Serve a run: SAC updates on what the actors publish, weights "

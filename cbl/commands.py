@@ -174,6 +174,16 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def cmd_refine(args) -> int:
+    from .few_shot import refine
+
+    res = refine(args.task, args.checkpoint, args.ic_seed, args.episodes, method=args.method, seed=args.seed)
+    marks = "".join("+" if ok else "-" for ok in res["success_by_episode"])
+    _print(res, args.json, f"refined on IC {res['ic_seed']} of {res['task']}: {marks} "
+           f"(first success: {res['first_success'] or 'none'}) in {res['seconds']:.1f} s")
+    return 0
+
+
 # ----------------------------------------------------------------------------- hap
 class _StageBars:
     """One tqdm bar per build stage, fed by hap's progress callback."""

@@ -19,15 +19,16 @@ import re
 import sys
 from pathlib import Path
 
+from actors.ee_delta_env import ACT_DIM as EE_ACT_DIM, OBS_DIM as EE_OBS_DIM
 from actors.envs import check_seed, check_task
 from actors.methods import LEARNING, check_method, constraint_for
 from actors.skill_episode import default_config
 from actors.skills import base_skill_model
 from cbl_core.errors import CBLError
+from learner.configs import sac_config
 from learner.learner_process import policy_spec
 from learner.training_loop import check_budgets
 
-from .local_training import _sac_config
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 VALIDATION = {"every": 50, "episodes": 20}  # per validating actor; local training: 20 ICs / 100 episodes
@@ -57,8 +58,8 @@ def make_run_config(task: str, method: str, seed: int, progress: bool = True, ch
     else:
         skill_model = base_skill_model(task, progress=progress).to_dict()
         episode_config = default_config(task, training=True).to_dict()
-        sac_cfg = _sac_config(method)
-    obs_dim, act_dim = (9, 6) if method == "sac" else (6, _theta_dim(skill_model))
+        sac_cfg = sac_config(method)
+    obs_dim, act_dim = (EE_OBS_DIM, EE_ACT_DIM) if method == "sac" else (6, _theta_dim(skill_model))
     cfg = {"task": task, "method": method, "seed": seed, "skill_model": skill_model,
            "episode_config": episode_config, "policy_spec": policy_spec(obs_dim, act_dim, sac_cfg),
            "validation": dict(VALIDATION)}

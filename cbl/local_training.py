@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from actors.episode_rollout import run_episode
 from actors.envs import check_seed, check_task, eval_ic_seed, train_ic_seed, validation_ic_seed
 from actors.methods import LEARNING, check_method, constraint_for, make_method_env
 from actors.skill_episode import EpisodeConfig, default_config
@@ -37,42 +38,13 @@ from cbl_core.atomic import atomic_write_text
 from cbl_core.errors import CBLError
 from cbl_core.skill_model import SkillModel
 from learner.checkpoint import load_checkpoint, save_checkpoint
+from learner.configs import sac_config as method_sac_config
 from learner.replay import ReplayBuffer
 from learner.sac import SAC, SACConfig
 
 METRIC_FIELDS = ["episodes", "transitions", "updates", "success_rate", "collision_rate",
                  "violation_rate", "mean_return", "alpha", "validation_success", "seconds"]
 WINDOW = 50  # episodes in the moving averages of metrics.csv
-
-
-def _sac_config(method: str) -> SACConfig:
-    if method == "sac":
-        # One transition per control step: far more data, so fewer updates per transition.
-        return SACConfig(updates_per_transition=0.25, learning_starts=1000)
-    # Measured on CBL-CubePushSimple-v0: with SAC's usual actor rate (3e-4) the 35-dim actor
-    # saturates within a few hundred updates, chasing the critic's extrapolation, and the
-    # skill collapses. A slow actor (1e-5), updated every second critic step, holds on.
-    # mean_reg 0.1 (SACConfig): with it, sac-gmm-hap on the simple push evaluated at 50% and
-    # 85% (seeds 0, 1) against 35% and 70% without, same 1000-episode budget (README).
-    # LayerNorm critics (as in RLPD, Ball et al. 2023) bound the critic's extrapolation to
-    # unseen Δθ: over episodes 500-1000 the training success of seeds 0 and 2 never fell
-    # below 30%, against 14% and 8% without (README, "Skill refinement"). A faster actor
-    # (3e-5) was worse (19% and 24% mean training success against 56% and 27%).
-    return SACConfig(updates_per_transition=2.0, learning_starts=400, init_alpha=0.01,
-                     actor_lr=1e-5, policy_delay=2, mean_reg=0.1, critic_layer_norm=True)
-
-
-def run_episode(env, seed: int, act) -> dict:
-    obs, _ = env.reset(seed=seed)
-    ret, done, info, transitions = 0.0, False, {}, []
-    while not done:
-        a = act(obs)
-        nxt, r, term, trunc, info = env.step(a)
-        transitions.append((obs, a, r, nxt, float(term)))
-        ret += r
-        obs, done = nxt, term or trunc
-    return {"return": ret, "success": bool(info.get("success")), "collision": bool(info.get("collision")),
-            "violation": bool(info.get("violation")), "transitions": transitions}
 
 
 def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progress: bool = True,
@@ -90,7 +62,7 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
     cfg = episode_config or default_config(task, training=True)
     constraint = constraint_for(task, method)
     env = make_method_env(task, method, model, cfg, constraint)
-    sac_cfg = sac_config or _sac_config(method)
+    sac_cfg = sac_config or method_sac_config(method)
     learning = method in LEARNING
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     sac = SAC(obs_dim, act_dim, sac_cfg, seed=seed) if learning else None

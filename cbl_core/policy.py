@@ -14,7 +14,8 @@ INIT_STD = 0.1
 
 
 class TanhGaussianPolicy(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, input_scale: float = 1.0):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, input_scale: float = 1.0,
+                 init_std: float = INIT_STD):
         super().__init__()
         self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, hidden
         self.input_scale = float(input_scale)  # fixed, part of the architecture
@@ -22,13 +23,13 @@ class TanhGaussianPolicy(nn.Module):
                                    nn.Linear(hidden, hidden), nn.ReLU())
         self.mean = nn.Linear(hidden, act_dim)
         self.log_std = nn.Linear(hidden, act_dim)
-        # Start as "change nothing, a little noise": zero mean and std about INIT_STD. A
+        # Start as "change nothing, a little noise": zero mean and std about init_std. A
         # refinement policy acts cumulatively on the skill, and a random initial mean
         # drifts the whole trajectory (into the table) before learning has begun.
         nn.init.zeros_(self.mean.weight)
         nn.init.zeros_(self.mean.bias)
         nn.init.zeros_(self.log_std.weight)
-        u = (np.log(INIT_STD) - LOG_STD_MIN) / (0.5 * (LOG_STD_MAX - LOG_STD_MIN)) - 1
+        u = (np.log(init_std) - LOG_STD_MIN) / (0.5 * (LOG_STD_MAX - LOG_STD_MIN)) - 1
         nn.init.constant_(self.log_std.bias, float(np.arctanh(np.clip(u, -0.99, 0.99))))
 
     def forward(self, obs: torch.Tensor):

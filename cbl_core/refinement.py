@@ -1,13 +1,19 @@
 """Applying the refinement policy's action to theta: scaling, bounds, accumulation.
 
 The action a in [-1, 1]^(7K) has theta's layout: K prior changes, then K x 6 pose-mean
-changes (x, y, z in m, then the relative rotation vector in rad). One decision moves
-- priors by a * prior_step; they are then clipped at prior_floor and renormalised;
-- position means by a * position_step, and rotation means by a * rotation_step.
-The changes accumulate over an episode's decisions, but no mean strays more than
-position_bound / rotation_bound from the base model. theta resets to the base model at
-every episode start. Covariances never change. The steps follow SAC-GMM's public
-settings: mean changes of 0.01 to 0.1 of the data scale, prior changes 0 to 0.15.
+changes (x, y, z in m, then the relative rotation vector in rad). One decision moves the
+priors by a * prior_step; they are then clipped at prior_floor and renormalised. It moves
+the pose means by a times a step per component and axis:
+- `mean_scale="spread"` (the default): the step is spread_step times the demonstrations'
+  spread there, the standard deviation of that pose axis given time in that component
+  (SkillModel.pose_spread). A unit of action then means as much everywhere: the x mean of
+  a push moves by centimetres, where the demonstrations varied with the IC, and its z mean
+  by millimetres, where they did not (a pusher 1 cm lower hits the table). This is
+  SAC-GMM's "mean changes scaled to the data" taken per axis.
+- `mean_scale="fixed"`: position_step and rotation_step for every component and axis.
+The changes accumulate over an episode's decisions, but no mean strays more than its bound
+from the base model. theta resets to the base model at every episode start. Covariances
+never change. docs/results.md measures the two scales against each other.
 """
 from __future__ import annotations
 
@@ -27,6 +33,15 @@ class DeltaThetaConfig:
     position_bound: float = 0.06  # m from the base means, per component and axis
     rotation_bound: float = 0.2  # rad
     prior_floor: float = 0.01
+    # "fixed": the steps and bounds above, alike for every component and axis. "spread":
+    # each component's and axis's step is spread_step times the demonstrations' spread
+    # there (SkillModel.pose_spread, at least spread_floor_position / _rotation), and its
+    # bound spread_bound times that; the priors keep prior_step.
+    mean_scale: str = "spread"
+    spread_step: float = 3.0
+    spread_bound: float = 3.0
+    spread_floor_position: float = 0.003  # m
+    spread_floor_rotation: float = 0.01  # rad
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -41,8 +56,15 @@ class ThetaRefinement:
         self.base = model.theta.copy()
         self._base_priors, self._base_mu = model.split_theta(self.base)
         c = self.config
-        self._mean_step = np.array([c.position_step] * 3 + [c.rotation_step] * 3)
-        self._mean_bound = np.array([c.position_bound] * 3 + [c.rotation_bound] * 3)
+        if c.mean_scale == "fixed":
+            self._mean_step = np.array([c.position_step] * 3 + [c.rotation_step] * 3)
+            self._mean_bound = np.array([c.position_bound] * 3 + [c.rotation_bound] * 3)
+        elif c.mean_scale == "spread":
+            floor = np.array([c.spread_floor_position] * 3 + [c.spread_floor_rotation] * 3)
+            spread = np.maximum(model.pose_spread(), floor)
+            self._mean_step, self._mean_bound = c.spread_step * spread, c.spread_bound * spread
+        else:
+            raise CBLError(f"mean_scale must be 'fixed' or 'spread', got {c.mean_scale!r}")
         self.reset()
 
     @property
@@ -52,6 +74,13 @@ class ThetaRefinement:
     def reset(self) -> np.ndarray:
         self.theta = self.base.copy()
         return self.theta
+
+    def progress(self) -> np.ndarray:
+        """The accumulated change in theta's layout, in decisions' worth for the priors and
+        as a fraction of the bound for the means."""
+        priors, mu = self.model.split_theta(self.theta)
+        return self.model.join_theta((priors - self._base_priors) / self.config.prior_step,
+                                     (mu - self._base_mu) / self._mean_bound)
 
     def apply(self, action: np.ndarray) -> np.ndarray:
         a = np.asarray(action, float).reshape(-1)

@@ -91,6 +91,13 @@ class SkillModel:
     def theta_dim(self) -> int:
         return self.k * (1 + POSE_DIM)
 
+    def pose_spread(self) -> np.ndarray:
+        """(K, 6): each component's standard deviation of the pose given time, the spread of
+        the demonstrations around the skill at that point of the skill."""
+        c = self.covariances
+        cond = c[:, 1:, 1:] - c[:, 1:, :1] * c[:, :1, 1:] / c[:, :1, :1]
+        return np.sqrt(np.clip(np.diagonal(cond, axis1=1, axis2=2), 0.0, None))
+
     def split_theta(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(priors (..., K), pose means (..., K, 6)) from flat theta (..., K*7)."""
         theta = np.asarray(theta, float)

@@ -1,7 +1,7 @@
 """Soft actor-critic in plain torch, readable top to bottom (CleanRL style).
 
-Tanh-Gaussian actor (cbl_core.policy), twin Q networks (optionally with LayerNorm) with
-Polyak-averaged targets, and an entropy temperature tuned automatically towards a target
+Tanh-Gaussian actor (cbl_core.policy), an ensemble of Q networks (twin by default,
+optionally with LayerNorm) with Polyak-averaged targets, and an entropy temperature tuned automatically towards a target
 entropy of -|A|.
 Hyper-parameters and their sources are in `SACConfig`.
 """
@@ -28,6 +28,7 @@ class SACConfig:
     tau: float = 0.005  # Polyak factor of the target critics
     hidden: int = 256  # two hidden layers of this width, actor and critics
     init_alpha: float = 0.1  # starting entropy temperature
+    init_std: float = 0.1  # the actor's starting std (pre-tanh), around a zero mean
     target_entropy: float | None = None  # None: -|A|
     replay_capacity: int = 100_000  # SAC-GMM used 1e4..3e5
     learning_starts: int = 256  # transitions before the first update
@@ -40,22 +41,56 @@ class SACConfig:
     # LayerNorm after each hidden layer of the critics (RLPD, Ball et al. 2023): it bounds
     # Q's extrapolation to actions the replay never saw. Off by default, on for SAC-GMM.
     critic_layer_norm: bool = False
+    # Critic ensemble (REDQ, Chen et al. 2021; RLPD): n_critics Q networks; each Bellman
+    # target takes the minimum over a random critic_subset of the target critics, and the
+    # actor maximises the ensemble's mean. 2 and 2 are SAC's twin critics.
+    n_critics: int = 2
+    critic_subset: int = 2
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-class QNetwork(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int, input_scale: float = 1.0,
+class EnsembleLinear(nn.Module):
+    """`n` independent linear layers applied at once to inputs of shape (n, batch, in)."""
+
+    def __init__(self, n: int, n_in: int, n_out: int):
+        super().__init__()
+        bound = 1.0 / np.sqrt(n_in)  # nn.Linear's default initialisation, per member
+        self.weight = nn.Parameter(torch.empty(n, n_in, n_out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(n, 1, n_out).uniform_(-bound, bound))
+
+    def forward(self, x):
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class EnsembleLayerNorm(nn.Module):
+    """LayerNorm over the features, with each member's own gain and offset."""
+
+    def __init__(self, n: int, width: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(n, 1, width))
+        self.bias = nn.Parameter(torch.zeros(n, 1, width))
+
+    def forward(self, x):
+        return F.layer_norm(x, x.shape[-1:]) * self.weight + self.bias
+
+
+class CriticEnsemble(nn.Module):
+    """`n` Q networks Q_i(s, a), 2 hidden layers each, evaluated as one batched network
+    (n = 2 is SAC's twin critics; REDQ and RLPD use 10): forward returns (n, batch)."""
+
+    def __init__(self, n: int, obs_dim: int, act_dim: int, hidden: int, input_scale: float = 1.0,
                  layer_norm: bool = False):
         super().__init__()
-        self.input_scale = input_scale
-        def block(n_in):  # LayerNorm only where asked: plain critics keep their state-dict keys
-            return [nn.Linear(n_in, hidden)] + ([nn.LayerNorm(hidden)] if layer_norm else []) + [nn.ReLU()]
-        self.net = nn.Sequential(*block(obs_dim + act_dim), *block(hidden), nn.Linear(hidden, 1))
+        self.n, self.input_scale = n, input_scale
+        def block(n_in):
+            return [EnsembleLinear(n, n_in, hidden)] + ([EnsembleLayerNorm(n, hidden)] if layer_norm else []) + [nn.ReLU()]
+        self.net = nn.Sequential(*block(obs_dim + act_dim), *block(hidden), EnsembleLinear(n, hidden, 1))
 
     def forward(self, obs, act):
-        return self.net(torch.cat([obs * self.input_scale, act], -1)).squeeze(-1)
+        x = torch.cat([obs * self.input_scale, act], -1)
+        return self.net(x.unsqueeze(0).expand(self.n, *x.shape)).squeeze(-1)
 
 
 class SAC:
@@ -65,16 +100,18 @@ class SAC:
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         torch.manual_seed(seed)
-        self.actor = TanhGaussianPolicy(obs_dim, act_dim, c.hidden, c.input_scale).to(self.device)
+        self.actor = TanhGaussianPolicy(obs_dim, act_dim, c.hidden, c.input_scale, c.init_std).to(self.device)
+        if not 1 <= c.critic_subset <= c.n_critics:
+            raise ValueError(f"critic_subset must be in [1, n_critics], got {c.critic_subset} of {c.n_critics}")
         def critic():
-            return QNetwork(obs_dim, act_dim, c.hidden, c.input_scale, c.critic_layer_norm).to(self.device)
-        self.q1, self.q2, self.q1_target, self.q2_target = critic(), critic(), critic(), critic()
-        self.q1_target.load_state_dict(self.q1.state_dict())
-        self.q2_target.load_state_dict(self.q2.state_dict())
+            return CriticEnsemble(c.n_critics, obs_dim, act_dim, c.hidden, c.input_scale,
+                                  c.critic_layer_norm).to(self.device)
+        self.critic, self.critic_target = critic(), critic()
+        self.critic_target.load_state_dict(self.critic.state_dict())
         self.log_alpha = torch.tensor(np.log(c.init_alpha), device=self.device, requires_grad=True)
         self.target_entropy = -float(act_dim) if c.target_entropy is None else c.target_entropy
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr or c.lr)
-        self.q_opt = torch.optim.Adam(list(self.q1.parameters()) + list(self.q2.parameters()), lr=c.lr)
+        self.q_opt = torch.optim.Adam(self.critic.parameters(), lr=c.lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=c.lr)
         self.updates = 0
 
@@ -91,12 +128,14 @@ class SAC:
         obs, act, rew, nxt, done = t["obs"], t["actions"], t["rewards"], t["next_obs"], t["dones"]
         alpha = self.log_alpha.exp().detach()
 
-        # Critics: soft Bellman target from the twin target critics' minimum.
+        # Critics: soft Bellman target from the minimum over a random subset of the target
+        # critics (both of SAC's twins when n_critics = critic_subset = 2).
         with torch.no_grad():
             a2, logp2, _ = self.actor.sample(nxt)
-            q_next = torch.min(self.q1_target(nxt, a2), self.q2_target(nxt, a2)) - alpha * logp2
+            subset = torch.randperm(c.n_critics, device=self.device)[:c.critic_subset]
+            q_next = self.critic_target(nxt, a2)[subset].min(0).values - alpha * logp2
             target = rew + c.gamma * (1 - done) * q_next
-        q_loss = F.mse_loss(self.q1(obs, act), target) + F.mse_loss(self.q2(obs, act), target)
+        q_loss = F.mse_loss(self.critic(obs, act), target.expand(c.n_critics, -1)) * c.n_critics
         self.q_opt.zero_grad()
         q_loss.backward()
         self.q_opt.step()
@@ -106,9 +145,11 @@ class SAC:
             self._soft_update()
             return {"q_loss": float(q_loss.detach()), "alpha": self.alpha}
 
-        # Actor: maximise min Q minus the entropy cost.
+        # Actor: maximise Q minus the entropy cost (twin critics: their minimum, as SAC;
+        # an ensemble: its mean, as REDQ).
         a, logp, _ = self.actor.sample(obs)
-        q_pi = torch.min(self.q1(obs, a), self.q2(obs, a))
+        q_all = self.critic(obs, a)
+        q_pi = q_all.min(0).values if c.n_critics == 2 else q_all.mean(0)
         actor_loss = (alpha * logp - q_pi).mean()
         if c.mean_reg:
             actor_loss = actor_loss + 0.5 * c.mean_reg * self.actor(obs)[0].pow(2).sum(-1).mean()
@@ -129,20 +170,19 @@ class SAC:
     @torch.no_grad()
     def _soft_update(self) -> None:
         tau = self.config.tau
-        for net, tgt in ((self.q1, self.q1_target), (self.q2, self.q2_target)):
-            for p, tp in zip(net.parameters(), tgt.parameters()):
-                tp.mul_(1 - tau).add_(p, alpha=tau)
+        for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
+            tp.mul_(1 - tau).add_(p, alpha=tau)
 
     def state_dict(self) -> dict:
-        return {"actor": self.actor.state_dict(), "q1": self.q1.state_dict(), "q2": self.q2.state_dict(),
-                "q1_target": self.q1_target.state_dict(), "q2_target": self.q2_target.state_dict(),
+        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(),
                 "log_alpha": self.log_alpha.detach().cpu(), "actor_opt": self.actor_opt.state_dict(),
                 "q_opt": self.q_opt.state_dict(), "alpha_opt": self.alpha_opt.state_dict(),
                 "updates": self.updates, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
                 "config": self.config.to_dict()}
 
     def load_state_dict(self, d: dict) -> None:
-        for k in ("actor", "q1", "q2", "q1_target", "q2_target"):
+        for k in ("actor", "critic", "critic_target"):
             getattr(self, k).load_state_dict(d[k])
         with torch.no_grad():
             self.log_alpha.copy_(d["log_alpha"].to(self.device))

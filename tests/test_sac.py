@@ -1,10 +1,11 @@
-"""SAC's critics with and without LayerNorm: the option changes the network, not the
-checkpoint keys of the plain critics, and a saved agent restores exactly."""
+"""SAC's critic ensemble: twin critics by default, LayerNorm and REDQ-sized ensembles as
+options; the batched ensemble equals its members run one by one, and a saved agent
+restores exactly."""
 import numpy as np
+import pytest
 import torch
-from torch import nn
 
-from learner.sac import SAC, SACConfig
+from learner.sac import SAC, EnsembleLayerNorm, EnsembleLinear, SACConfig
 
 
 def _batch(rng, n=32, obs_dim=6, act_dim=5):
@@ -15,22 +16,50 @@ def _batch(rng, n=32, obs_dim=6, act_dim=5):
             "dones": (rng.uniform(size=n) < 0.3).astype(np.float32)}
 
 
-def test_plain_critics_keep_their_state_dict_keys():
+def test_default_critics_are_twins_without_layer_norm():
     sac = SAC(6, 5, SACConfig(hidden=16, batch_size=32), device="cpu")
-    assert set(sac.q1.state_dict()) == {f"net.{i}.{p}" for i in (0, 2, 4) for p in ("weight", "bias")}
-    assert not any(isinstance(m, nn.LayerNorm) for m in sac.q1.modules())
+    assert sac.critic.n == 2
+    assert not any(isinstance(m, EnsembleLayerNorm) for m in sac.critic.modules())
+    b = {k: torch.as_tensor(v) for k, v in _batch(np.random.default_rng(0)).items()}
+    q = sac.critic(b["obs"], b["actions"])
+    assert q.shape == (2, 32) and not torch.allclose(q[0], q[1])  # independent members
 
 
-def test_layer_norm_critics_train_and_restore():
-    cfg = SACConfig(hidden=16, batch_size=32, critic_layer_norm=True, policy_delay=2)
+def test_ensemble_equals_its_members_one_by_one():
+    sac = SAC(6, 5, SACConfig(hidden=16, n_critics=5, critic_layer_norm=True), device="cpu")
+    b = {k: torch.as_tensor(v) for k, v in _batch(np.random.default_rng(1)).items()}
+    q = sac.critic(b["obs"], b["actions"])
+    x = torch.cat([b["obs"] * sac.critic.input_scale, b["actions"]], -1)
+    for i in range(5):
+        h = x
+        for layer in sac.critic.net:
+            if isinstance(layer, EnsembleLinear):
+                h = h @ layer.weight[i] + layer.bias[i]
+            elif isinstance(layer, EnsembleLayerNorm):
+                h = torch.nn.functional.layer_norm(h, h.shape[-1:]) * layer.weight[i] + layer.bias[i]
+            else:
+                h = torch.relu(h)
+        torch.testing.assert_close(q[i], h.squeeze(-1))
+
+
+def test_bad_critic_subset_is_refused():
+    with pytest.raises(ValueError, match="critic_subset"):
+        SAC(6, 5, SACConfig(n_critics=2, critic_subset=3), device="cpu")
+
+
+@pytest.mark.parametrize("n_critics", [2, 10])
+def test_layer_norm_critics_train_and_restore(n_critics):
+    cfg = SACConfig(hidden=16, batch_size=32, critic_layer_norm=True, policy_delay=2, n_critics=n_critics)
     sac = SAC(6, 5, cfg, device="cpu", seed=3)
-    assert sum(isinstance(m, nn.LayerNorm) for m in sac.q1_target.modules()) == 2
+    assert sum(isinstance(m, EnsembleLayerNorm) for m in sac.critic_target.modules()) == 2
     rng = np.random.default_rng(0)
+    before = {k: v.clone() for k, v in sac.critic.state_dict().items()}
     for _ in range(4):
         out = sac.update(_batch(rng))
     assert np.isfinite(out["q_loss"]) and sac.updates == 4
+    assert any(not torch.equal(before[k], v) for k, v in sac.critic.state_dict().items())
     again = SAC(6, 5, SACConfig(**cfg.to_dict()), device="cpu", seed=99)
     again.load_state_dict(sac.state_dict())
     b = {k: torch.as_tensor(v) for k, v in _batch(rng).items()}
-    for a, c in ((sac.q1, again.q1), (sac.q2_target, again.q2_target)):
+    for a, c in ((sac.critic, again.critic), (sac.critic_target, again.critic_target)):
         torch.testing.assert_close(a(b["obs"], b["actions"]), c(b["obs"], b["actions"]))

@@ -94,21 +94,30 @@ def test_theta_flatten_round_trip(model):
 
 
 # ----------------------------------------------------------------------------- delta theta
-def test_delta_theta_scaling_bounds_and_reset(model):
-    cfg = DeltaThetaConfig()
+@pytest.mark.parametrize("scale", ["fixed", "spread"])
+def test_delta_theta_scaling_bounds_and_reset(model, scale):
+    cfg = DeltaThetaConfig(mean_scale=scale)
     ref = ThetaRefinement(model, cfg)
     base_pr, base_mu = model.split_theta(ref.base)
+    if scale == "fixed":
+        step = np.array([cfg.position_step] * 3 + [cfg.rotation_step] * 3) * np.ones_like(base_mu)
+        bound = np.array([cfg.position_bound] * 3 + [cfg.rotation_bound] * 3) * np.ones_like(base_mu)
+    else:  # the demonstrations' spread per component and axis, floored
+        floor = np.array([cfg.spread_floor_position] * 3 + [cfg.spread_floor_rotation] * 3)
+        spread = np.maximum(model.pose_spread(), floor)
+        step, bound = cfg.spread_step * spread, cfg.spread_bound * spread
+        assert spread.shape == base_mu.shape and np.ptp(spread) > 0  # not one step for all
     a = np.zeros(ref.action_dim)
     a[model.k:] = 0.5
     th = ref.apply(a)
     _, mu = model.split_theta(th)
-    np.testing.assert_allclose(mu - base_mu, 0.5 * np.array([cfg.position_step] * 3 + [cfg.rotation_step] * 3)
-                               * np.ones_like(base_mu))
+    np.testing.assert_allclose(mu - base_mu, 0.5 * step)
+    np.testing.assert_allclose(ref.progress()[model.k:].reshape(base_mu.shape), 0.5 * step / bound)
     for _ in range(100):  # accumulate far past the bounds
         th = ref.apply(np.ones(ref.action_dim) * 5)  # also clipped to [-1, 1]
     pr, mu = model.split_theta(th)
-    bound = np.array([cfg.position_bound] * 3 + [cfg.rotation_bound] * 3)
     assert np.all(np.abs(mu - base_mu) <= bound + 1e-12)
+    np.testing.assert_allclose(np.abs(mu - base_mu), bound)
     np.testing.assert_allclose(pr.sum(), 1.0)
     for _ in range(100):
         th = ref.apply(-np.ones(ref.action_dim))
@@ -120,6 +129,15 @@ def test_delta_theta_scaling_bounds_and_reset(model):
         ref.apply(np.full(ref.action_dim, np.nan))
     with pytest.raises(CBLError):
         ref.apply(np.zeros(3))
+    with pytest.raises(CBLError, match="mean_scale"):
+        ThetaRefinement(model, DeltaThetaConfig(mean_scale="metres"))
+
+
+def test_pose_spread_is_the_conditional_std_given_time(model):
+    c = model.covariances
+    for k in range(model.k):
+        cond = c[k, 1:, 1:] - np.outer(c[k, 1:, 0], c[k, 0, 1:]) / c[k, 0, 0]
+        np.testing.assert_allclose(model.pose_spread()[k], np.sqrt(np.diag(cond)))
 
 
 # ----------------------------------------------------------------------------- episode
@@ -141,6 +159,22 @@ def test_episode_gym_api_and_theta_reset(skill_env):
     assert not np.allclose(skill_env.refinement.theta, skill_env.refinement.base)
     obs, info = skill_env.reset(seed=1)
     np.testing.assert_array_equal(skill_env.refinement.theta, skill_env.refinement.base)
+
+
+def test_progress_observation_shows_batch_and_accumulated_theta(model):
+    env = SkillRefinementEnv(TASK, model, config=EpisodeConfig(progress_obs=True))
+    try:
+        k = env.refinement.action_dim
+        obs, _ = env.reset(seed=1)
+        assert obs.shape == (6 + 1 + k,) and np.all(obs[6:] == 0)
+        a = np.zeros(k, np.float32)
+        a[model.k:] = 0.5
+        obs, *_ = env.step(a)
+        assert obs[6] == pytest.approx(0.1 / env.config.batches)  # batch 1 of nu, times 0.1
+        np.testing.assert_allclose(obs[7:], 0.1 * env.refinement.progress(), rtol=1e-6)
+        assert np.all(obs[7 + model.k:] > 0)
+    finally:
+        env.close()
 
 
 def test_episode_lasts_nu_batches_with_zero_action(skill_env):

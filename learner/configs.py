@@ -1,0 +1,36 @@
+"""The SAC settings each method of Table I trains with: the one public place for them.
+
+Every field that differs from `SACConfig`'s defaults (Haarnoja et al. 2018, SAC-GMM's
+public settings) is listed with its reason; docs/results.md holds the measurements.
+"""
+from __future__ import annotations
+
+from .sac import SACConfig
+
+# Plain SAC acts every control step: about 40x the transitions of a SAC-GMM episode, so
+# fewer updates per transition keep the learner's cost per episode comparable.
+PLAIN_SAC = SACConfig(updates_per_transition=0.25, learning_starts=1000)
+
+# SAC-GMM, SAC-GMM with baseline poses and SAC-GMM-HAP (one decision per batch of N steps).
+SAC_GMM = SACConfig(
+    # Two critic updates per transition, the actor every second one (TD3's delay): the
+    # learner's CPU cost stays below the simulator's on 2 cores.
+    updates_per_transition=2.0, policy_delay=2,
+    learning_starts=400,
+    # The actor starts as "change nothing" (zero mean, std 0.1) and slowly: 1e-4. With
+    # the demonstrations' spread scaling the action (cbl_core.refinement), 3e-4 was not
+    # needed; below 3e-5 the policy barely moved in 1000 episodes.
+    actor_lr=1e-4,
+    init_alpha=0.01,
+    # A light L2 on the actor's pre-tanh mean keeps a saturated refinement from sticking
+    # (Q's gradient vanishes where tanh saturates); 0.1 pulled the means back so hard that
+    # the refinement stopped short of the IC's offset.
+    mean_reg=0.01,
+    # LayerNorm critics (RLPD, Ball et al. 2023): bounded extrapolation to unseen delta theta.
+    critic_layer_norm=True,
+)
+
+
+def sac_config(method: str) -> SACConfig:
+    """The SAC settings of a learning method (a fresh copy)."""
+    return SACConfig(**(PLAIN_SAC if method == "sac" else SAC_GMM).to_dict())
