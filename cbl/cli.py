@@ -13,7 +13,7 @@ import sys
 from cbl_core.errors import CBLError
 
 from .roles import cmd_actors, cmd_learner, cmd_router, cmd_status
-from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_refine, cmd_hap_build,
+from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_experiment_bootstrap, cmd_refine, cmd_hap_build,
                        cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
                        cmd_ur5_fk, cmd_ur5_ik, cmd_ur5_urdf)
 
@@ -229,6 +229,24 @@ def build_parser() -> argparse.ArgumentParser:
     rf.add_argument("--seed", type=_seed, default=0, help="seed of the refinement's own randomness")
     rf.add_argument("--json", action="store_true")
     rf.set_defaults(func=cmd_refine)
+    ex = sub.add_parser("experiment", help="studies that make the paper's figures")
+    ex_sub = ex.add_subparsers(dest="experiment", required=True)
+    bs = ex_sub.add_parser("bootstrap", help="few-shot refinement from pi-hat vs from the GMM on new ICs",
+                           description="On --ics random new ICs and on up to --ics new ICs where pi-hat fails "
+                           "zero-shot: pi-hat zero-shot, refinement from pi-hat for up to --short episodes, and "
+                           "refinement from an untrained policy (the GMM) for up to --short and --long. Writes "
+                           "OUT/bootstrap.json and OUT/bootstrap.png.")
+    bs.add_argument("--task", type=_task, required=True, help=" | ".join(TASKS))
+    bs.add_argument("--checkpoint", default=None,
+                    help="pi-hat (default: the committed results/policies/<task>-sac-gmm-hap.pt)")
+    bs.add_argument("--out", required=True, help="output directory")
+    bs.add_argument("--ics", type=_positive_int, default=20, help="ICs per set (default 20)")
+    bs.add_argument("--short", type=_positive_int, default=5, help="few-shot budget (default 5 episodes)")
+    bs.add_argument("--long", type=_positive_int, default=50, help="long budget from the GMM (default 50)")
+    bs.add_argument("--search", type=_positive_int, default=200,
+                    help="ICs searched for ones where pi-hat fails (default 200)")
+    bs.add_argument("--json", action="store_true")
+    bs.set_defaults(func=cmd_experiment_bootstrap)
 
     ln = sub.add_parser("learner", help="the learner role alone (actors join it from other hosts)",
                         description="Serve a run: SAC updates on what the actors publish, weights "

@@ -3,6 +3,7 @@ function and prints the result (JSON with --json). Parsing lives in `cli.py`."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from cbl_core.errors import CBLError
 
@@ -181,6 +182,26 @@ def cmd_refine(args) -> int:
     marks = "".join("+" if ok else "-" for ok in res["success_by_episode"])
     _print(res, args.json, f"refined on IC {res['ic_seed']} of {res['task']}: {marks} "
            f"(first success: {res['first_success'] or 'none'}) in {res['seconds']:.1f} s")
+    return 0
+
+
+def committed_policy(task: str) -> Path:
+    return Path(__file__).resolve().parent.parent / "results" / "policies" / f"{task}-sac-gmm-hap.pt"
+
+
+def cmd_experiment_bootstrap(args) -> int:
+    from .experiments import bootstrap_study
+
+    ckpt = args.checkpoint or committed_policy(args.task)
+    if not Path(ckpt).is_file():
+        raise CBLError(f"no pi-hat: {ckpt} not found (give --checkpoint)")
+    res = bootstrap_study(args.task, ckpt, args.out, args.ics, args.short, args.long, args.search,
+                          progress=not args.json)
+    brief = {name: {k: v for k, v in s.items() if not k.startswith(("curve", "runs"))} for name, s in res["sets"].items()}
+    lines = [f"{name}: " + ", ".join(f"{k} {v if isinstance(v, int) else f'{v:.0%}'}" for k, v in b.items()
+                                     if v is not None) for name, b in brief.items()]
+    _print({"task": res["task"], "out": args.out, "sets": brief}, args.json,
+           "\n".join(lines) + f"\nwrote {args.out}/bootstrap.json and bootstrap.png")
     return 0
 
 

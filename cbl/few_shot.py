@@ -38,55 +38,85 @@ class FewShotConfig:
     batch_size: int = 64  # a single IC's replay is small: sampled with replacement
 
 
+class FewShotRefiner:
+    """The policy to start from and the env to refine in, made once for many ICs: each
+    `run` starts again from the same policy."""
+
+    def __init__(self, task: str, checkpoint=None, method: str = "sac-gmm-hap",
+                 config: FewShotConfig | None = None, seed: int = 0):
+        self.task, self.config, self.seed = task, config or FewShotConfig(), seed
+        if checkpoint is not None:
+            data = load_checkpoint(checkpoint, task=task)
+            method = data["method"]
+            if method not in LEARNING or "sac" not in data:
+                raise CBLError(f"{checkpoint} holds no policy to refine")
+            model = SkillModel.from_dict(data["skill_model"])
+            ep_cfg = EpisodeConfig(**data["episode_config"])
+            self.sac_config, self.start = SACConfig(**data["sac_config"]), data["sac"]
+        else:
+            check_method(method)
+            model, ep_cfg = base_skill_model(task), default_config(task, training=True)
+            self.sac_config, self.start = sac_config(method), None
+        if method == "sac":
+            raise CBLError("few-shot refinement refines a skill (sac-gmm methods), not plain SAC")
+        self.batches = ep_cfg.batches
+        self.env = make_method_env(task, method, model, replace(ep_cfg, obs_noise_std=0.0),
+                                   constraint_for(task, method))
+        dims = (self.env.observation_space.shape[0], self.env.action_space.shape[0])
+        if self.start is not None and dims != (int(self.start["obs_dim"]), int(self.start["act_dim"])):
+            raise CBLError(f"{checkpoint}'s policy does not fit the {method} env of {task}")
+        self.dims = dims
+
+    def _starting_agent(self) -> SAC:
+        sac = SAC(*self.dims, self.sac_config, device="cpu", seed=self.seed)
+        if self.start is not None:
+            sac.load_state_dict(self.start)
+        return sac
+
+    def zero_shot(self, ic_seed: int) -> bool:
+        """Does the starting policy succeed on the IC as it is (deterministic, no refinement)?"""
+        sac = self._starting_agent()
+        return run_episode(self.env, ic_seed, lambda o: sac.act(o, True))["success"]
+
+    def run(self, ic_seed: int, episodes: int, initial_condition: dict | None = None) -> dict:
+        t0 = time.perf_counter()
+        if episodes < 1:
+            raise CBLError(f"--episodes must be at least 1, got {episodes}")
+        cfg, env, sac = self.config, self.env, self._starting_agent()
+        options = {"initial_condition": initial_condition} if initial_condition else None
+        replay = ReplayBuffer(episodes * cfg.explore * self.batches, *self.dims, seed=self.seed)
+
+        def execute() -> bool:
+            return run_episode(env, ic_seed, lambda o: sac.act(o, True), options=options)["success"]
+
+        zero_shot = ok = execute()
+        successes = []
+        for _ in range(episodes):
+            if not ok:
+                for _ in range(cfg.explore):
+                    for tr in run_episode(env, ic_seed, sac.act, options=options)["transitions"]:
+                        replay.add(*tr)
+                for _ in range(cfg.updates_per_episode):
+                    sac.update(replay.sample(cfg.batch_size))
+                ok = execute()
+            successes.append(ok)
+        first = next((i + 1 for i, ok in enumerate(successes) if ok), None)
+        return {"task": self.task, "ic_seed": ic_seed, "episodes": episodes, "success_by_episode": successes,
+                "first_success": first, "zero_shot": zero_shot, "seconds": round(time.perf_counter() - t0, 2)}
+
+    def close(self) -> None:
+        self.env.close()
+
+
 def refine(task: str, checkpoint=None, ic_seed: int = 0, episodes: int = 5, method: str = "sac-gmm-hap",
            config: FewShotConfig | None = None, initial_condition: dict | None = None, seed: int = 0) -> dict:
     """Refine on the IC of `ic_seed` (entries of `initial_condition` override it, as a
     mirrored scene would) for `episodes` refinement episodes, from `checkpoint`'s policy
-    or, without one, from the untrained policy."""
-    t0 = time.perf_counter()
-    cfg = config or FewShotConfig()
+    or, without one, from the untrained policy of `method`."""
     if episodes < 1:
         raise CBLError(f"--episodes must be at least 1, got {episodes}")
-    if checkpoint is not None:
-        data = load_checkpoint(checkpoint, task=task)
-        method = data["method"]
-        if method not in LEARNING or "sac" not in data:
-            raise CBLError(f"{checkpoint} holds no policy to refine")
-        model = SkillModel.from_dict(data["skill_model"])
-        ep_cfg = EpisodeConfig(**data["episode_config"])
-        s = data["sac"]
-        sac = SAC(int(s["obs_dim"]), int(s["act_dim"]), SACConfig(**data["sac_config"]), device="cpu", seed=seed)
-        sac.load_state_dict(s)
-    else:
-        check_method(method)
-        model = base_skill_model(task)
-        ep_cfg = default_config(task, training=True)
-        sac = None
-    if method == "sac":
-        raise CBLError("few-shot refinement refines a skill (sac-gmm methods), not plain SAC")
-    env = make_method_env(task, method, model, replace(ep_cfg, obs_noise_std=0.0), constraint_for(task, method))
-    if sac is None:
-        sac = SAC(env.observation_space.shape[0], env.action_space.shape[0], sac_config(method), device="cpu",
-                  seed=seed)
-    elif env.action_space.shape[0] != sac.act_dim or env.observation_space.shape[0] != sac.obs_dim:
-        raise CBLError(f"{checkpoint}'s policy does not fit the {method} env of {task}")
-    options = {"initial_condition": initial_condition} if initial_condition else None
-    replay = ReplayBuffer(episodes * cfg.explore * ep_cfg.batches, sac.obs_dim, sac.act_dim, seed=seed)
-    def execute() -> bool:
-        return run_episode(env, ic_seed, lambda o: sac.act(o, True), options=options)["success"]
-
-    zero_shot = ok = execute()
-    successes = []
-    for _ in range(episodes):
-        if not ok:
-            for _ in range(cfg.explore):
-                for tr in run_episode(env, ic_seed, sac.act, options=options)["transitions"]:
-                    replay.add(*tr)
-            for _ in range(cfg.updates_per_episode):
-                sac.update(replay.sample(cfg.batch_size))
-            ok = execute()
-        successes.append(ok)
-    env.close()
-    first = next((i + 1 for i, ok in enumerate(successes) if ok), None)
-    return {"task": task, "ic_seed": ic_seed, "episodes": episodes, "success_by_episode": successes,
-            "first_success": first, "zero_shot": zero_shot, "seconds": round(time.perf_counter() - t0, 2)}
+    refiner = FewShotRefiner(task, checkpoint, method, config, seed)
+    try:
+        return refiner.run(ic_seed, episodes, initial_condition)
+    finally:
+        refiner.close()

@@ -18,7 +18,11 @@ class TanhGaussianPolicy(nn.Module):
                  init_std: float = INIT_STD):
         super().__init__()
         self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, hidden
-        self.input_scale = float(input_scale)  # fixed, part of the architecture
+        # The network sees (obs - obs_mean) * obs_scale. Buffers, not parameters: the
+        # learner sets them once from its first batch (SAC.fit_obs_normalizer), and they
+        # travel with the weights. Until then obs_scale is `input_scale` (metres to ~1).
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_scale", torch.full((obs_dim,), float(input_scale)))
         self.trunk = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(),
                                    nn.Linear(hidden, hidden), nn.ReLU())
         self.mean = nn.Linear(hidden, act_dim)
@@ -33,7 +37,7 @@ class TanhGaussianPolicy(nn.Module):
         nn.init.constant_(self.log_std.bias, float(np.arctanh(np.clip(u, -0.99, 0.99))))
 
     def forward(self, obs: torch.Tensor):
-        h = self.trunk(obs * self.input_scale)
+        h = self.trunk((obs - self.obs_mean) * self.obs_scale)
         log_std = torch.tanh(self.log_std(h))
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
         return self.mean(h), log_std

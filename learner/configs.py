@@ -28,6 +28,9 @@ SAC_GMM = SACConfig(
     mean_reg=0.01,
     # LayerNorm critics (RLPD, Ball et al. 2023): bounded extrapolation to unseen delta theta.
     critic_layer_norm=True,
+    # Standardised observations (SACConfig.normalize_obs): without, the policy collapsed
+    # to one delta theta for every IC.
+    normalize_obs=True,
 )
 
 

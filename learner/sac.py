@@ -34,6 +34,13 @@ class SACConfig:
     learning_starts: int = 256  # transitions before the first update
     updates_per_transition: float = 1.0
     input_scale: float = 10.0  # observations are metres (~0.1): scaled to ~1 for the networks
+    # Standardise observations: from the first update on, the networks see
+    # (obs - mean) / max(std, obs_std_floor) with the mean and std of that first batch,
+    # then fixed (a fixed normaliser keeps old transitions' inputs unchanged). Without it
+    # the IC's part of x_g (a few cm) rides on its mean (tens of cm) and the refinement
+    # policy came to ignore s: one delta theta for every IC.
+    normalize_obs: bool = False
+    obs_std_floor: float = 0.01
     # L2 penalty on the actor's pre-tanh mean, as the original SAC implementation had (1e-3
     # on mean and log-std). Where tanh saturates, Q's gradient vanishes and nothing else
     # pulls a saturated refinement back (README, "Skill refinement").
@@ -83,13 +90,15 @@ class CriticEnsemble(nn.Module):
     def __init__(self, n: int, obs_dim: int, act_dim: int, hidden: int, input_scale: float = 1.0,
                  layer_norm: bool = False):
         super().__init__()
-        self.n, self.input_scale = n, input_scale
+        self.n = n
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))  # as the policy's (cbl_core.policy)
+        self.register_buffer("obs_scale", torch.full((obs_dim,), float(input_scale)))
         def block(n_in):
             return [EnsembleLinear(n, n_in, hidden)] + ([EnsembleLayerNorm(n, hidden)] if layer_norm else []) + [nn.ReLU()]
         self.net = nn.Sequential(*block(obs_dim + act_dim), *block(hidden), EnsembleLinear(n, hidden, 1))
 
     def forward(self, obs, act):
-        x = torch.cat([obs * self.input_scale, act], -1)
+        x = torch.cat([(obs - self.obs_mean) * self.obs_scale, act], -1)
         return self.net(x.unsqueeze(0).expand(self.n, *x.shape)).squeeze(-1)
 
 
@@ -126,6 +135,8 @@ class SAC:
         c = self.config
         t = {k: torch.as_tensor(v, device=self.device) for k, v in batch.items()}
         obs, act, rew, nxt, done = t["obs"], t["actions"], t["rewards"], t["next_obs"], t["dones"]
+        if c.normalize_obs and self.updates == 0:
+            self.fit_obs_normalizer(obs)
         alpha = self.log_alpha.exp().detach()
 
         # Critics: soft Bellman target from the minimum over a random subset of the target
@@ -166,6 +177,15 @@ class SAC:
         self._soft_update()
         return {"q_loss": float(q_loss.detach()), "actor_loss": float(actor_loss.detach()), "alpha": self.alpha,
                 "entropy": float(-logp.detach().mean())}
+
+    @torch.no_grad()
+    def fit_obs_normalizer(self, obs: torch.Tensor) -> None:
+        """Set every network's input normaliser to the mean and std of `obs` (N, obs_dim)."""
+        mean = obs.mean(0)
+        scale = 1.0 / obs.std(0).clamp_min(self.config.obs_std_floor)
+        for net in (self.actor, self.critic, self.critic_target):
+            net.obs_mean.copy_(mean)
+            net.obs_scale.copy_(scale)
 
     @torch.no_grad()
     def _soft_update(self) -> None:

@@ -29,7 +29,7 @@ def test_ensemble_equals_its_members_one_by_one():
     sac = SAC(6, 5, SACConfig(hidden=16, n_critics=5, critic_layer_norm=True), device="cpu")
     b = {k: torch.as_tensor(v) for k, v in _batch(np.random.default_rng(1)).items()}
     q = sac.critic(b["obs"], b["actions"])
-    x = torch.cat([b["obs"] * sac.critic.input_scale, b["actions"]], -1)
+    x = torch.cat([(b["obs"] - sac.critic.obs_mean) * sac.critic.obs_scale, b["actions"]], -1)
     for i in range(5):
         h = x
         for layer in sac.critic.net:
@@ -63,3 +63,23 @@ def test_layer_norm_critics_train_and_restore(n_critics):
     b = {k: torch.as_tensor(v) for k, v in _batch(rng).items()}
     for a, c in ((sac.critic, again.critic), (sac.critic_target, again.critic_target)):
         torch.testing.assert_close(a(b["obs"], b["actions"]), c(b["obs"], b["actions"]))
+
+
+def test_observation_normaliser_is_fitted_once_from_the_first_batch():
+    sac = SAC(6, 5, SACConfig(hidden=16, batch_size=32, normalize_obs=True), device="cpu")
+    rng = np.random.default_rng(2)
+    first = _batch(rng)
+    first["obs"] = (first["obs"] * 0.05 + 0.4).astype(np.float32)  # metres: 0.4 +- 0.05
+    first["obs"][:, 5] = 0.1  # a constant entry: its scale stops at the floor
+    sac.update(first)
+    mean, scale = sac.actor.obs_mean.clone(), sac.actor.obs_scale.clone()
+    np.testing.assert_allclose(mean.numpy(), first["obs"].mean(0), rtol=1e-5)
+    np.testing.assert_allclose(scale[:5].numpy(), 1 / first["obs"][:, :5].std(0, ddof=1), rtol=1e-4)
+    assert scale[5] == pytest.approx(1 / sac.config.obs_std_floor)
+    for net in (sac.critic, sac.critic_target):
+        assert torch.equal(net.obs_mean, mean) and torch.equal(net.obs_scale, scale)
+    sac.update(_batch(rng))  # later batches leave it as it is
+    assert torch.equal(sac.actor.obs_mean, mean)
+    again = SAC(6, 5, SACConfig(hidden=16, batch_size=32, normalize_obs=True), device="cpu")
+    again.load_state_dict(sac.state_dict())  # the normaliser travels with the weights
+    assert torch.equal(again.actor.obs_scale, scale)
