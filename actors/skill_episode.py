@@ -20,8 +20,8 @@ solution nearest the previous one (`pose_controller.track_poses`, the choice the
 
 Reward (per batch, `reward="shaped"`, the default): the mean of ManiSkill's normalised
 dense reward over the batch's control steps, plus `success_reward` on success, minus
-`collision_penalty` or `violation_penalty`, minus `action_penalty * mean(a^2)` (optional;
-it keeps the refinement from wandering far from the demonstrations). `reward="sparse"`
+`collision_penalty` or `violation_penalty`, minus `action_penalty * mean(a^2)` (it keeps
+the refinement from wandering far from the demonstrations). `reward="sparse"`
 drops the dense term.
 
 Create it with `make_skill_env(task, model, constraint=..., config=...)`, or through gym:
@@ -52,7 +52,9 @@ class EpisodeConfig:
     success_reward: float = 5.0
     collision_penalty: float = 2.0
     violation_penalty: float = 2.0
-    action_penalty: float = 0.0  # times mean(a^2): keeps refinements near the demonstrations
+    # times mean(a^2): a cost on every change the IC does not pay for, so the critic, not
+    # only the actor's regulariser, keeps the refinement near the demonstrations
+    action_penalty: float = 0.5
     # s also holds the episode's progress: the batch index over nu and the accumulated delta
     # theta (each entry over its bound), both times 0.1 to sit on the metre scale of x_o and
     # x_g. Without them the value of s depends on what s does not show.

@@ -22,10 +22,10 @@ SAC_GMM = SACConfig(
     # needed; below 3e-5 the policy barely moved in 1000 episodes.
     actor_lr=1e-4,
     init_alpha=0.01,
-    # A light L2 on the actor's pre-tanh mean keeps a saturated refinement from sticking
-    # (Q's gradient vanishes where tanh saturates); 0.1 pulled the means back so hard that
-    # the refinement stopped short of the IC's offset.
-    mean_reg=0.01,
+    # An L2 pull of the actor's pre-tanh mean to zero: where Q is flat (the many dimensions
+    # of delta theta an IC does not need) nothing else stops the mean from drifting, and
+    # where tanh saturates Q's gradient vanishes.
+    mean_reg=0.1,
     # LayerNorm critics (RLPD, Ball et al. 2023): bounded extrapolation to unseen delta theta.
     critic_layer_norm=True,
     # Standardised observations (SACConfig.normalize_obs): without, the policy collapsed

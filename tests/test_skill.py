@@ -314,3 +314,24 @@ def test_wrapper_over_gym_make(model):
     obs, r, term, trunc, info = env.step(np.zeros(env.action_space.shape, np.float32))
     assert obs.shape == (6,) and np.isfinite(r) and info["steps"] == env.config.batch_steps
     env.close()
+
+
+def test_plain_sac_episode_ends_terminal_at_its_horizon():
+    """Plain SAC's horizon is terminal too (no bootstrapping past it), and s shows the time left."""
+    from actors.ee_delta_env import OBS_DIM, EEDeltaEnv
+
+    env = EEDeltaEnv(TASK, EpisodeConfig(batch_steps=4, batches=2))
+    try:
+        obs, _ = env.reset(seed=4)
+        assert obs.shape == (OBS_DIM,) and obs[-1] == pytest.approx(0.1)
+        lefts, done, n = [obs[-1]], False, 0
+        while not done:
+            obs, _, term, trunc, info = env.step(np.zeros(6, np.float32))
+            lefts.append(obs[-1])
+            n += 1
+            done = term or trunc
+        assert term and not trunc
+        assert n == 8 or info["success"] or info["collision"]
+        assert np.all(np.diff(lefts) < 0) and lefts[-1] == pytest.approx(0.1 * (1 - n / 8))
+    finally:
+        env.close()
