@@ -33,6 +33,6 @@ class HandWrittenRefinement:
         _, base_mu = env.model.split_theta(ref.base)
         want = np.zeros_like(mu)
         want[:, :2] = self._offset - (mu - base_mu)[:, :2]
-        step = np.broadcast_to(ref._mean_step, mu.shape)
+        step = np.broadcast_to(ref.mean_step, mu.shape)
         a_mu = np.clip(want / step, -1.0, 1.0)
         return env.model.join_theta(np.zeros_like(priors), a_mu).astype(np.float32)

@@ -5,7 +5,8 @@
       ->  new s and the reward, for nu batches or until success, collision or violation.
 
 `gym`'s view: observation s (6,) = [x_o, x_g] (TCP to obstacle, TCP to target, with
-Gaussian noise of `obs_noise_std` in training); action delta theta in [-1, 1]^(7K)
+Gaussian noise of `obs_noise_std` in training; `progress_obs` appends the batch index and
+the accumulated delta theta); action delta theta in [-1, 1]^(7K)
 (cbl_core.refinement). One step of this env is one batch of N control steps of the
 underlying ManiSkill task (tracking below). theta resets to the
 base model at every reset. The constraint hook, if any, is called with the batch's
@@ -180,7 +181,7 @@ class SkillRefinementEnv(gym.Env):
         # the trajectory is over. Marked as a truncation (as it once was), SAC bootstrapped
         # past it, so an episode that merely ran out was worth about r / (1 - gamma) = 100 x
         # its dense reward, more than a success; in our runs the policy then learned to park
-        # the tool away from the cube and avoid every termination (README, "Skill refinement").
+        # the tool away from the cube and avoid every termination.
         terminated = info["success"] or info["collision"] or self.batch >= cfg.batches
         truncated = False
         self._last = self._obs(ms_info)

@@ -27,12 +27,6 @@ RANDOM_ICS = 70_000_000
 FAILING_SEARCH_ICS = 80_000_000
 
 
-def pi_hat_method(checkpoint, task: str) -> str:
-    from learner.checkpoint import load_checkpoint
-
-    return load_checkpoint(checkpoint, task=task)["method"]
-
-
 def _curve(results: list, episodes: int) -> list:
     """Fraction of ICs solved after e refinement episodes, e = 0 (zero-shot) .. episodes."""
     if not results:
@@ -51,7 +45,7 @@ def bootstrap_study(task: str, checkpoint, out_dir, ics: int = 20, short: int = 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     pi_hat = FewShotRefiner(task, checkpoint)
-    gmm = FewShotRefiner(task, None, method=pi_hat_method(checkpoint, task))
+    gmm = FewShotRefiner(task, None, method=pi_hat.method)
     sets = {"random": [RANDOM_ICS + i for i in range(ics)], "pi_hat_fails": []}
     for i in tqdm(range(search), desc="ICs where pi-hat fails", disable=not progress):
         if len(sets["pi_hat_fails"]) >= ics:
@@ -93,6 +87,8 @@ def _plot(res: dict, path: Path) -> None:
         ax.plot(range(len(s["curve_pi_hat"])), s["curve_pi_hat"], "o-", label="refined from π̂ (bootstrapped)")
         ax.plot(range(len(s["curve_gmm"])), s["curve_gmm"], ".-", label="refined from the GMM (untrained)")
         ax.set_xscale("symlog", linthresh=5)
+        ticks = [t for t in (0, 1, 2, 3, 4, 5, 10, 20, 50, 100) if t <= res["long"]]
+        ax.set_xticks(ticks, [str(t) for t in ticks])
         ax.set_xlabel("refinement episodes on the IC (0 = zero-shot)"), ax.set_ylabel("ICs solved")
         ax.set_ylim(-0.02, 1.02), ax.grid(alpha=0.3), ax.legend(fontsize=8, loc="lower right")
         ax.set_title(f"{name.replace('_', ' ')} ICs ({s['ics']})")

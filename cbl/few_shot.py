@@ -59,7 +59,7 @@ class FewShotRefiner:
             self.sac_config, self.start = sac_config(method), None
         if method == "sac":
             raise CBLError("few-shot refinement refines a skill (sac-gmm methods), not plain SAC")
-        self.batches = ep_cfg.batches
+        self.method, self.batches = method, ep_cfg.batches
         self.env = make_method_env(task, method, model, replace(ep_cfg, obs_noise_std=0.0),
                                    constraint_for(task, method))
         dims = (self.env.observation_space.shape[0], self.env.action_space.shape[0])
@@ -113,8 +113,6 @@ def refine(task: str, checkpoint=None, ic_seed: int = 0, episodes: int = 5, meth
     """Refine on the IC of `ic_seed` (entries of `initial_condition` override it, as a
     mirrored scene would) for `episodes` refinement episodes, from `checkpoint`'s policy
     or, without one, from the untrained policy of `method`."""
-    if episodes < 1:
-        raise CBLError(f"--episodes must be at least 1, got {episodes}")
     refiner = FewShotRefiner(task, checkpoint, method, config, seed)
     try:
         return refiner.run(ic_seed, episodes, initial_condition)

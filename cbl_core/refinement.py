@@ -68,6 +68,11 @@ class ThetaRefinement:
         self.reset()
 
     @property
+    def mean_step(self) -> np.ndarray:
+        """How far one unit of action moves each pose mean: (6,) for "fixed", (K, 6) for "spread"."""
+        return self._mean_step
+
+    @property
     def action_dim(self) -> int:
         return self.model.theta_dim()
 

@@ -17,9 +17,9 @@ SAC_GMM = SACConfig(
     # learner's CPU cost stays below the simulator's on 2 cores.
     updates_per_transition=2.0, policy_delay=2,
     learning_starts=400,
-    # The actor starts as "change nothing" (zero mean, std 0.1) and slowly: 1e-4. With
-    # the demonstrations' spread scaling the action (cbl_core.refinement), 3e-4 was not
-    # needed; below 3e-5 the policy barely moved in 1000 episodes.
+    # The actor starts as "change nothing" (zero mean, std 0.1) and moves at 1e-4: with
+    # the action scaled to the demonstrations' spread (cbl_core.refinement) that reaches
+    # the IC's offset within a few hundred episodes; 3e-5 learned no steadier.
     actor_lr=1e-4,
     init_alpha=0.01,
     # An L2 pull of the actor's pre-tanh mean to zero: where Q is flat (the many dimensions

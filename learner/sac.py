@@ -43,7 +43,7 @@ class SACConfig:
     obs_std_floor: float = 0.01
     # L2 penalty on the actor's pre-tanh mean, as the original SAC implementation had (1e-3
     # on mean and log-std). Where tanh saturates, Q's gradient vanishes and nothing else
-    # pulls a saturated refinement back (README, "Skill refinement").
+    # pulls a saturated refinement back.
     mean_reg: float = 0.0
     # LayerNorm after each hidden layer of the critics (RLPD, Ball et al. 2023): it bounds
     # Q's extrapolation to actions the replay never saw. Off by default, on for SAC-GMM.

@@ -84,3 +84,16 @@ def test_every_learning_method_trains_and_evaluates(method, tmp_path):
     assert res["episodes"] == 2 and (tmp_path / "policy.pt").is_file()
     ev = evaluate(TASK, method, tmp_path / "policy.pt", episodes=1, seed=0)
     assert set(ev) == EVAL_KEYS and np.isfinite(ev["mean_return"])
+
+
+def test_committed_policies_evaluate():
+    """results/policies/<task>-sac-gmm-hap.pt: usable by cbl eval as they are."""
+    from pathlib import Path
+
+    found = sorted((Path(__file__).resolve().parent.parent / "results" / "policies").glob("*-sac-gmm-hap.pt"))
+    assert {p.name.split("-sac-gmm-hap")[0] for p in found} == {
+        "CBL-DrawerPull-v0", "CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0"}
+    for p in found:
+        task = p.name.split("-sac-gmm-hap")[0]
+        res = evaluate(task, "sac-gmm-hap", p, episodes=1, seed=0)
+        assert set(res) == EVAL_KEYS and res["episodes"] == 1
