@@ -96,6 +96,11 @@ def default_config(task: str, training: bool = False) -> EpisodeConfig:
     return cfg
 
 
+def observation_dim(config: EpisodeConfig, theta_dim: int) -> int:
+    """|s|: x_o and x_g, plus the batch index and theta's change with `progress_obs`."""
+    return 6 + (1 + theta_dim if config.progress_obs else 0)
+
+
 Constraint = Callable[[np.ndarray], bool]
 
 
@@ -116,7 +121,7 @@ class SkillRefinementEnv(gym.Env):
         self.refinement = ThetaRefinement(model, self.config.delta)
         n = self.config.batch_steps * self.config.batches
         self._phases = np.linspace(0.0, 1.0, n)
-        obs_dim = 6 + (1 + self.refinement.action_dim if self.config.progress_obs else 0)
+        obs_dim = observation_dim(self.config, self.refinement.action_dim)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.refinement.action_dim,), np.float32)
         self.render_mode = render_mode

@@ -22,7 +22,7 @@ from pathlib import Path
 from actors.ee_delta_env import ACT_DIM as EE_ACT_DIM, OBS_DIM as EE_OBS_DIM
 from actors.envs import check_seed, check_task
 from actors.methods import LEARNING, check_method, constraint_for
-from actors.skill_episode import default_config
+from actors.skill_episode import EpisodeConfig, default_config, observation_dim
 from actors.skills import base_skill_model
 from cbl_core.errors import CBLError
 from learner.configs import sac_config
@@ -59,7 +59,11 @@ def make_run_config(task: str, method: str, seed: int, progress: bool = True, ch
         skill_model = base_skill_model(task, progress=progress).to_dict()
         episode_config = default_config(task, training=True).to_dict()
         sac_cfg = sac_config(method)
-    obs_dim, act_dim = (EE_OBS_DIM, EE_ACT_DIM) if method == "sac" else (6, _theta_dim(skill_model))
+    if method == "sac":
+        obs_dim, act_dim = EE_OBS_DIM, EE_ACT_DIM
+    else:
+        act_dim = _theta_dim(skill_model)
+        obs_dim = observation_dim(EpisodeConfig(**episode_config), act_dim)
     cfg = {"task": task, "method": method, "seed": seed, "skill_model": skill_model,
            "episode_config": episode_config, "policy_spec": policy_spec(obs_dim, act_dim, sac_cfg),
            "validation": dict(VALIDATION)}

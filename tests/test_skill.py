@@ -8,7 +8,7 @@ import torch
 
 import actors  # noqa: F401
 from actors.demo_recording import record_demos
-from actors.skill_episode import EpisodeConfig, SkillRefinementEnv, default_config
+from actors.skill_episode import EpisodeConfig, SkillRefinementEnv, default_config, observation_dim
 from actors.skills import fit_from_demos
 from cbl_core.errors import CBLError
 from cbl_core.refinement import DeltaThetaConfig, ThetaRefinement
@@ -167,6 +167,7 @@ def test_progress_observation_shows_batch_and_accumulated_theta(model):
         k = env.refinement.action_dim
         obs, _ = env.reset(seed=1)
         assert obs.shape == (6 + 1 + k,) and np.all(obs[6:] == 0)
+        assert observation_dim(env.config, k) == obs.shape[0] and observation_dim(EpisodeConfig(), k) == 6
         a = np.zeros(k, np.float32)
         a[model.k:] = 0.5
         obs, *_ = env.step(a)
