@@ -1,5 +1,5 @@
 """`cbl learner`, `cbl actors`, `cbl router` and `cbl status`: the roles of a run spread
-over several hosts (README, "Many hosts"). Each handler only wires a role to its endpoints;
+over several hosts (README, "Distributed actor-learner over Zenoh"; docs/architecture.md). Each handler only wires a role to its endpoints;
 the roles themselves live in learner/ and actors/."""
 from __future__ import annotations
 
