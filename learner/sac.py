@@ -1,8 +1,8 @@
 """Soft actor-critic in plain torch, readable top to bottom (CleanRL style).
 
 Tanh-Gaussian actor (cbl_core.policy), an ensemble of Q networks (twin by default,
-optionally with LayerNorm) with Polyak-averaged targets, and an entropy temperature tuned automatically towards a target
-entropy of -|A|.
+optionally with LayerNorm) with Polyak-averaged targets, and an entropy temperature tuned
+automatically towards a target entropy of -|A|.
 Hyper-parameters and their sources are in `SACConfig`.
 """
 from __future__ import annotations

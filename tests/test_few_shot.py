@@ -80,3 +80,4 @@ def test_refine_cli_prints_the_contract():
     assert rc == 0, err
     res = json.loads(out)
     assert KEYS <= set(res) and res["episodes"] == 1 and isinstance(res["success_by_episode"][0], bool)
+
