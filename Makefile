@@ -36,6 +36,7 @@ test: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests
 
 bench: setup
+	$(PY) -m pip install -q -e ".[bench]"  # stable-baselines3, the learner's reference in bench pipeline
 	$(CBL) bench sim
 	$(CBL) bench hap
 	$(CBL) bench gmr

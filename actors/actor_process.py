@@ -1,27 +1,43 @@
-"""The actor role: one ManiSkill environment, the policy on CPU, transitions out over Zenoh.
+"""The actor role: one ManiSkill environment, the policy on CPU, transitions out over a
+`Transport` (cbl_core.transport: Zenoh in its own process, or the in-process bus of
+`cbl train --local`).
 
-`actor_main` is the entry point of a spawned process (never forked: a child forked after
-a Zenoh session opened would hang in zenoh.open). It runs on one thread for torch and
-OpenMP, and does the following:
-- it declares the liveliness token `cbl/<run>/alive/actor/<id>`;
+An `Actor`, in named steps:
 - it builds its episode from the learner's `run_config` (task, method, skill model,
   episode and policy settings), with the HAP constraint where the method has one;
 - it asks the learner's queryable for the newest weights, then follows the broadcasts,
-  swapping weights in only between batches, never mid-batch;
-- it samples ICs from its own seed stream and publishes transitions in small batches with
-  BLOCK congestion control, and its counts after every episode;
+  swapping weights in only between batches, never mid-batch (`swap_in_newest`);
+- `run_episode` samples the next IC of its seed stream, publishes its `Transition`s in
+  small batches and, after the episode, its counts (`actor_stats`);
 - a validating actor (one per supervisor) also runs, every `validation["every"]` of its
   episodes, the deterministic policy without observation noise on the validation ICs, and
   publishes the result for the weights version it used (the learner keeps the best);
-- it stops on a `control` message `stop`, or when its parent goes away.
+- it stops on a `control` message `stop`.
+
+`actor_main` is the entry point of a spawned process (never forked: a child forked after
+a Zenoh session opened would hang in zenoh.open). It runs on one thread for torch and
+OpenMP, and also stops when its parent goes away.
 """
 from __future__ import annotations
 
 import os
 import threading
 import time
+from dataclasses import dataclass, replace
 
 import numpy as np
+
+
+@dataclass
+class Transition:
+    """One refinement decision as the learner stores it (one row of a `transitions` message)."""
+    obs: np.ndarray
+    action: np.ndarray
+    reward: float
+    next_obs: np.ndarray
+    done: float  # 1.0 where the episode terminated (SAC does not bootstrap past it)
+    episode: int  # the actor's episode counter
+    weights_version: int  # the weights that chose the action (-1: none had arrived)
 
 
 class WeightFollower:
@@ -57,123 +73,159 @@ class WeightFollower:
             return self.latency_sum / self.received if self.received else 0.0
 
 
-def _validate(env, policy, seed_stream, episodes: int) -> int:
-    """Deterministic policy, no observation noise, on the validation ICs: successes."""
-    from dataclasses import replace
+class Actor:
+    def __init__(self, run: str, actor_id: str, transport, seed: int, run_config: dict,
+                 validate: bool = False, publish_every: int = 8):
+        import actors  # noqa: F401  (registers the tasks with ManiSkill)
+        from cbl_core import wire
+        from cbl_core.policy import TanhGaussianPolicy
+        from cbl_core.skill_model import SkillModel
 
-    from .envs import validation_ic_seed
-    from .episode_rollout import run_episode
+        from .methods import constraint_for, make_method_env
+        from .skill_episode import EpisodeConfig
 
-    train_cfg = env.config
-    env.config = replace(train_cfg, obs_noise_std=0.0)
-    try:
-        return sum(run_episode(env, validation_ic_seed(seed_stream, i), lambda o: policy.act(o, deterministic=True))
-                   ["success"] for i in range(episodes))
-    finally:
-        env.config = train_cfg
+        self.run, self.actor_id, self.transport, self.seed = run, actor_id, transport, seed
+        self.run_config, self.validate, self.publish_every = run_config, validate, publish_every
+        self.rejects = wire.RejectCounter()
+        self.weights = WeightFollower(run, self.rejects)
+        self.stop = threading.Event()
+        t = transport
+        t.token(wire.key(run, "alive", "actor", actor_id))
+        t.subscribe(wire.key(run, "weights"), lambda k, p: self.weights.take(p))
+        t.subscribe(wire.key(run, "control"), self._on_control)
+        for payload in t.query(wire.key(run, "weights", "latest"), timeout=5.0):
+            self.weights.take(payload, timed=False)
+        self._put_transitions = t.publisher(wire.key(run, "transitions", actor_id))
+        self._put_stats = t.publisher(wire.key(run, "stats", "actor", actor_id), reliable=False)
+        self._put_validation = t.publisher(wire.key(run, "validation", actor_id))
+
+        task, method = run_config["task"], run_config["method"]
+        self.env = make_method_env(task, method, SkillModel.from_dict(run_config["skill_model"]),
+                                   EpisodeConfig(**run_config["episode_config"]), constraint_for(task, method))
+        spec = run_config["policy_spec"]
+        self.policy = TanhGaussianPolicy(spec["obs_dim"], spec["act_dim"], spec["hidden"], spec["input_scale"])
+        self.acting_version = -1
+        self.episode = 0
+        self.counts = {"episodes": 0, "successes": 0, "collisions": 0, "violations": 0, "steps": 0}
+        self._buffer: list = []
+        self.sent = {"transitions": 0, "validations": 0}
+        self._t0 = time.perf_counter()
+
+    def _on_control(self, key: str, payload: bytes) -> None:
+        m = self.rejects.decode(payload, "control", "learner")
+        if m is not None and m["run"] == self.run and m["command"] == "stop":
+            self.stop.set()
+
+    # ------------------------------------------------------------------ steps
+    def swap_in_newest(self) -> None:
+        import torch
+
+        version, tensors = self.weights.newer_than(self.acting_version)
+        if version is not None:
+            self.policy.load_state_dict({k: torch.as_tensor(np.array(v)) for k, v in tensors.items()})
+            self.acting_version = version
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if self.acting_version < 0:  # no weights yet: "change nothing"
+            return np.zeros(self.env.action_space.shape, np.float32)
+        return self.policy.act(obs)
+
+    def run_episode(self) -> dict:
+        """One training episode on the next IC: transitions and counts published; a
+        validation after it where one is due."""
+        from .envs import train_ic_seed
+
+        obs, _ = self.env.reset(seed=train_ic_seed(self.seed, self.episode))
+        done, info = False, {}
+        while not done and not self.stop.is_set():
+            self.swap_in_newest()  # between batches only
+            action = self.act(obs)
+            nxt, r, term, trunc, info = self.env.step(action)
+            self._buffer.append(Transition(obs, action, float(r), nxt, float(term), self.episode, self.acting_version))
+            self.counts["steps"] += info.get("steps", 1)
+            obs, done = nxt, term or trunc
+            if len(self._buffer) >= self.publish_every:
+                self.flush()
+        self.flush()
+        self.episode += 1
+        outcome = {k: bool(info.get(k)) for k in ("success", "collision", "violation")}
+        for k, n in (("successes", "success"), ("collisions", "collision"), ("violations", "violation")):
+            self.counts[k] += int(outcome[n])
+        self.counts["episodes"] += 1
+        self.publish_stats()
+        val = self.run_config["validation"]
+        if (self.validate and int(val["every"]) > 0 and self.episode % int(val["every"]) == 0
+                and self.acting_version >= 0 and not self.stop.is_set()):
+            self.validate_policy(int(val["episodes"]))
+        return outcome
+
+    def flush(self) -> None:
+        from cbl_core import wire
+
+        if not self._buffer:
+            return
+        b = self._buffer
+        self._put_transitions(wire.encode(
+            "transitions", self.actor_id, run=self.run, actor_id=self.actor_id,
+            episode_ids=np.array([t.episode for t in b], np.int64),
+            weights_version=int(min(t.weights_version for t in b)),
+            obs=np.array([t.obs for t in b], np.float32), actions=np.array([t.action for t in b], np.float32),
+            rewards=np.array([t.reward for t in b], np.float32),
+            next_obs=np.array([t.next_obs for t in b], np.float32), dones=np.array([t.done for t in b], np.float32)))
+        self.sent["transitions"] += len(b)
+        self._buffer = []
+
+    def publish_stats(self) -> None:
+        from cbl_core import wire
+
+        self._put_stats(wire.encode(
+            "actor_stats", self.actor_id, run=self.run, actor_id=self.actor_id,
+            steps_per_s=self.counts["steps"] / max(1e-9, time.perf_counter() - self._t0),
+            weights_version=self.acting_version, weights_received=self.weights.received,
+            weights_latency_s=self.weights.mean_latency(), **self.counts))
+
+    def validate_policy(self, episodes: int) -> int:
+        """The newest weights, deterministic, without observation noise, on the validation
+        ICs of the run's seed; the result goes to the learner. Returns the successes."""
+        from cbl_core import wire
+
+        from .envs import validation_ic_seed
+        from .episode_rollout import run_episode
+
+        self.swap_in_newest()
+        train_cfg = self.env.config
+        self.env.config = replace(train_cfg, obs_noise_std=0.0)
+        try:
+            ok = sum(run_episode(self.env, validation_ic_seed(int(self.run_config["seed"]), i),
+                                 lambda o: self.policy.act(o, deterministic=True))["success"] for i in range(episodes))
+        finally:
+            self.env.config = train_cfg
+        self._put_validation(wire.encode("validation", self.actor_id, run=self.run, actor_id=self.actor_id,
+                                         weights_version=self.acting_version, episodes=episodes, successes=ok))
+        self.sent["validations"] += 1
+        return ok
+
+    def close(self) -> None:
+        self.env.close()
 
 
 def actor_main(run: str, actor_id: str, zenoh_args: dict, seed: int, run_config: dict,
                validate: bool = False, publish_every: int = 8, max_episodes: int | None = None) -> None:
+    """A spawned actor process over Zenoh, until `stop`, `max_episodes` or an orphaning."""
     os.environ["OMP_NUM_THREADS"] = "1"
     import torch
-    import zenoh
 
-    import actors  # noqa: F401  (registers the tasks with ManiSkill)
-    from cbl_core import wire
-    from cbl_core.policy import TanhGaussianPolicy
-    from cbl_core.skill_model import SkillModel
-    from cbl_core.zenoh_session import open_session
-
-    from .envs import train_ic_seed
-    from .methods import constraint_for, make_method_env
-    from .skill_episode import EpisodeConfig
+    from cbl_core.transport import ZenohTransport
 
     torch.set_num_threads(1)
-    session = open_session(**zenoh_args)
-    token = session.liveliness().declare_token(wire.key(run, "alive", "actor", actor_id))
-    rejects = wire.RejectCounter()
-    weights = WeightFollower(run, rejects)
-    stop = threading.Event()
-
-    def on_control(sample):
-        m = rejects.decode(sample.payload.to_bytes(), "control", "learner")
-        if m is not None and m["run"] == run and m["command"] == "stop":
-            stop.set()
-
-    session.declare_subscriber(wire.key(run, "weights"), lambda s: weights.take(s.payload.to_bytes()))
-    session.declare_subscriber(wire.key(run, "control"), on_control)
-    for reply in session.get(wire.key(run, "weights", "latest"), timeout=5.0):
-        if reply.ok is not None:
-            weights.take(reply.ok.payload.to_bytes(), timed=False)
-
-    task, method = run_config["task"], run_config["method"]
-    model = SkillModel.from_dict(run_config["skill_model"])
-    env = make_method_env(task, method, model, EpisodeConfig(**run_config["episode_config"]),
-                          constraint_for(task, method))
-    spec = run_config["policy_spec"]
-    policy = TanhGaussianPolicy(spec["obs_dim"], spec["act_dim"], spec["hidden"], spec["input_scale"])
-    val_every, val_episodes = int(run_config["validation"]["every"]), int(run_config["validation"]["episodes"])
-    acting_version = -1
-    pub = session.declare_publisher(wire.key(run, "transitions", actor_id),
-                                    congestion_control=zenoh.CongestionControl.BLOCK)
-    stats_pub = session.declare_publisher(wire.key(run, "stats", "actor", actor_id))
-    val_pub = session.declare_publisher(wire.key(run, "validation", actor_id),
-                                        congestion_control=zenoh.CongestionControl.BLOCK)
-    buf: list = []
-    counts = {"episodes": 0, "successes": 0, "collisions": 0, "violations": 0, "steps": 0}
-    t0 = time.perf_counter()
+    transport = ZenohTransport(**zenoh_args)
+    actor = Actor(run, actor_id, transport, seed, run_config, validate, publish_every)
     parent = os.getppid()
-
-    def flush():
-        if not buf:
-            return
-        cols = list(zip(*buf))
-        pub.put(wire.encode(
-            "transitions", actor_id, run=run, actor_id=actor_id,
-            episode_ids=np.asarray(cols[5], np.int64), weights_version=int(min(cols[6])),
-            obs=np.asarray(cols[0], np.float32), actions=np.asarray(cols[1], np.float32),
-            rewards=np.asarray(cols[2], np.float32), next_obs=np.asarray(cols[3], np.float32),
-            dones=np.asarray(cols[4], np.float32)))
-        buf.clear()
-
-    def swap_in_newest():
-        nonlocal acting_version
-        version, tensors = weights.newer_than(acting_version)
-        if version is not None:
-            policy.load_state_dict({k: torch.as_tensor(np.array(v)) for k, v in tensors.items()})
-            acting_version = version
-
-    episode = 0
-    while not stop.is_set() and (max_episodes is None or episode < max_episodes):
-        if os.getppid() != parent:
-            break  # the supervisor died: do not linger as an orphan
-        obs, _ = env.reset(seed=train_ic_seed(seed, episode))
-        done, info = False, {}
-        while not done and not stop.is_set():
-            swap_in_newest()  # between batches only
-            act = policy.act(obs) if acting_version >= 0 else np.zeros(env.action_space.shape, np.float32)
-            nxt, r, term, trunc, info = env.step(act)
-            buf.append((obs, act, r, nxt, float(term), episode, acting_version))
-            counts["steps"] += info.get("steps", 1)
-            obs, done = nxt, term or trunc
-            if len(buf) >= publish_every:
-                flush()
-        flush()
-        episode += 1
-        counts["episodes"] += 1
-        counts["successes"] += int(bool(info.get("success")))
-        counts["collisions"] += int(bool(info.get("collision")))
-        counts["violations"] += int(bool(info.get("violation")))
-        stats_pub.put(wire.encode("actor_stats", actor_id, run=run, actor_id=actor_id,
-                                  steps_per_s=counts["steps"] / max(1e-9, time.perf_counter() - t0),
-                                  weights_version=acting_version, weights_received=weights.received,
-                                  weights_latency_s=weights.mean_latency(), **counts))
-        if validate and val_every > 0 and episode % val_every == 0 and acting_version >= 0 and not stop.is_set():
-            swap_in_newest()
-            ok = _validate(env, policy, int(run_config["seed"]), val_episodes)
-            val_pub.put(wire.encode("validation", actor_id, run=run, actor_id=actor_id,
-                                    weights_version=acting_version, episodes=val_episodes, successes=ok))
-    env.close()
-    token.undeclare()
-    session.close()
+    try:
+        while not actor.stop.is_set() and (max_episodes is None or actor.episode < max_episodes):
+            if os.getppid() != parent:
+                break  # the supervisor died: do not linger as an orphan
+            actor.run_episode()
+    finally:
+        actor.close()
+        transport.close()

@@ -6,7 +6,9 @@
    over the same window, so the shared machine's drift hits both alike. Target: ≥ 0.95x.
 2. Scaling: control steps/s and transitions/s with 1 and with 2 actor processes.
 3. Learner: SAC updates/s at batch 256 on a filled replay buffer, with the method's SAC
-   settings (as the run's learner has them).
+   settings (as the run's learner has them), beside stable-baselines3's SAC at the same
+   sizes where it is installed (`pip install .[bench]`), in alternating rounds. Target:
+   at least 1.3x stable-baselines3.
 4. Weight broadcast latency: publish-to-decode time of broadcasts (every 0.5 s) to 2
    actors; each actor reports the mean over the broadcasts it received.
 5. Peak memory (VmHWM) of each actor process and of this process, which hosts the learner.
@@ -119,8 +121,16 @@ class _Actors:
         return mem
 
 
-def _updates_per_s(obs_dim: int, act_dim: int, sac_cfg, batch: int = 256, updates: int = 200) -> float:
-    """SAC updates/s of the run's own learner settings (critics, policy delay) at `batch`."""
+def _filled_replay(obs_dim: int, act_dim: int, n: int = 10_000):
+    rng = np.random.default_rng(0)
+    return (rng.normal(size=(n, obs_dim)).astype(np.float32), rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+            rng.normal(size=n).astype(np.float32), rng.normal(size=(n, obs_dim)).astype(np.float32),
+            np.zeros(n, np.float32))
+
+
+def _cbl_learner(obs_dim: int, act_dim: int, sac_cfg, batch: int):
+    """A function running k SAC updates of the run's own learner settings (critics, policy
+    delay) at `batch` on a filled replay buffer."""
     from dataclasses import replace
 
     from learner.replay import ReplayBuffer
@@ -128,24 +138,72 @@ def _updates_per_s(obs_dim: int, act_dim: int, sac_cfg, batch: int = 256, update
 
     sac = SAC(obs_dim, act_dim, replace(sac_cfg, batch_size=batch), seed=0)
     rb = ReplayBuffer(20_000, obs_dim, act_dim, seed=0)
-    rng = np.random.default_rng(0)
-    n = 10_000
-    rb.add_batch(rng.normal(size=(n, obs_dim)).astype(np.float32), rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
-                 rng.normal(size=n).astype(np.float32), rng.normal(size=(n, obs_dim)).astype(np.float32),
-                 np.zeros(n, np.float32))
-    for _ in range(20):
-        sac.update(rb.sample(batch))
-    t = time.perf_counter()
-    for _ in range(updates):
-        sac.update(rb.sample(batch))
-    return updates / (time.perf_counter() - t)
+    rb.add_batch(*_filled_replay(obs_dim, act_dim))
+
+    def run(k: int) -> None:
+        for _ in range(k):
+            sac.update(rb.sample(batch))
+    return run
+
+
+def _sb3_learner(obs_dim: int, act_dim: int, hidden: int, batch: int):
+    """The same for stable-baselines3's SAC at the same sizes (obs, action, two hidden layers
+    of `hidden`, batch), or None where it is not installed (an optional bench dependency:
+    pip install .[bench]). Its environment only gives the spaces; nothing is simulated."""
+    try:
+        import gymnasium as gym
+        from stable_baselines3 import SAC as SB3SAC
+        from stable_baselines3.common.logger import configure
+    except ImportError:
+        return None
+
+    class Spaces(gym.Env):
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        action_space = gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32)
+
+    model = SB3SAC("MlpPolicy", Spaces(), batch_size=batch, buffer_size=20_000, device="cpu", seed=0,
+                   policy_kwargs={"net_arch": [hidden, hidden]}, verbose=0)
+    model.set_logger(configure(None, []))
+    obs, act, rew, nxt, done = _filled_replay(obs_dim, act_dim)
+    rb, n = model.replay_buffer, len(rew)
+    rb.observations[:n, 0], rb.actions[:n, 0], rb.rewards[:n, 0] = obs, act, rew
+    rb.next_observations[:n, 0], rb.dones[:n, 0] = nxt, done
+    rb.pos = n
+
+    def run(k: int) -> None:
+        model.train(gradient_steps=k, batch_size=batch)
+    return run
+
+
+def learner_speed(obs_dim: int, act_dim: int, sac_cfg, batch: int = 256, updates: int = 100,
+                  rounds: int = 3) -> dict:
+    """Updates/s of cbl's learner and of stable-baselines3's SAC (where installed), timed
+    in alternating rounds in one process so the machine's drift hits both alike; the
+    figure of each is its best round."""
+    runs = {"cbl": _cbl_learner(obs_dim, act_dim, sac_cfg, batch)}
+    sb3 = _sb3_learner(obs_dim, act_dim, sac_cfg.hidden, batch)
+    if sb3 is not None:
+        runs["stable_baselines3"] = sb3
+    best = dict.fromkeys(runs, 0.0)
+    for run in runs.values():
+        run(20)  # warm-up
+    for _ in range(rounds):
+        for name, run in runs.items():
+            t = time.perf_counter()
+            run(updates)
+            best[name] = max(best[name], updates / (time.perf_counter() - t))
+    out = {"batch": batch, "cbl_updates_per_s": best["cbl"],
+           "stable_baselines3_updates_per_s": best.get("stable_baselines3")}
+    out["ratio_over_stable_baselines3"] = (best["cbl"] / best["stable_baselines3"]
+                                           if "stable_baselines3" in best else None)
+    return out
 
 
 def bench_pipeline(task: str, method: str, seconds: float = 15.0, progress: bool = True) -> dict:
     import torch
 
     from cbl_core.zenoh_session import free_local_endpoint
-    from learner.learner_process import Learner
+    from learner.learner import Learner
 
     from .launcher import make_run_config
 
@@ -181,13 +239,14 @@ def bench_pipeline(task: str, method: str, seconds: float = 15.0, progress: bool
         learner.close()
     say("[4/4] learner updates at batch 256 ...")
     spec = run_config["policy_spec"]
-    ups = _updates_per_s(spec["obs_dim"], spec["act_dim"], sac_cfg)
+    speed = learner_speed(spec["obs_dim"], spec["act_dim"], sac_cfg)
     return {"task": task, "method": method, "seconds": seconds, "bare_steps_per_s": side["bare_steps_per_s"],
             "actor_steps_per_s": side["steps_per_s"],
             "actor_overhead_ratio": side["steps_per_s"] / side["bare_steps_per_s"],
             "one_actor": {"steps_per_s": one["steps_per_s"], "transitions_per_s": one["transitions_per_s"]},
             "two_actors": {"steps_per_s": two["steps_per_s"], "transitions_per_s": two["transitions_per_s"]},
             "scaling_2_over_1": two["steps_per_s"] / one["steps_per_s"],
-            "learner_updates_per_s_batch256": ups, "learner_device": "cuda" if torch.cuda.is_available() else "cpu",
+            "learner_updates_per_s_batch256": speed["cbl_updates_per_s"], "learner_speed": speed,
+            "learner_device": "cuda" if torch.cuda.is_available() else "cpu",
             "broadcast_latency_ms": two["latency_ms"], "broadcasts_received": two["broadcasts_received"],
             "peak_memory_mib": {"learner_process": _peak_mib(), "actors": actor_mem}}

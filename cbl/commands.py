@@ -116,7 +116,7 @@ def resolve_run_args(args):
 
 def finish_distributed(res: dict, args) -> int:
     """Evaluate (unless --eval-episodes 0) and print the end of a distributed run."""
-    from .local_training import evaluate
+    from actors.evaluation import evaluate
 
     if args.eval_episodes:
         res["evaluation"] = evaluate(res["task"], res["method"], res["checkpoint"], args.eval_episodes, args.seed)
@@ -130,7 +130,7 @@ def cmd_train(args) -> int:
     checkpoint = resolve_run_args(args)
     if not args.local:
         return _train_distributed(args, checkpoint)
-    from .local_training import train_local
+    from .launcher import train_local
 
     res = train_local(args.task, args.method, args.episodes, args.seed, args.run_dir,
                       progress=not args.json)
@@ -165,7 +165,7 @@ def print_training_result(res: dict, as_json: bool) -> None:
 
 
 def cmd_eval(args) -> int:
-    from .local_training import evaluate
+    from actors.evaluation import evaluate
 
     res = evaluate(args.task, args.method, args.checkpoint, args.episodes, args.seed,
                    progress=not args.json)
@@ -347,6 +347,14 @@ def cmd_bench_hap(args) -> int:
     return 0
 
 
+def _sb3_rows(speed: dict) -> list:
+    if speed["stable_baselines3_updates_per_s"] is None:
+        return [("stable-baselines3 SAC, updates/s", "not installed (pip install .[bench])")]
+    ratio = speed["ratio_over_stable_baselines3"]
+    return [("stable-baselines3 SAC, same sizes, updates/s", f"{speed['stable_baselines3_updates_per_s']:.0f}"),
+            ("  cbl / stable-baselines3" + ("" if ratio >= 1.3 else "  MISSED (>= 1.3)"), f"{ratio:.2f}x")]
+
+
 def cmd_bench_pipeline(args) -> int:
     from .bench_pipeline import bench_pipeline
 
@@ -369,6 +377,7 @@ def cmd_bench_pipeline(args) -> int:
         ("2 actors, transitions/s", f"{r['two_actors']['transitions_per_s']:.1f}"),
         ("  scaling 2 / 1 actors", f"{r['scaling_2_over_1']:.2f}x"),
         (f"learner updates/s, batch 256 ({r['learner_device']})", f"{r['learner_updates_per_s_batch256']:.0f}"),
+        *_sb3_rows(r["learner_speed"]),
         ("weight broadcast latency to 2 actors, ms", " / ".join(f"{x:.2f}" for x in lat)),
         ("peak memory, learner process, MiB", f"{mem['learner_process']:.0f}"),
         ("peak memory, actors, MiB", " / ".join(f"{x:.0f}" for x in mem["actors"]))]:

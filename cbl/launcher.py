@@ -26,12 +26,13 @@ from actors.skill_episode import EpisodeConfig, default_config, observation_dim
 from actors.skills import base_skill_model
 from cbl_core.errors import CBLError
 from learner.configs import sac_config
-from learner.learner_process import policy_spec
+from learner.learner import policy_spec
 from learner.training_loop import check_budgets
 
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
-VALIDATION = {"every": 50, "episodes": 20}  # per validating actor; local training: 20 ICs / 100 episodes
+VALIDATION = {"every": 50, "episodes": 20}  # per validating actor (one per supervisor)
+LOCAL_VALIDATION = {"every": 100, "episodes": 20}  # cbl train --local
 
 
 def default_actors() -> int:
@@ -44,8 +45,10 @@ def run_id_for(run_dir) -> str:
     return name or "run"
 
 
-def make_run_config(task: str, method: str, seed: int, progress: bool = True, checkpoint: dict | None = None):
-    """(run_config, sac_config) for a new run, or for one resumed from `checkpoint`."""
+def make_run_config(task: str, method: str, seed: int, progress: bool = True, checkpoint: dict | None = None,
+                    sac_config_override=None, episode_config_override=None, validation: dict | None = None):
+    """(run_config, sac_config) for a new run, or for one resumed from `checkpoint`. The
+    overrides (a SACConfig, an EpisodeConfig) replace the method's settings, for probes."""
     from learner.sac import SACConfig
 
     check_task(task), check_method(method), check_seed(seed)
@@ -57,8 +60,8 @@ def make_run_config(task: str, method: str, seed: int, progress: bool = True, ch
         sac_cfg = SACConfig(**checkpoint["sac_config"])
     else:
         skill_model = base_skill_model(task, progress=progress).to_dict()
-        episode_config = default_config(task, training=True).to_dict()
-        sac_cfg = sac_config(method)
+        episode_config = (episode_config_override or default_config(task, training=True)).to_dict()
+        sac_cfg = sac_config_override or sac_config(method)
     if method == "sac":
         obs_dim, act_dim = EE_OBS_DIM, EE_ACT_DIM
     else:
@@ -66,7 +69,7 @@ def make_run_config(task: str, method: str, seed: int, progress: bool = True, ch
         obs_dim = observation_dim(EpisodeConfig(**episode_config), act_dim)
     cfg = {"task": task, "method": method, "seed": seed, "skill_model": skill_model,
            "episode_config": episode_config, "policy_spec": policy_spec(obs_dim, act_dim, sac_cfg),
-           "validation": dict(VALIDATION)}
+           "validation": dict(validation or VALIDATION)}
     return cfg, sac_cfg
 
 
@@ -82,12 +85,83 @@ def resume_checkpoint(run_dir) -> dict:
     return load_checkpoint(Path(run_dir) / "policy.pt")
 
 
+# ----------------------------------------------------------------------------- cbl train --local
+def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progress: bool = True,
+                log_every: int = 10, sac_config=None, episode_config=None,
+                validate_every: int = LOCAL_VALIDATION["every"],
+                validate_episodes: int = LOCAL_VALIDATION["episodes"], transport: str = "inprocess") -> dict:
+    """The one training core (learner/training_loop.py) with one actor in step (Sample
+    Factory's serial mode): one actor episode, then every update the rate limiter allows,
+    then a broadcast, so each episode acts with the newest weights. The actor's ICs are the
+    run seed's training stream; it validates every `validate_every` episodes (0: never).
+
+    `transport`: "inprocess" (`cbl train --local`: one process, no sockets) or "zenoh" (the
+    same loop with the learner and the actor on two Zenoh sessions over loopback; with the
+    same seed both give the same run, which tests/test_one_core.py checks)."""
+    from actors.actor_process import Actor
+    from cbl_core.transport import InProcessTransport, ZenohTransport
+    from cbl_core.zenoh_session import free_local_endpoint
+    from learner.learner import Learner
+    from learner.training_loop import run_training
+
+    if episodes < 1:
+        raise CBLError(f"--episodes must be at least 1, got {episodes}")
+    if transport not in ("inprocess", "zenoh"):
+        raise CBLError(f"transport must be 'inprocess' or 'zenoh', got {transport!r}")
+    run_config, sac_cfg = make_run_config(task, method, seed, progress, sac_config_override=sac_config,
+                                          episode_config_override=episode_config,
+                                          validation={"every": validate_every, "episodes": validate_episodes})
+    if transport == "inprocess":
+        learner_link = actor_link = InProcessTransport()
+    else:
+        endpoint = free_local_endpoint()
+        learner_link = ZenohTransport(listen=[endpoint])
+        actor_link = ZenohTransport(connect=[endpoint])
+    run = "local"
+    learner = Learner(run, run_config, sac_cfg, learner_link, broadcast_every=2**62, seed=seed)
+    actor = None
+    try:
+        _wait(lambda: actor_link.query(f"cbl/{run}/run_config", timeout=1.0), "the learner")
+        actor = Actor(run, "actor0", actor_link, seed, run_config, validate=validate_every > 0)
+
+        def drive():
+            actor.run_episode()
+            _wait(lambda: learner.totals()["episodes"] >= actor.counts["episodes"]
+                  and all(learner.received[k] >= n for k, n in actor.sent.items()), "the actor's messages")
+            if learner.step(max_updates=None):
+                learner.broadcast()
+                _wait(lambda: actor.weights.version >= learner.version, "the weights")
+
+        return run_training(learner, run_dir, drive, budget_episodes=episodes, progress=progress,
+                            report_every=None, log_every=log_every, checkpoint_every=None)
+    finally:
+        if actor is not None:
+            actor.close()
+        learner.close()
+        if actor_link is not learner_link:
+            actor_link.close()
+
+
+def _wait(ready, what: str, timeout: float = 30.0) -> None:
+    """Until `ready()` (at once in process; over Zenoh, once the messages have arrived)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not ready():
+        if time.monotonic() > deadline:
+            raise CBLError(f"one-process training: {what} did not arrive within {timeout:.0f} s")
+        time.sleep(0.001)
+
+
 # ----------------------------------------------------------------------------- cbl train
 def train_distributed(task: str, method: str, actors: int, run_dir, budget_episodes: int | None = None,
                       budget_updates: int | None = None, budget_seconds: float | None = None,
                       listen: str = DEFAULT_LISTEN, seed: int = 0, run: str | None = None,
                       progress: bool = True, report_every: float = 2.0, checkpoint_every: float = 180.0,
-                      resume: bool = False, broadcast_every: int = 50, checkpoint: dict | None = None) -> dict:
+                      resume: bool = False, broadcast_every: int = 50, checkpoint: dict | None = None,
+                      sac_config=None, validation: dict | None = None) -> dict:
+    """`sac_config` replaces the method's SAC settings (a new run only); `validation`
+    ({"every", "episodes"}) the validating actor's cadence."""
     from actors.supervisor import ActorSupervisor
 
     if actors < 1:
@@ -100,7 +174,9 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
         checkpoint = resume_checkpoint(run_dir)
     if checkpoint is not None:
         task, method, seed = checkpoint["task"], checkpoint["method"], int(checkpoint.get("seed", seed))
-    run_config, sac_cfg = make_run_config(task, method, seed, progress, checkpoint)
+    run_config, sac_cfg = make_run_config(task, method, seed, progress, checkpoint,
+                                          sac_config_override=None if checkpoint is not None else sac_config,
+                                          validation=validation)
     run = run or run_id_for(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     ctx = mp.get_context("spawn")
@@ -139,36 +215,7 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
         raise CBLError(f"the learner failed: {why}")
     summary = json.loads((run_dir / "summary.json").read_text())
     summary["actors"] = actors
-    plot_run(run_dir, f"{method} on {task}, {actors} actor{'' if actors == 1 else 's'}")
     return summary
-
-
-def plot_run(run_dir, title: str) -> None:
-    """RUN_DIR/learning_curve.png from the distributed metrics.csv: training success (moving
-    50 episodes) against episodes, and updates and weights version against time."""
-    import csv
-
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from cbl_core.atomic import atomic_path
-
-    rows = list(csv.DictReader(open(Path(run_dir) / "metrics.csv")))
-    if not rows:
-        return
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6), dpi=110)
-    a.plot([int(r["episodes"]) for r in rows], [float(r["success_rate"]) for r in rows])
-    a.set_xlabel("training episodes (all actors)"), a.set_ylabel("success (moving 50 episodes)")
-    a.set_ylim(-0.02, 1.02), a.grid(alpha=0.3)
-    t = [float(r["time"]) for r in rows]
-    b.plot(t, [int(r["updates"]) for r in rows], label="SAC updates")
-    b.plot(t, [int(r["transitions"]) for r in rows], label="transitions")
-    b.set_xlabel("seconds"), b.grid(alpha=0.3), b.legend(fontsize=8)
-    fig.suptitle(title)
-    with atomic_path(Path(run_dir) / "learning_curve.png") as tmp:
-        fig.savefig(tmp, format="png", bbox_inches="tight")
-    plt.close(fig)
 
 
 def _learner_entry(threads: int, error_file: str, **kwargs) -> None:

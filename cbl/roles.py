@@ -44,7 +44,7 @@ def cmd_learner(args) -> int:
     from learner.training_loop import check_budgets, run_learner
 
     from .commands import finish_distributed, resolve_run_args
-    from .launcher import DEFAULT_LISTEN, make_run_config, plot_run, run_id_for
+    from .launcher import DEFAULT_LISTEN, make_run_config, run_id_for
 
     check_budgets(args.budget_episodes, args.budget_updates, args.budget_seconds)
     checkpoint = resolve_run_args(args)
@@ -61,7 +61,6 @@ def cmd_learner(args) -> int:
     res = run_learner(run, run_config, sac_cfg, args.run_dir, args.budget_episodes, args.budget_updates,
                       args.budget_seconds, zenoh_args=zargs, resume=bool(args.resume),
                       progress=not args.json, broadcast_every=args.broadcast_every)
-    plot_run(args.run_dir, f"{res['method']} on {res['task']}")
     return finish_distributed(res, args)
 
 

@@ -42,15 +42,16 @@ class TanhGaussianPolicy(nn.Module):
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
         return self.mean(h), log_std
 
-    def sample(self, obs: torch.Tensor):
-        """(action in [-1, 1], log-probability, deterministic action) with reparameterisation."""
+    def sample(self, obs: torch.Tensor, with_pre_tanh_mean: bool = False):
+        """(action in [-1, 1], log-probability, deterministic action) with reparameterisation;
+        `with_pre_tanh_mean`: the mean before the tanh in place of the deterministic action."""
         mean, log_std = self(obs)
         std = log_std.exp()
         x = mean + std * torch.randn_like(mean)
         y = torch.tanh(x)
         log_prob = (-0.5 * ((x - mean) / std) ** 2 - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
         log_prob = log_prob - torch.log(1 - y * y + 1e-6).sum(-1)
-        return y, log_prob, torch.tanh(mean)
+        return y, log_prob, (mean if with_pre_tanh_mean else torch.tanh(mean))
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:

@@ -63,3 +63,18 @@ def load_checkpoint(path, task: str | None = None, method: str | None = None) ->
     if not all(_finite(data.get(k, {})) for k in ("sac", "skill_model", "actor_best")):
         raise CBLError(f"{path} holds NaN or infinite values")
     return data
+
+
+def policy_from_checkpoint(data: dict, which: str = "best"):
+    """The refinement policy of a loaded checkpoint: "best" (the validated actor where
+    there is one) or "final" (the last one trained)."""
+    from cbl_core.policy import TanhGaussianPolicy
+
+    s, cfg = data["sac"], data["sac_config"]
+    policy = TanhGaussianPolicy(int(s["obs_dim"]), int(s["act_dim"]), int(cfg["hidden"]), float(cfg["input_scale"]))
+    weights = data["actor_best"] if which == "best" and "actor_best" in data else s["actor"]
+    try:
+        policy.load_state_dict(weights)
+    except (RuntimeError, KeyError) as e:
+        raise CBLError(f"the checkpoint's policy does not fit its own settings: {' '.join(str(e).split())[:200]}") from None
+    return policy

@@ -119,9 +119,14 @@ class SAC:
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.log_alpha = torch.tensor(np.log(c.init_alpha), device=self.device, requires_grad=True)
         self.target_entropy = -float(act_dim) if c.target_entropy is None else c.target_entropy
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr or c.lr)
-        self.q_opt = torch.optim.Adam(self.critic.parameters(), lr=c.lr)
+        # foreach: one kernel per step for all of a network's tensors instead of one per
+        # tensor (torch's default off CUDA); on a CPU learner that is a measured part of the
+        # update's cost (cbl bench pipeline).
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr or c.lr, foreach=True)
+        self.q_opt = torch.optim.Adam(self.critic.parameters(), lr=c.lr, foreach=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=c.lr)
+        self._critic_params = list(self.critic.parameters())
+        self._target_params = list(self.critic_target.parameters())
         self.updates = 0
 
     @property
@@ -158,12 +163,19 @@ class SAC:
 
         # Actor: maximise Q minus the entropy cost (twin critics: their minimum, as SAC;
         # an ensemble: its mean, as REDQ).
-        a, logp, _ = self.actor.sample(obs)
+        # The critics' weights are held fixed here: the actor's loss needs Q's gradient in
+        # the action only, and skipping the critics' weight gradients saves a third of
+        # their backward pass.
+        a, logp, pre_tanh_mean = self.actor.sample(obs, with_pre_tanh_mean=True)
+        for p in self._critic_params:
+            p.requires_grad_(False)
         q_all = self.critic(obs, a)
+        for p in self._critic_params:
+            p.requires_grad_(True)
         q_pi = q_all.min(0).values if c.n_critics == 2 else q_all.mean(0)
         actor_loss = (alpha * logp - q_pi).mean()
         if c.mean_reg:
-            actor_loss = actor_loss + 0.5 * c.mean_reg * self.actor(obs)[0].pow(2).sum(-1).mean()
+            actor_loss = actor_loss + 0.5 * c.mean_reg * pre_tanh_mean.pow(2).sum(-1).mean()
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
@@ -189,9 +201,7 @@ class SAC:
 
     @torch.no_grad()
     def _soft_update(self) -> None:
-        tau = self.config.tau
-        for p, tp in zip(self.critic.parameters(), self.critic_target.parameters()):
-            tp.mul_(1 - tau).add_(p, alpha=tau)
+        torch._foreach_lerp_(self._target_params, self._critic_params, self.config.tau)
 
     def state_dict(self) -> dict:
         return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),

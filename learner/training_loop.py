@@ -1,9 +1,16 @@
-"""The learner process's main loop: `cbl learner`, and the learner child of `cbl train`.
+"""The one training core: the run loop every training path shares, whatever the transport.
 
-It drives a `Learner` until the first budget is reached (episodes, updates or seconds),
-writes a row to `metrics.csv` every `report_every` seconds, shows a progress bar, and
-writes the checkpoint `policy.pt` every `checkpoint_every` seconds and at the end. At the
-end it tells every actor to stop (`control` `stop`) and writes `summary.json`.
+`run_training` drives a `Learner` until the first budget is reached (episodes, updates
+or seconds): it calls `drive()` (the distributed learner: one learner step; one-process
+training: one actor episode, then every update it allows), writes a row to `metrics.csv`
+(and TensorBoard, learner/metrics.py) every `report_every` seconds and every `log_every`
+episodes, shows a progress bar, and writes the checkpoint `policy.pt` every
+`checkpoint_every` seconds and at the end. At the end it tells every actor to stop
+(`control` `stop`), and writes `summary.json` and `learning_curve.png`.
+
+`run_learner` is the distributed learner (`cbl learner`, and the learner child of
+`cbl train`): the same core over Zenoh. `cbl train --local` is the same core over the
+in-process transport (cbl/launcher.py's `train_local`).
 
 Checkpoints hold the networks, optimisers, entropy temperature, counters, weights version,
 the best validated actor and the replay buffer. They are written atomically (a crash
@@ -11,22 +18,18 @@ mid-write leaves the previous one intact); `resume=True` continues from them.
 """
 from __future__ import annotations
 
-import csv
 import json
 import time
-from collections import deque
 from pathlib import Path
+from typing import Callable
 
 from cbl_core.atomic import atomic_write_text
 from cbl_core.errors import CBLError
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .learner_process import Learner
+from .learner import Learner
+from .metrics import WINDOW, EpisodeWindow, MetricsLog, RATES, plot_learning_curve
 from .sac import SACConfig
-
-WINDOW = 50  # episodes behind metrics.csv's success_rate, as in cbl train --local
-METRICS = ["time", "episodes", "success_rate", "transitions", "updates", "weights_version",
-           "policy_lag_mean", "rejected_messages", "actor_restarts"]
 
 
 def _replay_to_torch(d: dict) -> dict:
@@ -38,26 +41,127 @@ def _replay_from_torch(d: dict) -> dict:
     return {k: (v.numpy() if hasattr(v, "numpy") else v) for k, v in d.items()}
 
 
-class SuccessWindow:
-    """Success rate over the last `n` episodes or more, from running totals: the difference
-    to the newest mark at least `n` episodes back (the start, until there is one)."""
-
-    def __init__(self, n: int):
-        self.n, self.marks = n, deque([(0, 0)])
-
-    def rate(self, episodes: int, successes: int) -> float:
-        self.marks.append((episodes, successes))
-        while len(self.marks) > 1 and self.marks[1][0] <= episodes - self.n:
-            self.marks.popleft()
-        e0, s0 = self.marks[0]
-        return (successes - s0) / (episodes - e0) if episodes > e0 else 0.0
-
-
 def check_budgets(budget_episodes, budget_updates, budget_seconds) -> None:
     if all(b is None for b in (budget_episodes, budget_updates, budget_seconds)):
         raise CBLError("give a budget: --budget-episodes, --budget-updates or --budget-seconds")
     if budget_seconds is not None and budget_seconds <= 0:
         raise CBLError(f"--budget-seconds must be positive, got {budget_seconds}")
+    if budget_episodes is not None and budget_episodes < 1:
+        raise CBLError(f"--budget-episodes must be at least 1, got {budget_episodes}")
+
+
+def restore(learner: Learner, data: dict) -> float:
+    """Load a checkpoint's state into `learner`; returns the seconds it had trained."""
+    if "replay" not in data:
+        raise CBLError("the checkpoint holds no replay buffer to resume from")
+    learner.sac.load_state_dict(data["sac"])
+    learner.replay.load_state_dict(_replay_from_torch(data["replay"]))
+    learner.version = int(data["counters"]["weights_version"])
+    learner.before = {k: int(data["counters"].get(k, 0)) for k in learner.before}
+    if "actor_best" in data:
+        sel = data.get("selection", {})
+        learner.best = {"success": float(sel.get("validation_success", -1.0)), "version": -1,
+                        "episodes": int(sel.get("validate_episodes", 0)), "at_episode": int(sel.get("episode", 0)),
+                        "actor": {k: v.numpy() for k, v in data["actor_best"].items()}}
+    return float(data["counters"].get("seconds", 0.0))
+
+
+def checkpoint_payload(learner: Learner, seconds: float) -> dict:
+    """What policy.pt holds: everything `cbl eval`, `cbl refine` and a resume need."""
+    import torch
+
+    rc, tot = learner.run_config, learner.totals()
+    counters = {"episodes": tot["episodes"], "successes": tot["successes"], "collisions": tot["collisions"],
+                "violations": tot["violations"], "transitions": learner.replay.inserted,
+                "updates": learner.sac.updates, "seconds": seconds, "weights_version": learner.version,
+                "actor_restarts": tot["actor_restarts"]}
+    payload = {"task": rc["task"], "method": rc["method"], "seed": rc["seed"], "skill_model": rc["skill_model"],
+               "episode_config": rc["episode_config"], "sac_config": learner.config.to_dict(),
+               "sac": learner.sac.state_dict(), "replay": _replay_to_torch(learner.replay.state_dict()),
+               "counters": counters}
+    best = learner.best
+    if best["actor"] is not None:
+        payload["actor_best"] = {k: torch.from_numpy(v.copy()) for k, v in best["actor"].items()}
+        payload["selection"] = {"validation_success": best["success"], "weights_version": best["version"],
+                                "episode": best["at_episode"], "validate_episodes": best["episodes"]}
+    return payload
+
+
+def run_training(learner: Learner, run_dir, drive: Callable[[], object], budget_episodes: int | None = None,
+                 budget_updates: int | None = None, budget_seconds: float | None = None, resume: bool = False,
+                 progress: bool = True, report_every: float | None = 2.0, log_every: int | None = None,
+                 checkpoint_every: float | None = 180.0, title: str | None = None) -> dict:
+    from tqdm import tqdm
+
+    check_budgets(budget_episodes, budget_updates, budget_seconds)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    rc = learner.run_config
+    task, method = rc["task"], rc["method"]
+    seconds_before = 0.0
+    if resume:
+        seconds_before = restore(learner, load_checkpoint(run_dir / "policy.pt", task=task, method=method))
+    learner.broadcast()  # version 1 (or resumed + 1): actors that already asked start from it
+    t0 = time.perf_counter()
+
+    def checkpoint() -> dict:
+        payload = checkpoint_payload(learner, seconds_before + time.perf_counter() - t0)
+        save_checkpoint(run_dir / "policy.pt", payload)
+        return payload["counters"]
+
+    bar = tqdm(total=budget_episodes, desc=f"train {method} {task}", unit="ep", disable=not progress)
+    log = MetricsLog(run_dir, resume=resume)
+    window = EpisodeWindow(WINDOW)
+    last_report = last_checkpoint = 0.0
+    logged_bucket, shown_validation = 0, None
+    try:
+        while True:
+            drive()
+            now = time.perf_counter() - t0
+            if checkpoint_every and now - last_checkpoint >= checkpoint_every:
+                last_checkpoint = now
+                checkpoint()
+            tot = learner.totals()
+            done = ((budget_episodes is not None and tot["episodes"] >= budget_episodes)
+                    or (budget_updates is not None and learner.sac.updates >= budget_updates)
+                    or (budget_seconds is not None and now >= budget_seconds))
+            due = ((report_every and now - last_report >= report_every)
+                   or (log_every and tot["episodes"] // log_every > logged_bucket))
+            if due or done:
+                last_report = now
+                logged_bucket = tot["episodes"] // log_every if log_every else 0
+                val = learner.last_validation
+                lag = learner.policy_lag()["mean"]
+                row = {"time": seconds_before + now, "episodes": tot["episodes"], "transitions": learner.replay.inserted,
+                       "updates": learner.sac.updates, "weights_version": learner.version,
+                       **window.rates(tot["episodes"], {r: tot[c] for r, c in RATES.items()}),
+                       "alpha": learner.sac.alpha,
+                       "validation_success": val[1] if val is not None and val is not shown_validation else None,
+                       "policy_lag_mean": lag, "rejected_messages": learner.rejects.total,
+                       "actor_restarts": tot["actor_restarts"]}
+                shown_validation = val
+                log.write(row)
+                bar.n = tot["episodes"]
+                bar.set_postfix(success=f"{row['success_rate']:.0%}", tps=f"{row['transitions'] / max(now, 1e-9):.1f}",
+                                ups=f"{row['updates'] / max(now, 1e-9):.1f}", actors=len(learner.actor_stats))
+            if done:
+                break
+    finally:
+        bar.close()
+        log.close()
+        learner.send_control("stop")
+        counters = checkpoint()
+        best = learner.best
+    summary = {"task": task, "method": method, "run": learner.run, "seed": rc["seed"], **counters,
+               "final_success_rate": log.rows[-1]["success_rate"] if log.rows else 0.0,
+               "rejected_messages": learner.rejects.total, "actors_seen": len(learner.actor_stats),
+               "selection": None if best["actor"] is None else {
+                   "validation_success": best["success"], "weights_version": best["version"],
+                   "episode": best["at_episode"]},
+               "checkpoint": str(run_dir / "policy.pt"), "metrics": str(run_dir / "metrics.csv")}
+    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
+    plot_learning_curve(run_dir, title or f"{method} on {task}")
+    return summary
 
 
 def run_learner(run: str, run_config: dict, sac_config: SACConfig, run_dir, budget_episodes: int | None = None,
@@ -65,99 +169,17 @@ def run_learner(run: str, run_config: dict, sac_config: SACConfig, run_dir, budg
                 zenoh_args: dict | None = None, resume: bool = False,
                 progress: bool = True, report_every: float = 2.0, checkpoint_every: float = 180.0,
                 broadcast_every: int = 50) -> dict:
-    from tqdm import tqdm
-
+    """The distributed learner: the core over Zenoh, stepping as transitions arrive."""
     check_budgets(budget_episodes, budget_updates, budget_seconds)
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    task, method, seed = run_config["task"], run_config["method"], run_config["seed"]
-    data = None
-    if resume:
-        data = load_checkpoint(run_dir / "policy.pt", task=task, method=method)
-        if "replay" not in data:
-            raise CBLError(f"{run_dir / 'policy.pt'} holds no replay buffer to resume from")
-    learner = Learner(run, run_config, sac_config, zenoh_args or {}, broadcast_every=broadcast_every, seed=seed)
-    seconds_before = 0.0
-    if data is not None:
-        learner.sac.load_state_dict(data["sac"])
-        learner.replay.load_state_dict(_replay_from_torch(data["replay"]))
-        learner.version = int(data["counters"]["weights_version"])
-        learner.before = {k: int(data["counters"].get(k, 0)) for k in learner.before}
-        seconds_before = float(data["counters"].get("seconds", 0.0))
-        if "actor_best" in data:
-            sel = data.get("selection", {})
-            learner.best = {"success": float(sel.get("validation_success", -1.0)), "version": -1,
-                            "episodes": int(sel.get("validate_episodes", 0)),
-                            "actor": {k: v.numpy() for k, v in data["actor_best"].items()}}
-    learner.broadcast()  # version 1 (or resumed + 1): actors that already asked start from it
-    t0 = time.perf_counter()
+    learner = Learner(run, run_config, sac_config, zenoh_args or {}, broadcast_every=broadcast_every,
+                      seed=run_config["seed"])
 
-    def checkpoint() -> dict:
-        import torch
+    def drive():
+        if learner.step() == 0:
+            time.sleep(0.002)
 
-        tot = learner.totals()
-        counters = {"episodes": tot["episodes"], "successes": tot["successes"], "transitions": learner.replay.inserted,
-                    "updates": learner.sac.updates, "seconds": seconds_before + time.perf_counter() - t0,
-                    "weights_version": learner.version, "actor_restarts": tot["actor_restarts"]}
-        payload = {"task": task, "method": method, "skill_model": run_config["skill_model"],
-                   "episode_config": run_config["episode_config"], "sac_config": sac_config.to_dict(),
-                   "sac": learner.sac.state_dict(), "seed": seed,
-                   "replay": _replay_to_torch(learner.replay.state_dict()), "counters": counters}
-        best = learner.best
-        if best["actor"] is not None:
-            payload["actor_best"] = {k: torch.from_numpy(v.copy()) for k, v in best["actor"].items()}
-            payload["selection"] = {"validation_success": best["success"], "weights_version": best["version"],
-                                    "validate_episodes": best["episodes"]}
-        save_checkpoint(run_dir / "policy.pt", payload)
-        return counters
-
-    bar = tqdm(desc=f"learner {method} {task}", unit="ep", disable=not progress)
-    fcsv = open(run_dir / "metrics.csv", "a" if resume else "w", newline="")
-    writer = csv.DictWriter(fcsv, fieldnames=METRICS)
-    if not resume:
-        writer.writeheader()
-    last_report = last_checkpoint = 0.0
-    window = SuccessWindow(WINDOW)
     try:
-        while True:
-            if learner.step() == 0:
-                time.sleep(0.002)
-            now = time.perf_counter() - t0
-            if now - last_checkpoint >= checkpoint_every:
-                last_checkpoint = now
-                checkpoint()
-            tot = learner.totals()
-            done = ((budget_episodes is not None and tot["episodes"] >= budget_episodes)
-                    or (budget_updates is not None and learner.sac.updates >= budget_updates)
-                    or (budget_seconds is not None and now >= budget_seconds))
-            if now - last_report >= report_every or done:
-                last_report = now
-                lag = learner.policy_lag()["mean"]
-                row = {"time": round(seconds_before + now, 2), "episodes": tot["episodes"],
-                       "success_rate": round(window.rate(tot["episodes"], tot["successes"]), 4),
-                       "transitions": learner.replay.inserted, "updates": learner.sac.updates,
-                       "weights_version": learner.version, "policy_lag_mean": "" if lag is None else round(lag, 3),
-                       "rejected_messages": learner.rejects.total, "actor_restarts": tot["actor_restarts"]}
-                writer.writerow(row)
-                fcsv.flush()
-                bar.n = tot["episodes"]
-                bar.set_postfix(success=f"{row['success_rate']:.0%}", tps=f"{row['transitions'] / max(now, 1e-9):.1f}",
-                                ups=f"{row['updates'] / max(now, 1e-9):.1f}", lag=row["policy_lag_mean"],
-                                actors=len(learner.actor_stats))
-            if done:
-                break
+        return run_training(learner, run_dir, drive, budget_episodes, budget_updates, budget_seconds, resume=resume,
+                            progress=progress, report_every=report_every, checkpoint_every=checkpoint_every)
     finally:
-        bar.close()
-        fcsv.close()
-        learner.send_control("stop")
-        counters = checkpoint()
-        rejected = learner.rejects.total
-        best = learner.best
         learner.close()
-    summary = {"task": task, "method": method, "run": run, **counters, "rejected_messages": rejected,
-               "actors_seen": len(learner.actor_stats),
-               "selection": None if best["actor"] is None else {"validation_success": best["success"],
-                                                                "weights_version": best["version"]},
-               "checkpoint": str(run_dir / "policy.pt"), "metrics": str(run_dir / "metrics.csv")}
-    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
-    return summary

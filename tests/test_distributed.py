@@ -11,6 +11,8 @@ import sys
 import threading
 import time
 
+from dataclasses import replace
+
 import msgpack
 import numpy as np
 import pytest
@@ -20,6 +22,8 @@ from cbl_core import wire
 from cbl_core.zenoh_session import open_session
 from helpers import free_port
 from learner.checkpoint import load_checkpoint
+from learner.configs import sac_config
+from learner.metrics import METRICS
 
 TASK = "CBL-CubePushSimple-v0"
 
@@ -32,7 +36,10 @@ def rows_of(d):
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("dist")
-    res = train_distributed(TASK, "sac-gmm", 2, out, budget_seconds=35,
+    # Updates from 64 transitions on (batches of 64): the test is about the pipeline, whatever the machine's load.
+    cfg = replace(sac_config("sac-gmm"), learning_starts=64, batch_size=64)
+    res = train_distributed(TASK, "sac-gmm", 2, out, budget_seconds=35, sac_config=cfg,
+                            validation={"every": 10, "episodes": 5},
                             listen=f"tcp/127.0.0.1:{free_port()}", progress=False, report_every=1.0)
     return out, res
 
@@ -40,8 +47,7 @@ def run(tmp_path_factory):
 def test_transitions_arrive_and_weights_rise(run):
     out, res = run
     rows = rows_of(out)
-    assert list(rows[0]) == ["time", "episodes", "success_rate", "transitions", "updates", "weights_version",
-                             "policy_lag_mean", "rejected_messages", "actor_restarts"]
+    assert list(rows[0]) == METRICS
     assert res["transitions"] > 100 and res["episodes"] > 30 and res["actors_seen"] == 2
     assert res["updates"] > 0 and res["weights_version"] >= 2
     assert res["rejected_messages"] == 0 and res["actor_restarts"] == 0
@@ -57,7 +63,7 @@ def test_checkpoint_holds_the_trained_and_the_selected_policy(run):
     out, res = run
     data = load_checkpoint(out / "policy.pt", task=TASK, method="sac-gmm")
     assert data["counters"]["updates"] == res["updates"] and data["sac"]["updates"] == res["updates"]
-    # actor0 validated (every 50 of its episodes) and the learner kept that version's weights.
+    # actor0 validated (every 10 of its episodes) and the learner kept that version's weights.
     assert res["selection"] is not None and "actor_best" in data
     assert set(data["actor_best"]) == set(data["sac"]["actor"])
 

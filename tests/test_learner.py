@@ -10,9 +10,9 @@ import zenoh
 from cbl_core import wire
 from cbl_core.zenoh_session import open_session
 from helpers import free_port
-from learner.learner_process import Learner, policy_spec
+from learner.learner import Learner, policy_spec
 from learner.sac import SACConfig
-from learner.training_loop import SuccessWindow
+from learner.metrics import EpisodeWindow
 
 OBS, ACT = 6, 5
 CFG = SACConfig(hidden=32, batch_size=16, learning_starts=16, updates_per_transition=2.0)
@@ -122,12 +122,13 @@ def test_validation_keeps_the_best_broadcast_weights(pair):
         np.testing.assert_array_equal(learner.best["actor"][k], v)
 
 
-def test_success_window():
-    w = SuccessWindow(50)
-    assert w.rate(20, 10) == 0.5  # fewer than 50 episodes: since the start
-    assert w.rate(100, 50) == 0.5
-    assert w.rate(130, 80) == pytest.approx(70 / 110)  # since the newest mark >= 50 back: (20, 10)
-    assert w.rate(160, 90) == pytest.approx(40 / 60)  # now (100, 50)
+def test_episode_window():
+    w = EpisodeWindow(50)
+    assert w.rates(20, {"s": 10, "c": 2}) == {"s": 0.5, "c": 0.1}  # fewer than 50 episodes: since the start
+    assert w.rates(100, {"s": 50, "c": 2})["s"] == 0.5
+    r = w.rates(130, {"s": 80, "c": 13})  # since the newest mark >= 50 back: (20, 10, 2)
+    assert r["s"] == pytest.approx(70 / 110) and r["c"] == pytest.approx(11 / 110)
+    assert w.rates(160, {"s": 90, "c": 13})["s"] == pytest.approx(40 / 60)  # now (100, 50)
 
 
 def test_a_crash_mid_checkpoint_leaves_the_previous_one(tmp_path):

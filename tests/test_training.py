@@ -8,7 +8,9 @@ import pytest
 
 import actors  # noqa: F401
 import actors.hap_spaces as hap_spaces
-from cbl.local_training import METRIC_FIELDS, evaluate, train_local
+from actors.evaluation import evaluate
+from cbl.launcher import train_local
+from learner.metrics import METRICS
 from cbl_core.errors import CBLError
 from learner.checkpoint import load_checkpoint
 
@@ -42,11 +44,12 @@ def trained(tmp_path_factory):
 def test_training_writes_metrics_checkpoint_and_curve(trained):
     run, res = trained
     rows = list(csv.DictReader(open(run / "metrics.csv")))
-    assert list(rows[0].keys()) == METRIC_FIELDS
+    assert list(rows[0].keys()) == METRICS
     assert [int(r["episodes"]) for r in rows] == [4, 8, 12]
     assert all(0.0 <= float(r["success_rate"]) <= 1.0 for r in rows)
     assert int(rows[-1]["transitions"]) >= 12
     assert (run / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert list(run.glob("events.out.tfevents.*"))  # TensorBoard (the setup installs the extra)
     data = load_checkpoint(run / "policy.pt", task=TASK, method="sac-gmm")
     assert {"skill_model", "episode_config", "sac_config", "sac", "actor_best", "counters"} <= set(data)
     assert data["selection"]["episode"] in (6, 12)

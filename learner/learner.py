@@ -1,14 +1,17 @@
-"""The learner role's Zenoh side: transitions in, SAC updates, weights out. It knows no
-simulator: what the actors need to build their episode (task, method, skill model, episode
-and policy settings) arrives as a plain `run_config` dict and is served to them as is.
+"""The learner role: transitions in, SAC updates, weights out, over any `Transport`
+(cbl_core.transport: Zenoh between hosts, or the in-process bus of `cbl train --local`).
+It knows no simulator: what the actors need to build their episode (task, method, skill
+model, episode and policy settings) arrives as a plain `run_config` dict and is served to
+them as is. The run loop around it (budgets, metrics, checkpoints) is
+`learner/training_loop.py`.
 
 I/O (every key expression and message: docs/wire-protocol.md):
 - it subscribes to `cbl/<run>/transitions/*`, `cbl/<run>/stats/actor/*`,
-  `cbl/<run>/stats/supervisor/*` and `cbl/<run>/validation/*`. Callbacks only decode (bad
-  messages are counted by `RejectCounter`, never raised) and queue or record; the learner's
-  own loop moves the queue into the replay buffer;
-- it broadcasts `weights` on `cbl/<run>/weights` every `broadcast_every` updates, with an
-  increasing version, and answers the queryable `cbl/<run>/weights/latest` with the newest;
+  `cbl/<run>/stats/supervisor/*` and `cbl/<run>/validation/*`, each through `_subscribe`:
+  callbacks only decode (bad messages are counted by `RejectCounter`, never raised) and
+  queue or record; `ingest` moves the queue into the replay buffer;
+- it broadcasts `weights` on `cbl/<run>/weights`, with an increasing version, and answers
+  `cbl/<run>/weights/latest` with the newest;
 - it answers `cbl/<run>/run_config` (what a joining actor needs) and `cbl/<run>/status`
   (what `cbl status` prints);
 - it holds the liveliness token `cbl/<run>/alive/learner`.
@@ -17,18 +20,16 @@ Rate limiter (the samples-per-insert idea of Reverb): an update samples `batch_s
 transitions, and the learner runs updates only while
 updates * batch_size <= samples_per_insert * (inserted - learning_starts). Faster actors
 therefore cannot starve it of work, and it never trains many times on data that is not
-there. Until `learning_starts` transitions have arrived it only collects; counting inserts
-from there (as `cbl train --local` does) avoids a burst of samples_per_insert x
+there. Counting inserts from `learning_starts` avoids a burst of samples_per_insert x
 learning_starts updates on the first few hundred transitions (in a measured run the skill
 collapsed right after such a burst).
 
-Policy lag is the learner's version minus the version that acted. It is recorded for
-every incoming transition and reported as min / mean / max since the last report.
+Policy lag is the learner's version minus the version that acted, recorded for every
+incoming transition and reported as min / mean / max since the last report.
 
-Policy selection, as in `cbl train --local`: a validating actor runs the deterministic
-policy on the validation ICs and publishes a `validation` result for the weights version it
-used; the learner keeps the weights of its last `SNAPSHOTS` broadcasts and stores the best
-validated one as `best_actor`.
+Policy selection: a validating actor runs the deterministic policy on the validation ICs
+and publishes a `validation` result for the weights version it used; the learner keeps
+the weights of its last `SNAPSHOTS` broadcasts and stores the best validated one.
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ from collections import OrderedDict, deque
 import numpy as np
 
 from cbl_core import wire
-from cbl_core.zenoh_session import open_session
+from cbl_core.transport import as_transport
 
 from .replay import ReplayBuffer
 from .sac import SAC, SACConfig
@@ -53,10 +54,9 @@ def policy_spec(obs_dim: int, act_dim: int, config: SACConfig) -> dict:
 
 
 class Learner:
-    def __init__(self, run: str, run_config: dict, sac_config: SACConfig, zenoh_args: dict, broadcast_every: int = 50,
+    def __init__(self, run: str, run_config: dict, sac_config: SACConfig, transport, broadcast_every: int = 50,
                  samples_per_insert: float | None = None, seed: int = 0):
-        import zenoh
-
+        """`transport`: a cbl_core.transport.Transport, or `open_session` arguments for Zenoh."""
         spec = run_config["policy_spec"]
         self.run, self.obs_dim, self.act_dim = run, int(spec["obs_dim"]), int(spec["act_dim"])
         self.run_config = run_config
@@ -72,76 +72,71 @@ class Learner:
         self._lock = threading.Lock()
         self.actor_stats: dict = {}
         self.supervisor_restarts: dict = {}
-        self.best = {"success": -1.0, "version": -1, "episodes": 0, "actor": None}
+        self.best = {"success": -1.0, "version": -1, "episodes": 0, "at_episode": 0, "actor": None}
+        self.last_validation = None  # (weights version, success) of the newest validation result
+        self.received = {"transitions": 0, "validations": 0}  # good messages' rows, as they arrive
         self._snapshots: OrderedDict = OrderedDict()
         self._lags: list = []
         self.last_lag = {"min": None, "mean": None, "max": None}
-        self.before = {"episodes": 0, "successes": 0}  # counts of the runs before a resume
+        self.before = {"episodes": 0, "successes": 0, "collisions": 0, "violations": 0}  # runs before a resume
         self._t0 = time.perf_counter()
-        self.session = open_session(**zenoh_args)  # listen / connect / config_file
-        s = self.session
-        self._subs = [
-            s.declare_subscriber(wire.key(run, "transitions", "*"), self._on_transitions),
-            s.declare_subscriber(wire.key(run, "stats", "actor", "*"), self._on_actor_stats),
-            s.declare_subscriber(wire.key(run, "stats", "supervisor", "*"), self._on_supervisor_stats),
-            s.declare_subscriber(wire.key(run, "validation", "*"), self._on_validation)]
-        self._weights_pub = s.declare_publisher(wire.key(run, "weights"),
-                                                congestion_control=zenoh.CongestionControl.BLOCK)
-        self._control_pub = s.declare_publisher(wire.key(run, "control"),
-                                                congestion_control=zenoh.CongestionControl.BLOCK)
+        self.transport = t = as_transport(transport)
+        self._subscribe("transitions", ("transitions", "*"), self._on_transitions,
+                        dims={"obs": self.obs_dim, "actions": self.act_dim})
+        self._subscribe("actor_stats", ("stats", "actor", "*"), self._on_actor_stats)
+        self._subscribe("supervisor_stats", ("stats", "supervisor", "*"), self._on_supervisor_stats)
+        self._subscribe("validation", ("validation", "*"), self._on_validation)
+        self._put_weights = t.publisher(wire.key(run, "weights"))
+        self._put_control = t.publisher(wire.key(run, "control"))
         self._run_config_msg = wire.encode("run_config", "learner", run=run, **run_config)
         self._latest_weights = self._encode_weights()
-        self._queryables = [
-            s.declare_queryable(wire.key(run, "weights", "latest"),
-                                lambda q: q.reply(wire.key(run, "weights", "latest"), self._latest_weights)),
-            s.declare_queryable(wire.key(run, "run_config"),
-                                lambda q: q.reply(wire.key(run, "run_config"), self._run_config_msg)),
-            s.declare_queryable(wire.key(run, "status"),
-                                lambda q: q.reply(wire.key(run, "status"), self.status_message()))]
-        self._token = s.liveliness().declare_token(wire.key(run, "alive", "learner"))
+        t.serve(wire.key(run, "weights", "latest"), lambda: self._latest_weights)
+        t.serve(wire.key(run, "run_config"), lambda: self._run_config_msg)
+        t.serve(wire.key(run, "status"), self.status_message)
+        t.token(wire.key(run, "alive", "learner"))
 
-    # ------------------------------------------------------------------ callbacks (Zenoh threads)
-    def _on_transitions(self, sample):
-        sender = str(sample.key_expr).rsplit("/", 1)[-1]
-        m = self.rejects.decode(sample.payload.to_bytes(), "transitions", sender,
-                                dims={"obs": self.obs_dim, "actions": self.act_dim})
-        if m is not None and self._ours(m, sender, "transitions"):
-            with self._lock:
-                self._queue.append(m)
+    # ------------------------------------------------------------------ incoming messages
+    def _subscribe(self, kind: str, parts: tuple, handle, dims: dict | None = None) -> None:
+        """Decode every message on `cbl/<run>/<parts>`: a bad one, or one of another run, is
+        counted and dropped; a good one goes to `handle(message)` (on the transport's thread)."""
+        def on_sample(key: str, payload: bytes):
+            sender = key.rsplit("/", 1)[-1]
+            m = self.rejects.decode(payload, kind, sender, dims=dims)
+            if m is None:
+                return
+            if m["run"] != self.run:
+                self.rejects.reject(sender, kind, "another run")
+                return
+            handle(m)
+        self.transport.subscribe(wire.key(self.run, *parts), on_sample)
 
-    def _on_actor_stats(self, sample):
-        sender = str(sample.key_expr).rsplit("/", 1)[-1]
-        m = self.rejects.decode(sample.payload.to_bytes(), "actor_stats", sender)
-        if m is not None and self._ours(m, sender, "actor_stats"):
-            with self._lock:
-                self.actor_stats[m["actor_id"]] = m.fields
+    def _on_transitions(self, m):
+        with self._lock:
+            self._queue.append(m)
+            self.received["transitions"] += len(m["rewards"])
 
-    def _on_supervisor_stats(self, sample):
-        sender = str(sample.key_expr).rsplit("/", 1)[-1]
-        m = self.rejects.decode(sample.payload.to_bytes(), "supervisor_stats", sender)
-        if m is not None and self._ours(m, sender, "supervisor_stats"):
-            with self._lock:
-                self.supervisor_restarts[m["supervisor_id"]] = m["restarts"]
+    def _on_actor_stats(self, m):
+        with self._lock:
+            self.actor_stats[m["actor_id"]] = m.fields
 
-    def _on_validation(self, sample):
-        sender = str(sample.key_expr).rsplit("/", 1)[-1]
-        m = self.rejects.decode(sample.payload.to_bytes(), "validation", sender)
-        if m is None or not self._ours(m, sender, "validation") or m["episodes"] < 1:
+    def _on_supervisor_stats(self, m):
+        with self._lock:
+            self.supervisor_restarts[m["supervisor_id"]] = m["restarts"]
+
+    def _on_validation(self, m):
+        if m["episodes"] < 1:
             return
         success = m["successes"] / m["episodes"]
+        episodes = self.totals()["episodes"]
         with self._lock:
+            self.received["validations"] += 1
+            self.last_validation = (m["weights_version"], success)
             snap = self._snapshots.get(m["weights_version"])
             if snap is not None and success > self.best["success"]:
                 self.best = {"success": success, "version": m["weights_version"], "episodes": m["episodes"],
-                             "actor": snap}
+                             "at_episode": episodes, "actor": snap}
 
-    def _ours(self, m, sender: str, kind: str) -> bool:
-        if m["run"] != self.run:
-            self.rejects.reject(sender, kind, "another run")
-            return False
-        return True
-
-    # ------------------------------------------------------------------ the learner's loop
+    # ------------------------------------------------------------------ the learner's work
     def _encode_weights(self) -> bytes:
         tensors = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.sac.actor.state_dict().items()}
         with self._lock:
@@ -154,7 +149,7 @@ class Learner:
     def broadcast(self) -> None:
         self.version += 1
         self._latest_weights = self._encode_weights()
-        self._weights_pub.put(self._latest_weights)
+        self._put_weights(self._latest_weights)
 
     def ingest(self) -> int:
         with self._lock:
@@ -175,16 +170,19 @@ class Learner:
         budget = self.samples_per_insert * (self.replay.inserted - start) / c.batch_size
         return max(0, int(budget) - self.sac.updates)
 
-    def step(self, max_updates: int = 8) -> int:
-        """Ingest, then run up to `max_updates` updates the rate limiter allows; broadcast."""
+    def step(self, max_updates: int | None = 8) -> int:
+        """Ingest, then run the updates the rate limiter allows (at most `max_updates`;
+        None: all of them), broadcasting every `broadcast_every` updates."""
         self.ingest()
-        n = min(max_updates, self.updates_allowed())
+        n = self.updates_allowed()
+        n = n if max_updates is None else min(max_updates, n)
         for _ in range(n):
             self.sac.update(self.replay.sample(self.config.batch_size))
             if self.sac.updates % self.broadcast_every == 0:
                 self.broadcast()
         return n
 
+    # ------------------------------------------------------------------ what it reports
     def policy_lag(self) -> dict:
         """min / mean / max lag of the transitions since the last call (None if there were none)."""
         lags, self._lags = self._lags, []
@@ -219,12 +217,7 @@ class Learner:
                            policy_lag=dict(self.last_lag), uptime_s=time.perf_counter() - self._t0)
 
     def send_control(self, command: str) -> None:
-        self._control_pub.put(wire.encode("control", "learner", run=self.run, command=command))
+        self._put_control(wire.encode("control", "learner", run=self.run, command=command))
 
     def close(self) -> None:
-        for s in self._subs:
-            s.undeclare()
-        for q in self._queryables:
-            q.undeclare()
-        self._token.undeclare()
-        self.session.close()
+        self.transport.close()

@@ -1,0 +1,71 @@
+"""`cbl eval`: a method on held-out ICs, from its checkpoint (or the GMM alone).
+
+Evaluation runs `episodes` ICs from `eval_ic_seed(seed, i)`, which never overlap training,
+validation or demonstration ICs, with no observation noise, and the policy acting
+deterministically (its mean action). A checkpoint's best validated actor (`actor_best`)
+is used where it has one, else its final actor.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from cbl_core.errors import CBLError
+from cbl_core.policy import TanhGaussianPolicy
+from cbl_core.skill_model import SkillModel
+
+from .envs import check_seed, check_task, eval_ic_seed
+from .episode_rollout import run_episode
+from .methods import LEARNING, check_method, constraint_for, make_method_env
+from .skill_episode import EpisodeConfig, default_config
+from .skills import base_skill_model
+
+
+def load_policy(data: dict, which: str = "best") -> TanhGaussianPolicy:
+    """The actor of a loaded checkpoint: "best" (validated, where there is one) or "final"."""
+    from learner.checkpoint import policy_from_checkpoint
+
+    return policy_from_checkpoint(data, which)
+
+
+def evaluate(task: str, method: str, checkpoint=None, episodes: int = 20, seed: int = 0,
+             progress: bool = False) -> dict:
+    from tqdm import tqdm
+
+    from learner.checkpoint import load_checkpoint
+
+    check_task(task), check_method(method), check_seed(seed)
+    if episodes < 1:
+        raise CBLError(f"--episodes must be at least 1, got {episodes}")
+    policy = None
+    if checkpoint is not None:
+        data = load_checkpoint(checkpoint, task=task, method=method)
+        model = SkillModel.from_dict(data["skill_model"])
+        cfg = EpisodeConfig(**data["episode_config"])
+        if method in LEARNING:
+            if "sac" not in data:
+                raise CBLError(f"{checkpoint} holds no policy")
+            policy = load_policy(data)
+    elif method in LEARNING:
+        raise CBLError(f"method {method} needs --checkpoint (a policy.pt from cbl train)")
+    else:
+        model = base_skill_model(task, progress=progress)
+        cfg = default_config(task)
+    cfg = replace(cfg, obs_noise_std=0.0)
+    env = make_method_env(task, method, model, cfg, constraint_for(task, method))
+    act_dim = env.action_space.shape[0]
+    if policy is not None and act_dim != policy.act_dim:
+        raise CBLError(f"checkpoint policy acts in {policy.act_dim} dims, the {method} env needs {act_dim}")
+
+    def act(o):
+        return policy.act(o, deterministic=True) if policy is not None else np.zeros(act_dim, np.float32)
+
+    results = [run_episode(env, eval_ic_seed(seed, i), act)
+               for i in tqdm(range(episodes), desc=f"eval {method}", disable=not progress)]
+    env.close()
+    return {"task": task, "method": method, "episodes": episodes,
+            "success_rate": float(np.mean([r["success"] for r in results])),
+            "collision_rate": float(np.mean([r["collision"] for r in results])),
+            "violation_rate": float(np.mean([r["violation"] for r in results])),
+            "mean_return": float(np.mean([r["return"] for r in results]))}
