@@ -126,29 +126,28 @@ class Actor:
             self.acting_version = version
 
     def act(self, obs: np.ndarray) -> np.ndarray:
+        self.swap_in_newest()  # between batches only
         if self.acting_version < 0:  # no weights yet: "change nothing"
             return np.zeros(self.env.action_space.shape, np.float32)
         return self.policy.act(obs)
+
+    def _record(self, obs, action, reward, next_obs, done, info) -> None:
+        self._buffer.append(Transition(obs, action, float(reward), next_obs, done, self.episode, self.acting_version))
+        self.counts["steps"] += info.get("steps", 1)
+        if len(self._buffer) >= self.publish_every:
+            self.flush()
 
     def run_episode(self) -> dict:
         """One training episode on the next IC: transitions and counts published; a
         validation after it where one is due."""
         from .envs import train_ic_seed
+        from .episode_rollout import run_episode
 
-        obs, _ = self.env.reset(seed=train_ic_seed(self.seed, self.episode))
-        done, info = False, {}
-        while not done and not self.stop.is_set():
-            self.swap_in_newest()  # between batches only
-            action = self.act(obs)
-            nxt, r, term, trunc, info = self.env.step(action)
-            self._buffer.append(Transition(obs, action, float(r), nxt, float(term), self.episode, self.acting_version))
-            self.counts["steps"] += info.get("steps", 1)
-            obs, done = nxt, term or trunc
-            if len(self._buffer) >= self.publish_every:
-                self.flush()
+        ep = run_episode(self.env, train_ic_seed(self.seed, self.episode), self.act, on_step=self._record,
+                         stop=self.stop.is_set)
         self.flush()
         self.episode += 1
-        outcome = {k: bool(info.get(k)) for k in ("success", "collision", "violation")}
+        outcome = {k: ep[k] for k in ("success", "collision", "violation")}
         for k, n in (("successes", "success"), ("collisions", "collision"), ("violations", "violation")):
             self.counts[k] += int(outcome[n])
         self.counts["episodes"] += 1

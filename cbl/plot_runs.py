@@ -3,11 +3,10 @@ policy (dots) and training success of the stochastic one (lines), one colour per
 
     python -m cbl.plot_runs OUT.png RUN_DIR [RUN_DIR ...]
 
-Each RUN_DIR is a `cbl train --local` run (its metrics.csv and summary.json).
+Each RUN_DIR is a training run (its metrics.csv and summary.json).
 """
 from __future__ import annotations
 
-import csv
 import json
 import sys
 from collections import defaultdict
@@ -20,20 +19,20 @@ def plot_runs(run_dirs, out_file) -> None:
     import matplotlib.pyplot as plt
 
     from cbl_core.atomic import atomic_path
+    from learner.metrics import read_metrics
 
     by_task = defaultdict(list)
     for d in map(Path, run_dirs):
         summary = json.loads((d / "summary.json").read_text())
-        rows = list(csv.DictReader(open(d / "metrics.csv")))
+        rows = read_metrics(d)
         by_task[summary["task"]].append((summary, rows))
     fig, axes = plt.subplots(1, len(by_task), figsize=(5 * len(by_task), 3.8), dpi=110, squeeze=False)
     for ax, (task, runs) in zip(axes[0], sorted(by_task.items())):
         for i, (summary, rows) in enumerate(sorted(runs, key=lambda r: r[0]["seed"])):
             colour = f"C{i}"
-            ep = [int(r["episodes"]) for r in rows]
-            ax.plot(ep, [float(r["success_rate"]) for r in rows], color=colour, alpha=0.45, lw=1)
-            val = [(int(r["episodes"]), float(r["validation_success"])) for r in rows
-                   if r["validation_success"] not in ("", "nan")]
+            ep = [r["episodes"] for r in rows]
+            ax.plot(ep, [r["success_rate"] for r in rows], color=colour, alpha=0.45, lw=1)
+            val = [(r["episodes"], r["validation_success"]) for r in rows if r["validation_success"] is not None]
             if val:
                 ax.plot(*zip(*val), "o-", color=colour, ms=3, lw=1.5,
                         label=f"seed {summary['seed']}: validation ({summary['seconds']:.0f} s)")
