@@ -2,10 +2,7 @@
 from __future__ import annotations
 
 from cbl_core.errors import CBLError
-
-from .tasks import TASK_IDS
-
-MAX_SEED = 2**31 - 1
+from cbl_core.names import MAX_SEED, TASK_IDS, eval_ic_seed, train_ic_seed, validation_ic_seed  # noqa: F401
 
 
 def check_task(task: str) -> str:
@@ -32,18 +29,3 @@ def make_env(task: str, control_mode: str = "pd_joint_pos", sim_backend: str = "
             raise CBLError("no Vulkan device: run `bash deploy/setup-vulkan.sh` (or `make setup`)") from e
         raise
 
-
-# Initial conditions by purpose, so training, evaluation and demonstrations never share
-# one: demonstrations use seeds 0..999, training 10^6 + ..., validation 3 x 10^7 + ...,
-# evaluation 5 x 10^7 + ...
-def train_ic_seed(seed: int, episode: int) -> int:
-    return (1_000_000 + 100_003 * int(seed) + int(episode)) % (MAX_SEED + 1)
-
-
-def validation_ic_seed(seed: int, i: int) -> int:
-    """ICs for choosing the best policy during training (never evaluation ICs)."""
-    return (30_000_000 + 1_013 * int(seed) + int(i)) % (MAX_SEED + 1)
-
-
-def eval_ic_seed(seed: int, i: int) -> int:
-    return (50_000_000 + 1_009 * int(seed) + int(i)) % (MAX_SEED + 1)

@@ -12,13 +12,12 @@ built on first use and then cached (`hap.build.load_or_build`).
 from __future__ import annotations
 
 from cbl_core.errors import CBLError
+from cbl_core.names import LEARNING, METHODS  # noqa: F401  (re-exported)
 from cbl_core.skill_model import SkillModel
 
 from .ee_delta_env import EEDeltaEnv
 from .skill_episode import EpisodeConfig, SkillRefinementEnv
 
-METHODS = ("gmm", "sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap")
-LEARNING = ("sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap")
 CONSTRAINT_KIND = {"sac-gmm-baseline-poses": "baseline", "sac-gmm-hap": "hap"}
 
 

@@ -11,13 +11,13 @@ import os
 import sys
 
 from cbl_core.errors import CBLError
+from cbl_core.names import MAX_SEED, METHODS, TASK_IDS as TASKS
 
 from .roles import cmd_actors, cmd_learner, cmd_router, cmd_status
 from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_experiment_bootstrap, cmd_refine, cmd_hap_build,
                        cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
                        cmd_ur5_fk, cmd_ur5_ik, cmd_ur5_urdf)
 
-TASKS = ("CBL-DrawerPull-v0", "CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0")
 
 
 def _finite_float(text: str) -> float:
@@ -35,8 +35,8 @@ def _seed(text: str) -> int:
         v = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"seed must be an integer, got {text!r}") from None
-    if not 0 <= v <= 2**31 - 1:
-        raise argparse.ArgumentTypeError(f"seed must be in [0, 2**31-1], got {v}")
+    if not 0 <= v <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"seed must be in [0, {MAX_SEED}], got {v}")
     return v
 
 
@@ -117,7 +117,6 @@ def _add_budgets(p) -> None:
                    help="evaluation ICs at the end (default 20; 0 skips it, e.g. on a host without Vulkan)")
 
 
-METHODS = ("gmm", "sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap")
 
 
 def _method(text: str) -> str:

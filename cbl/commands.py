@@ -82,7 +82,7 @@ def cmd_replay(args) -> int:
 
 
 def cmd_bench_sim(args) -> int:
-    from actors.bench_sim import bench_sim
+    from .bench.sim import bench_sim
 
     res = bench_sim(steps=args.steps, repeats=args.repeats)
     if args.json:
@@ -295,7 +295,7 @@ def cmd_hap_plot(args) -> int:
 
 
 def cmd_hap_coverage(args) -> int:
-    from actors.hap_coverage import demo_coverage
+    from .bench.hap_coverage import demo_coverage
     from hap.roadmap import Roadmap
 
     res = demo_coverage(Roadmap.load(args.roadmap), args.demos)
@@ -307,7 +307,7 @@ def cmd_hap_coverage(args) -> int:
 
 
 def cmd_bench_gmr(args) -> int:
-    from actors.bench_gmr import bench_gmr
+    from .bench.gmr import bench_gmr
 
     res = bench_gmr(args.task)
     if args.json:
@@ -323,7 +323,7 @@ def cmd_bench_gmr(args) -> int:
 
 
 def cmd_bench_hap(args) -> int:
-    from actors.bench_hap import bench_hap
+    from .bench.hap import bench_hap
 
     res = bench_hap(args.task, queries=args.queries, pairs=args.pairs)
     if args.json:
@@ -356,7 +356,7 @@ def _sb3_rows(speed: dict) -> list:
 
 
 def cmd_bench_pipeline(args) -> int:
-    from .bench_pipeline import bench_pipeline
+    from .bench.pipeline import bench_pipeline
 
     r = bench_pipeline(args.task, args.method, args.seconds, progress=not args.json)
     if args.json:

@@ -18,13 +18,9 @@ import numpy as np
 from actors.envs import check_task
 from cbl_core.atomic import atomic_path, atomic_write_text
 from cbl_core.errors import CBLError
+from cbl_core.names import BOOTSTRAP_RANDOM_ICS, BOOTSTRAP_SEARCH_ICS
 
 from .few_shot import FewShotRefiner
-
-# IC streams of their own (demonstrations 0..999, training 10^6+, validation 3x10^7+,
-# evaluation 5x10^7+; actors.envs): new to every run.
-RANDOM_ICS = 70_000_000
-FAILING_SEARCH_ICS = 80_000_000
 
 
 def _curve(results: list, episodes: int) -> list:
@@ -46,12 +42,12 @@ def bootstrap_study(task: str, checkpoint, out_dir, ics: int = 20, short: int = 
     out_dir.mkdir(parents=True, exist_ok=True)
     pi_hat = FewShotRefiner(task, checkpoint)
     gmm = FewShotRefiner(task, None, method=pi_hat.method)
-    sets = {"random": [RANDOM_ICS + i for i in range(ics)], "pi_hat_fails": []}
+    sets = {"random": [BOOTSTRAP_RANDOM_ICS + i for i in range(ics)], "pi_hat_fails": []}
     for i in tqdm(range(search), desc="ICs where pi-hat fails", disable=not progress):
         if len(sets["pi_hat_fails"]) >= ics:
             break
-        if not pi_hat.zero_shot(FAILING_SEARCH_ICS + i):
-            sets["pi_hat_fails"].append(FAILING_SEARCH_ICS + i)
+        if not pi_hat.zero_shot(BOOTSTRAP_SEARCH_ICS + i):
+            sets["pi_hat_fails"].append(BOOTSTRAP_SEARCH_ICS + i)
     runs = {}
     for name, seeds in sets.items():
         for start, refiner, n in (("pi_hat", pi_hat, short), ("gmm", gmm, long)):

@@ -3,6 +3,6 @@ from .cube_push_difficult import CubePushDifficultEnv
 from .cube_push_simple import CubePushSimpleEnv
 from .drawer_pull import DrawerPullEnv
 
-TASK_IDS = ("CBL-DrawerPull-v0", "CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0")
+from cbl_core.names import TASK_IDS
 
 __all__ = ["CubePushSimpleEnv", "CubePushDifficultEnv", "DrawerPullEnv", "TASK_IDS"]

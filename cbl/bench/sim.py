@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 
-from .envs import make_env
-from .tasks import TASK_IDS
+from actors.envs import make_env
+from actors.tasks import TASK_IDS
 
 REFERENCE = "PushCube-v1"
 

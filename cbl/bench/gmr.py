@@ -8,8 +8,8 @@ import numpy as np
 
 from cbl_core.skill_model import fit_skill_model, gmr_reference
 
-from .demo_recording import load_demos
-from .skills import base_skill_model, demos_dir
+from actors.demo_recording import load_demos
+from actors.skills import base_skill_model, demos_dir
 
 
 def bench_gmr(task: str, k_values=(5, 8), repeats: int = 2000) -> dict:

@@ -5,7 +5,7 @@ import numpy as np
 
 from cbl_core.errors import CBLError
 
-from .demo_recording import load_demos
+from actors.demo_recording import load_demos
 
 
 def demo_coverage(roadmap, demos_path) -> dict:

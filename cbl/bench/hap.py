@@ -14,7 +14,7 @@ from cbl_core import ur5_kinematics as kin
 from hap.build import load_or_build
 from hap.compare import smoothness_comparison
 
-from .hap_spaces import task_space
+from actors.hap_spaces import task_space
 
 
 def bench_hap(task: str, queries: int = 200_000, pairs: int = 300, seed: int = 0) -> dict:

@@ -1,0 +1,33 @@
+"""The project's names and seed streams, each defined once, in a module light enough for
+the CLI to import before anything heavy: task ids, method names, the seed range, and the
+IC seed streams that keep demonstrations, training, validation, evaluation and the
+bootstrapping study from ever sharing an initial condition.
+"""
+from __future__ import annotations
+
+TASK_IDS = ("CBL-DrawerPull-v0", "CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0")
+
+# Table I: the GMM alone, plain SAC, and SAC-GMM unconstrained, with baseline poses, with HAP.
+METHODS = ("gmm", "sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap")
+LEARNING = ("sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap")
+
+MAX_SEED = 2**31 - 1  # seeds are in [0, MAX_SEED] (what ManiSkill's reset accepts)
+
+# IC seed streams by purpose. Demonstrations use seeds 0..999 (cbl demos --seed 0).
+TRAIN_ICS = 1_000_000  # + 100_003 x run seed + episode
+VALIDATION_ICS = 30_000_000  # + 1_013 x run seed + i: choosing the best policy during training
+EVAL_ICS = 50_000_000  # + 1_009 x seed + i: cbl eval
+BOOTSTRAP_RANDOM_ICS = 70_000_000  # cbl experiment bootstrap: random new ICs
+BOOTSTRAP_SEARCH_ICS = 80_000_000  # cbl experiment bootstrap: searched for ICs pi-hat fails
+
+
+def train_ic_seed(seed: int, episode: int) -> int:
+    return (TRAIN_ICS + 100_003 * int(seed) + int(episode)) % (MAX_SEED + 1)
+
+
+def validation_ic_seed(seed: int, i: int) -> int:
+    return (VALIDATION_ICS + 1_013 * int(seed) + int(i)) % (MAX_SEED + 1)
+
+
+def eval_ic_seed(seed: int, i: int) -> int:
+    return (EVAL_ICS + 1_009 * int(seed) + int(i)) % (MAX_SEED + 1)
