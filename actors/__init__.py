@@ -1,5 +1,6 @@
 """Actors: the simulated tasks, the UR5 agent and its pose-tracking controller, the
-scripted demonstrator, and (later) the episode and the actor process.
+scripted demonstrator, the skill-refinement episode of each method, evaluation, and the
+actor process.
 
 Importing this package registers the `ur5_pusher` agent and the `CBL-*-v0` tasks with
 ManiSkill.

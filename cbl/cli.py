@@ -350,7 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "bench":
-        # One thread per process, as in an actor (NOTES: OMP threads fight over 2 cores).
+        # One thread per process, as in an actor: OpenMP threads of several processes fight over 2 cores.
         os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
         return args.func(args)

@@ -1,3 +1,3 @@
 """HAP, the Hausdorff approximation planner: pose sets, subspaces, the roadmap and the
 constraint query. Pure: kinematics and obstacle geometry in, roadmap out; it imports no
-task. (Built by the HAP issue; empty until then.)"""
+task (docs/hap.md)."""

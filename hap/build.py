@@ -27,7 +27,7 @@ ALGORITHM_VERSION = 1
 
 @dataclass
 class HAPParams:
-    """Defaults follow the public HAP UR5 example (NOTES section 3), scaled to our grid."""
+    """Defaults follow the public HAP UR5 example (docs/hap.md), scaled to our grid."""
     epsilon: float = 1.0  # rad: largest L-inf joint change between neighbours in a subspace
     radius: float | None = None  # neighbour radius in the pose metric (m); None: 1.5 x resolution
     joint_step: float = 0.1  # rad: interpolation step of joint-motion collision checks

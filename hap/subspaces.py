@@ -1,4 +1,4 @@
-"""HAP step 3: grow subspaces with the modified Dijkstra (Sukkar et al., NOTES section 3).
+"""HAP step 3: grow subspaces with the modified Dijkstra (Sukkar et al. 2023; docs/hap.md).
 
 A subspace is grown from a root pose, once for each valid IK solution of the root. When a
 pose is popped from the queue, it is locked to the configuration it was reached with. Its
@@ -14,7 +14,7 @@ subspace. They are then removed, and the next subspace grows over the rest, up t
 configurations, a short task-space move maps to a short joint-space move with no
 reconfiguration.
 
-Unlike the public Python version (NOTES 3), the cheapest growth is the one kept, not the
+Unlike the public Python version (docs/hap.md), the cheapest growth is the one kept, not the
 last one tried. Poses at the same position with different orientations are joined like
 any others, and an early full cover simply ends the decomposition.
 """

@@ -19,7 +19,7 @@ from cbl_core.policy import TanhGaussianPolicy
 
 @dataclass
 class SACConfig:
-    """Defaults: Haarnoja et al. 2018 and SAC-GMM's public settings (NOTES section 2)."""
+    """Defaults: Haarnoja et al. 2018 and SAC-GMM's public settings (docs/skill-refinement.md)."""
     lr: float = 3e-4  # critic and temperature (Adam)
     actor_lr: float | None = None  # None: lr
     policy_delay: int = 1  # critic updates per actor update (TD3's trick when > 1)
