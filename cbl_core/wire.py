@@ -90,7 +90,7 @@ SCHEMAS = {
     "validation": {"run": str, "actor_id": str, "weights_version": int, "episodes": int,
                    "successes": int},
 }
-CONTROL_COMMANDS = {"stop", "checkpoint"}
+CONTROL_COMMANDS = {"stop"}  # the learner checkpoints on its own timer; actors only stop
 
 
 @dataclass

@@ -157,3 +157,22 @@ def test_through_zenoh_on_loopback():
     assert len(good) == 4 and counter.total == 1000
     assert all(m["obs"].shape == (B, OBS) for m in good)
     assert wire.PROTOCOL_VERSION == 1
+
+
+def test_the_protocol_document_lists_what_the_code_accepts():
+    """docs/wire-protocol.md and wire.SCHEMAS name the same kinds, each section names every
+    field of its kind, and a field table names no field the code does not know."""
+    import re
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "wire-protocol.md").read_text()
+    kinds_row = next(line for line in doc.splitlines() if line.startswith("| `kind` |"))
+    assert set(re.findall(r"`(\w+)`", kinds_row.split("|")[3])) == set(wire.SCHEMAS)
+    sections = dict(re.findall(r"^### `(\w+)`[^\n]*\n(.*?)(?=^##|\Z)", doc, re.S | re.M))
+    assert set(sections) == set(wire.SCHEMAS)
+    for kind, text in sections.items():
+        named = set(re.findall(r"`(\w+)`", text))
+        assert set(wire.SCHEMAS[kind]) <= named, (kind, set(wire.SCHEMAS[kind]) - named)
+        table = {n for row in re.findall(r"^\| (`[^|]+)\|", text, re.M) for n in re.findall(r"`(\w+)`", row)}
+        assert table <= set(wire.SCHEMAS[kind]), (kind, table - set(wire.SCHEMAS[kind]))
+    assert set(re.findall(r"`(\w+)`", sections["control"])) & {"stop"} == wire.CONTROL_COMMANDS
