@@ -9,7 +9,7 @@ DEMOS   ?= demos
 NUM     ?= 30
 TRAIN_SECONDS ?= 240
 
-.PHONY: setup demo test bench roadmaps clean
+.PHONY: setup demo test test-fast bench roadmaps clean
 
 setup: $(STAMP)
 
@@ -34,6 +34,11 @@ demo: setup
 
 test: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests
+
+# The quick loop while editing (under a minute): SAC, replay, checkpoints, wire protocol,
+# the learner over Zenoh, UR5 kinematics and collision model; no simulator, no training.
+test-fast: setup
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not slow"
 
 bench: setup
 	$(PY) -m pip install -q -e ".[bench]"  # stable-baselines3, the learner's reference in bench pipeline

@@ -8,6 +8,8 @@ from cbl.cli import main
 from cbl_core import ur5_kinematics as kin
 from helpers import assert_one_line_error, run_cli
 
+pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
+
 
 
 

@@ -14,6 +14,8 @@ from cbl_core.errors import CBLError
 from mani_skill.trajectory.utils import index_dict
 from mani_skill.utils.io_utils import load_json
 
+pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
+
 TASK = "CBL-CubePushSimple-v0"
 
 

@@ -25,6 +25,8 @@ from learner.checkpoint import load_checkpoint
 from learner.configs import sac_config
 from learner.metrics import METRICS
 
+pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
+
 TASK = "CBL-CubePushSimple-v0"
 
 

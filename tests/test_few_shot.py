@@ -16,6 +16,8 @@ from cbl.few_shot import FewShotConfig, refine
 from cbl_core.errors import CBLError
 from helpers import assert_one_line_error, run_cli
 
+pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
+
 TASK = "CBL-CubePushSimple-v0"
 KEYS = {"task", "ic_seed", "episodes", "success_by_episode", "first_success", "seconds"}
 

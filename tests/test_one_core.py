@@ -12,6 +12,8 @@ from learner.checkpoint import load_checkpoint
 from learner.configs import sac_config
 from learner.metrics import read_metrics
 
+pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
+
 TASK = "CBL-CubePushSimple-v0"
 SAME = ["episodes", "transitions", "updates", "weights_version", "success_rate", "collision_rate",
         "violation_rate", "alpha", "validation_success"]

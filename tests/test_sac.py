@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from learner.replay import ReplayBuffer
 from learner.sac import SAC, EnsembleLayerNorm, EnsembleLinear, SACConfig
 
 
@@ -83,3 +84,29 @@ def test_observation_normaliser_is_fitted_once_from_the_first_batch():
     again = SAC(6, 5, SACConfig(hidden=16, batch_size=32, normalize_obs=True), device="cpu")
     again.load_state_dict(sac.state_dict())  # the normaliser travels with the weights
     assert torch.equal(again.actor.obs_scale, scale)
+
+
+@pytest.mark.slow  # 1,500 updates
+def test_sac_learns_a_continuous_bandit():
+    """Reward -(a - target(s))^2 with target = 0.6 * s: SAC's deterministic action must find it."""
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(0)
+    sac = SAC(1, 1, SACConfig(batch_size=64, gamma=0.0, lr=1e-3, hidden=64), device="cpu", seed=0)
+    buf = ReplayBuffer(5000, 1, 1)
+
+    def reward(s, a):
+        return -float((a[0] - 0.6 * s[0]) ** 2)
+
+    def mean_return(policy):
+        ss = np.linspace(-1, 1, 21)[:, None].astype(np.float32)
+        return np.mean([reward(s, policy(s)) for s in ss])
+
+    before = mean_return(lambda s: sac.act(s, deterministic=True))
+    for i in range(1500):
+        s = rng.uniform(-1, 1, 1).astype(np.float32)
+        a = sac.act(s)
+        buf.add(s, a, reward(s, a), s, 1.0)
+        if len(buf) >= 64:
+            sac.update(buf.sample(64))
+    after = mean_return(lambda s: sac.act(s, deterministic=True))
+    assert after > -0.01 and after > before

@@ -13,9 +13,8 @@ from actors.skills import fit_from_demos
 from cbl_core.errors import CBLError
 from cbl_core.refinement import DeltaThetaConfig, ThetaRefinement
 from cbl_core.skill_model import SkillModel, fit_skill_model, gmr_reference
-from learner.checkpoint import load_checkpoint, save_checkpoint
-from learner.replay import ReplayBuffer
-from learner.sac import SAC, SACConfig
+
+pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
 
 TASK = "CBL-CubePushSimple-v0"
 
@@ -243,69 +242,6 @@ def test_bad_episode_config():
 
 
 # ----------------------------------------------------------------------------- SAC
-def test_sac_learns_a_continuous_bandit():
-    """Reward -(a - target(s))^2 with target = 0.6 * s: SAC's deterministic action must find it."""
-    torch.set_num_threads(1)
-    rng = np.random.default_rng(0)
-    sac = SAC(1, 1, SACConfig(batch_size=64, gamma=0.0, lr=1e-3, hidden=64), device="cpu", seed=0)
-    buf = ReplayBuffer(5000, 1, 1)
-
-    def reward(s, a):
-        return -float((a[0] - 0.6 * s[0]) ** 2)
-
-    def mean_return(policy):
-        ss = np.linspace(-1, 1, 21)[:, None].astype(np.float32)
-        return np.mean([reward(s, policy(s)) for s in ss])
-
-    before = mean_return(lambda s: sac.act(s, deterministic=True))
-    for i in range(1500):
-        s = rng.uniform(-1, 1, 1).astype(np.float32)
-        a = sac.act(s)
-        buf.add(s, a, reward(s, a), s, 1.0)
-        if len(buf) >= 64:
-            sac.update(buf.sample(64))
-    after = mean_return(lambda s: sac.act(s, deterministic=True))
-    assert after > -0.01 and after > before
-
-
-def test_replay_ring_wraps_and_round_trips():
-    buf = ReplayBuffer(10, 2, 3)
-    for i in range(25):
-        buf.add(np.full(2, i), np.full(3, i), i, np.full(2, i + 1), 0.0)
-    assert len(buf) == 10 and buf.inserted == 25
-    assert set(buf.rewards.tolist()) == set(range(15, 25))
-    b2 = ReplayBuffer(10, 2, 3)
-    b2.load_state_dict(buf.state_dict())
-    np.testing.assert_array_equal(b2.obs, buf.obs)
-    assert b2.pos == buf.pos and b2.inserted == 25
-
-
-def test_checkpoint_round_trip_and_rejections(model, tmp_path):
-    sac = SAC(6, model.theta_dim(), device="cpu")
-    payload = {"task": TASK, "method": "sac-gmm", "skill_model": model.to_dict(),
-               "episode_config": default_config(TASK).to_dict(), "sac_config": sac.config.to_dict(),
-               "sac": sac.state_dict(), "counters": {"episodes": 1}}
-    save_checkpoint(tmp_path / "p.pt", payload)
-    data = load_checkpoint(tmp_path / "p.pt", task=TASK, method="sac-gmm")
-    sac2 = SAC(6, model.theta_dim(), device="cpu", seed=9)
-    sac2.load_state_dict(data["sac"])
-    obs = np.zeros(6, np.float32)
-    np.testing.assert_array_equal(sac.act(obs, True), sac2.act(obs, True))
-    with pytest.raises(CBLError, match="CBL-DrawerPull-v0"):
-        load_checkpoint(tmp_path / "p.pt", task="CBL-DrawerPull-v0")
-    with pytest.raises(CBLError, match="not found"):
-        load_checkpoint(tmp_path / "none.pt")
-    (tmp_path / "junk.pt").write_bytes(b"garbage")
-    with pytest.raises(CBLError):
-        load_checkpoint(tmp_path / "junk.pt")
-    bad = dict(payload)
-    bad["sac"] = sac.state_dict()
-    bad["sac"]["actor"]["mean.weight"][0, 0] = float("nan")
-    save_checkpoint(tmp_path / "nan.pt", bad)
-    with pytest.raises(CBLError, match="NaN"):
-        load_checkpoint(tmp_path / "nan.pt")
-
-
 def test_wrapper_over_gym_make(model):
     """The documented way to drive it from any SAC: wrap gym.make's env."""
     import gymnasium as gym

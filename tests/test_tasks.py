@@ -14,6 +14,8 @@ from actors.ur5_agent import REST_QPOS
 from cbl_core import ur5_kinematics as kin
 from cbl_core.ur5_model import TCP_OFFSET
 
+pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
+
 SIMPLE, DIFFICULT, DRAWER = "CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0", "CBL-DrawerPull-v0"
 ALL_TASKS = [DRAWER, SIMPLE, DIFFICULT]
 R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # tool pointing down

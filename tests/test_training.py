@@ -14,6 +14,8 @@ from learner.metrics import METRICS
 from cbl_core.errors import CBLError
 from learner.checkpoint import load_checkpoint
 
+pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
+
 TASK = "CBL-CubePushSimple-v0"
 EVAL_KEYS = {"task", "method", "episodes", "success_rate", "collision_rate", "violation_rate", "mean_return"}
 

@@ -10,6 +10,8 @@ from cbl_core import ur5_kinematics as kin
 from cbl_core import ur5_model
 from cbl_core.ur5_model import TCP_OFFSET
 
+pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
+
 TASK = "CBL-CubePushSimple-v0"
 
 

@@ -1,5 +1,21 @@
 """HAP roadmap files, cache, constraint query, comparison, coverage and CLI."""
-from hap_common import *  # noqa: F401,F403  (fixtures and helpers)
+import dataclasses
+import json
+import time
+import warnings
+
+import numpy as np
+import pytest
+
+from cbl_core import ur5_kinematics as kin
+from cbl_core.errors import CBLError
+from hap.build import HAPParams, default_cache_dir, fingerprint, load_or_build
+from hap.metric import ORIENTATION_WEIGHT, pose_metric
+from hap.roadmap import REQUIRED, Roadmap
+from hap_helpers import ARRAYS, OTHER_TASK, PARAMS, PNG_SIGNATURE, TASK, coarse_space
+from helpers import assert_one_line_error, run_cli
+
+pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
 
 
 # ----------------------------------------------------------------------------- storage

@@ -6,7 +6,21 @@ Everything is built on a coarse grid (8 cm, four tool rolls: +50, +40, -40, -50 
 the module builds in a few seconds. The two roll groups are too far apart in the pose
 metric to be neighbours, so the decomposition finds several subspaces.
 """
-from hap_common import *  # noqa: F401,F403  (fixtures and helpers)
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cbl_core import ur5_kinematics as kin
+from cbl_core.errors import CBLError
+from cbl_core.ur5_model import PUSHER_LENGTH, PUSHER_RADIUS
+from hap.build import HAPParams, build_roadmap
+from hap.graph import WRIST_RADIUS
+from hap.metric import pose_embedding, pose_metric
+from hap_helpers import ARRAYS, PARAMS, fk_matches
+
+pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
 
 
 # ----------------------------------------------------------------------------- purity
