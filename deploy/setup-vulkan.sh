@@ -51,7 +51,13 @@ if ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.
   # Reuse the URIs of the machine's existing Debian source (mirrors differ between hosts).
   uri=$(grep -hE '^URIs:' /etc/apt/sources.list.d/debian.sources 2>/dev/null | grep -v security | head -n1 | awk '{print $2}')
   [ -n "$uri" ] || uri=$(grep -hE '^deb ' /etc/apt/sources.list 2>/dev/null | grep -v security | head -n1 | awk '{print $2}')
-  [ -n "$uri" ] || uri="http://deb.debian.org/debian"
+  if [ -z "$uri" ]; then
+    # No Debian source on this machine to copy: which mirror it may use is the admin's call.
+    say "no Debian apt source found to take the mirror from; add one, e.g. the line" >&2
+    say "  deb http://deb.debian.org/debian bookworm-backports main" >&2
+    say "to /etc/apt/sources.list.d/bookworm-backports.list (with your mirror), then run this again" >&2
+    exit 1
+  fi
   say "adding the bookworm-backports suite from $uri"
   printf 'Types: deb\nURIs: %s\nSuites: bookworm-backports\nComponents: main\nSigned-By: /usr/share/keyrings/debian-archive-keyring.gpg\n' "$uri" \
     | $SUDO tee /etc/apt/sources.list.d/bookworm-backports.sources >/dev/null
