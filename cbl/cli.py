@@ -103,6 +103,8 @@ def _add_joiner(p) -> None:
     p.add_argument("--connect", type=_endpoint, default=None, metavar="ENDPOINT",
                    help="the learner's or a router's endpoint (required unless --zenoh-config gives one)")
     p.add_argument("--run", type=_key_part, default=None, help="run id (default: the only live run)")
+    p.add_argument("--run-dir", default=None,
+                   help="a run directory of this host: its endpoint.json gives --connect and --run")
     p.add_argument("--zenoh-config", type=_existing_file, default=None, help=ZENOH_CONFIG_HELP)
     p.add_argument("--json", action="store_true")
 
@@ -195,7 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--actors", type=_positive_int, default=None,
                     help="actor processes (default: the cores left after the learner, at least 1)")
     _add_budgets(tr)
-    tr.add_argument("--listen", type=_endpoint, default="tcp/127.0.0.1:7447", help=LISTEN_HELP)
+    tr.add_argument("--listen", type=_endpoint, default=None, help=LISTEN_HELP + "; where the default is taken, "
+                    "a free port on 127.0.0.1, written to RUN_DIR/endpoint.json")
     tr.add_argument("--task", type=_task, default=None, help=" | ".join(TASKS) + " (required unless --resume)")
     tr.add_argument("--method", type=_method, default=None, help=" | ".join(METHODS) + " (required unless --resume)")
     tr.add_argument("--episodes", type=_positive_int, default=1000, help="training episodes (default 1000)")

@@ -31,12 +31,42 @@ from learner.training_loop import check_budgets
 
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+ENDPOINT_FILE = "endpoint.json"  # in RUN_DIR: where a live run listens, for cbl status / cbl actors --run-dir
 VALIDATION = {"every": 50, "episodes": 20}  # per validating actor (one per supervisor)
 LOCAL_VALIDATION = {"every": 100, "episodes": 20}  # cbl train --local
 
 
 def default_actors() -> int:
     return max(1, (os.cpu_count() or 2) - 1)
+
+
+def announce_endpoint(run: str, run_dir, listen: str | None, progress: bool = True) -> str:
+    """The endpoint this run's learner listens on (cbl_core.zenoh_session.pick_listen_endpoint),
+    written to RUN_DIR/endpoint.json so that `cbl status --run-dir` and `cbl actors
+    --run-dir` find the run; said on stderr where the default was taken."""
+    from cbl_core.atomic import atomic_write_text
+    from cbl_core.zenoh_session import pick_listen_endpoint
+
+    chosen = pick_listen_endpoint(listen or DEFAULT_LISTEN, explicit=listen is not None)
+    if chosen != (listen or DEFAULT_LISTEN) and progress:
+        print(f"{DEFAULT_LISTEN} is taken (another run?): run {run} listens on {chosen}", file=sys.stderr)
+    connect = chosen.replace("0.0.0.0", "127.0.0.1")
+    atomic_write_text(Path(run_dir) / ENDPOINT_FILE, json.dumps({"run": run, "listen": chosen, "connect": connect}))
+    return chosen
+
+
+def read_endpoint(run_dir) -> dict:
+    """RUN_DIR/endpoint.json: {"run", "listen", "connect"}, or a one-line error."""
+    p = Path(run_dir) / ENDPOINT_FILE
+    try:
+        d = json.loads(p.read_text())
+        if not all(isinstance(d.get(k), str) for k in ("run", "listen", "connect")):
+            raise ValueError
+        return d
+    except FileNotFoundError:
+        raise CBLError(f"{p} not found: {run_dir} is not the directory of a distributed run") from None
+    except (ValueError, OSError, AttributeError):
+        raise CBLError(f"{p} is not a run's endpoint file (JSON with run, listen, connect)") from None
 
 
 def run_id_for(run_dir) -> str:
@@ -156,12 +186,13 @@ def _wait(ready, what: str, timeout: float = 30.0) -> None:
 # ----------------------------------------------------------------------------- cbl train
 def train_distributed(task: str, method: str, actors: int, run_dir, budget_episodes: int | None = None,
                       budget_updates: int | None = None, budget_seconds: float | None = None,
-                      listen: str = DEFAULT_LISTEN, seed: int = 0, run: str | None = None,
+                      listen: str | None = None, seed: int = 0, run: str | None = None,
                       progress: bool = True, report_every: float = 2.0, checkpoint_every: float = 180.0,
                       resume: bool = False, broadcast_every: int = 50, checkpoint: dict | None = None,
                       sac_config=None, validation: dict | None = None) -> dict:
-    """`sac_config` replaces the method's SAC settings (a new run only); `validation`
-    ({"every", "episodes"}) the validating actor's cadence."""
+    """`listen`: the learner's endpoint (None: DEFAULT_LISTEN, or a free port on its address
+    when another run holds it). `sac_config` replaces the method's SAC settings (a new run
+    only); `validation` ({"every", "episodes"}) the validating actor's cadence."""
     from actors.supervisor import ActorSupervisor
 
     if actors < 1:
@@ -179,6 +210,7 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
                                           validation=validation)
     run = run or run_id_for(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    listen = announce_endpoint(run, run_dir, listen, progress)
     ctx = mp.get_context("spawn")
     learner = ctx.Process(target=_learner_entry, name="learner", kwargs=dict(
         run=run, run_config=run_config, sac_config=sac_cfg, run_dir=str(run_dir),

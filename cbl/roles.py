@@ -9,6 +9,7 @@ import signal
 import socket
 import sys
 import time
+from pathlib import Path
 
 from cbl_core.errors import CBLError
 
@@ -26,8 +27,17 @@ def _zenoh_args(args, listen_default=None) -> dict:
 
 
 def _need_connect(args) -> None:
+    """cbl actors / cbl status: --run-dir fills --connect and --run from the run's endpoint
+    file; then an endpoint must be known."""
+    if getattr(args, "run_dir", None):
+        from .launcher import read_endpoint
+
+        ep = read_endpoint(args.run_dir)
+        args.connect = args.connect or ep["connect"]
+        args.run = args.run or ep["run"]
     if not args.connect and not args.zenoh_config:
-        raise CBLError("give --connect ENDPOINT (e.g. tcp/learner-host:7447), or a --zenoh-config that connects")
+        raise CBLError("give --connect ENDPOINT (e.g. tcp/learner-host:7447), --run-dir of a run on this host, "
+                       "or a --zenoh-config that connects")
 
 
 def _interrupt(*_):
@@ -44,12 +54,15 @@ def cmd_learner(args) -> int:
     from learner.training_loop import check_budgets, run_learner
 
     from .commands import finish_distributed, resolve_run_args
-    from .launcher import DEFAULT_LISTEN, make_run_config, run_id_for
+    from .launcher import DEFAULT_LISTEN, announce_endpoint, make_run_config, run_id_for
 
     check_budgets(args.budget_episodes, args.budget_updates, args.budget_seconds)
     checkpoint = resolve_run_args(args)
     run_config, sac_cfg = make_run_config(args.task, args.method, args.seed, not args.json, checkpoint)
     run = args.run or run_id_for(args.run_dir)
+    if args.listen or not args.zenoh_config:  # a config file's own endpoints stand as they are
+        Path(args.run_dir).mkdir(parents=True, exist_ok=True)
+        args.listen = announce_endpoint(run, args.run_dir, args.listen, progress=not args.json)
     zargs = _zenoh_args(args, DEFAULT_LISTEN)
     _stop_on_sigterm()
     if not args.json:

@@ -38,7 +38,54 @@ def open_session(**kwargs):
     except CBLError:
         raise
     except Exception as e:
-        raise CBLError(f"cannot open a Zenoh session ({kwargs}): {_one_line(e)}") from None
+        raise CBLError(explain_zenoh_error(e, kwargs)) from None
+
+
+def explain_zenoh_error(e: Exception, kwargs: dict) -> str:
+    """One line for a failed zenoh.open: what went wrong, at which endpoint, what to do."""
+    text = _one_line(e)
+    listen = ", ".join(kwargs.get("listen") or [])
+    connect = ", ".join(kwargs.get("connect") or [])
+    if "Address already in use" in text or "os error 98" in text:
+        return (f"Zenoh cannot listen on {listen or 'its endpoint'}: the address is taken (another run or "
+                f"process listens there); choose another port with --listen, or stop the other run")
+    if "Connection refused" in text or "Unable to connect" in text or "os error 111" in text:
+        return (f"Zenoh cannot connect to {connect or 'its endpoint'}: nothing listens there; start the learner "
+                f"(or cbl router) first, or check --connect")
+    if "Cannot assign requested address" in text or "os error 99" in text:
+        return f"Zenoh cannot listen on {listen}: this host has no such address; use tcp/0.0.0.0:PORT or one of its own"
+    where = f" (listen {listen or '-'}, connect {connect or '-'}, config {kwargs.get('config_file') or '-'})"
+    return f"Zenoh could not open a session{where}: {text[:200]}; check the endpoints and the --zenoh-config file"
+
+
+def tcp_endpoint_free(endpoint: str) -> bool:
+    """Whether nobody listens on a tcp/HOST:PORT endpoint now (other kinds: assumed free)."""
+    import socket
+
+    if not endpoint.startswith("tcp/") or ":" not in endpoint:
+        return True
+    host, _, port = endpoint[4:].rpartition(":")
+    try:
+        with socket.socket() as s:
+            # as a listener would bind: a port left in TIME_WAIT by a finished run is free
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind((host.strip("[]"), int(port)))
+        return True
+    except (OSError, ValueError):
+        return False
+
+
+def pick_listen_endpoint(endpoint: str, explicit: bool) -> str:
+    """The endpoint a learner listens on: `endpoint` where it is free; where it is taken, a
+    free port on the same address if the user did not ask for this one, else a one-line
+    error naming --listen."""
+    if tcp_endpoint_free(endpoint):
+        return endpoint
+    if explicit:
+        raise CBLError(f"--listen {endpoint}: the address is taken (another run or process listens there); "
+                       f"give another port, or leave --listen out to take a free one")
+    host = endpoint[4:].rpartition(":")[0]
+    return f"tcp/{host}:{free_port(host.strip('[]'))}"
 
 
 def _one_line(e: Exception) -> str:

@@ -124,8 +124,8 @@ def test_deploy_zenoh_configs_parse():
     assert json.loads(zenoh_config(config_file=str(files[[f.stem for f in files].index("router")])).get_json("mode")) == "router"
 
 
-def test_learner_that_cannot_listen_gives_one_line(tmp_path):
-    """The port is taken: the learner child fails, and the user reads its reason once."""
+def test_train_that_cannot_listen_gives_one_line(tmp_path):
+    """The --listen port is taken: one line that names the option and the endpoint."""
     import socket
 
     with socket.socket() as s:
@@ -136,4 +136,63 @@ def test_learner_that_cannot_listen_gives_one_line(tmp_path):
                              str(tmp_path / "r"), "--budget-seconds", "5", "--listen", f"tcp/127.0.0.1:{port}",
                              "--json")
     assert_one_line_error(rc, err)
-    assert "learner failed" in err and "Zenoh" in err
+    assert "--listen" in err and f"tcp/127.0.0.1:{port}" in err and "taken" in err
+
+
+def test_a_second_run_on_one_host_takes_a_free_port_and_is_found_by_its_directory(tmp_path):
+    """The default endpoint is taken: cbl train listens on a free port, writes it into the
+    run directory, and cbl status --run-dir finds the live run there."""
+    import json
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from cbl.launcher import DEFAULT_LISTEN
+
+    host, port = DEFAULT_LISTEN[4:].rsplit(":", 1)
+    with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, int(port)))
+            s.listen()
+        except OSError:
+            pass  # something already holds it, which is the case under test too
+        run_dir = tmp_path / "second"
+        train = subprocess.Popen([sys.executable, "-m", "cbl", "train", "--task", "CBL-CubePushSimple-v0",
+                                  "--method", "sac-gmm", "--actors", "1", "--run-dir", str(run_dir),
+                                  "--budget-seconds", "30", "--eval-episodes", "0", "--json"],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.time() + 60
+            while not (run_dir / "endpoint.json").exists() and time.time() < deadline:
+                time.sleep(0.2)
+            ep = json.loads((run_dir / "endpoint.json").read_text())
+            assert ep["run"] == "second" and ep["listen"] != DEFAULT_LISTEN and ep["listen"].startswith("tcp/127.0.0.1:")
+            status = None
+            while time.time() < deadline:
+                rc, out, err = run_cli("status", "--run-dir", str(run_dir), "--json", "--timeout", "2")
+                if rc == 0 and json.loads(out)["learner_alive"]:
+                    status = json.loads(out)
+                    break
+                time.sleep(1)
+            assert status is not None and status["run"] == "second", err
+        finally:
+            out, err = train.communicate(timeout=180)  # the run ends at its budget
+        assert train.returncode == 0, err
+
+
+def test_a_taken_explicit_listen_and_an_unreachable_connect_give_one_line(tmp_path):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        rc, _, err = run_cli("learner", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir",
+                             str(tmp_path / "r"), "--budget-seconds", "5", "--listen", f"tcp/127.0.0.1:{port}")
+    assert_one_line_error(rc, err)
+    assert "--listen" in err and f"tcp/127.0.0.1:{port}" in err and "taken" in err
+    rc, _, err = run_cli("status", "--run-dir", str(tmp_path / "nothing-here"))
+    assert_one_line_error(rc, err)
+    assert "endpoint.json" in err
