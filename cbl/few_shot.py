@@ -71,6 +71,7 @@ class FewShotRefiner:
         sac = SAC(*self.dims, self.sac_config, device="cpu", seed=self.seed)
         if self.start is not None:
             sac.load_state_dict(self.start)
+            sac.set_progress(0.0)  # refinement is a run of its own: the actor's full learning rate
         return sac
 
     def zero_shot(self, ic_seed: int) -> bool:

@@ -1,6 +1,6 @@
 """`cbl learner`, `cbl actors`, `cbl router` and `cbl status`: the roles of a run spread
-over several hosts (README, "Distributed actor-learner over Zenoh"; docs/architecture.md). Each handler only wires a role to its endpoints;
-the roles themselves live in learner/ and actors/."""
+over several hosts (README, "Quick start"; docs/architecture.md). Each handler only wires
+a role to its endpoints; the roles themselves live in learner/ and actors/."""
 from __future__ import annotations
 
 import json

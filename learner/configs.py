@@ -17,10 +17,11 @@ SAC_GMM = SACConfig(
     # learner's CPU cost stays below the simulator's on 2 cores.
     updates_per_transition=2.0, policy_delay=2,
     learning_starts=400,
-    # The actor starts as "change nothing" (zero mean, std 0.1) and moves at 1e-4: with
-    # the action scaled to the demonstrations' spread (cbl_core.refinement) that reaches
-    # the IC's offset within a few hundred episodes; 3e-5 learned no steadier.
-    actor_lr=1e-4,
+    # The actor starts as "change nothing" (zero mean, std 0.1) and learns at SAC's own
+    # 3e-4: with the action scaled to the demonstrations' spread (cbl_core.refinement) a
+    # slower actor (1e-4, 3e-5) lagged its critic and let the means of the components an
+    # IC needs only sometimes drift (the end of the push); docs/results.md measures both.
+    actor_lr=3e-4,
     init_alpha=0.01,
     # An L2 pull of the actor's pre-tanh mean to zero: where Q is flat (the many dimensions
     # of delta theta an IC does not need) nothing else stops the mean from drifting, and

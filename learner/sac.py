@@ -53,6 +53,9 @@ class SACConfig:
     # actor maximises the ensemble's mean. 2 and 2 are SAC's twin critics.
     n_critics: int = 2
     critic_subset: int = 2
+    # The actor's learning rate falls linearly over the run's budget to this fraction of
+    # actor_lr (1.0: constant). The run loop reports the budget's progress (set_progress).
+    actor_lr_final_fraction: float = 1.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -128,6 +131,14 @@ class SAC:
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
         self.updates = 0
+
+    def set_progress(self, fraction: float) -> None:
+        """The share of the run's budget spent, in [0, 1]: sets the actor's learning rate."""
+        c = self.config
+        f = min(max(float(fraction), 0.0), 1.0)
+        lr = (c.actor_lr or c.lr) * (1.0 - f * (1.0 - c.actor_lr_final_fraction))
+        for g in self.actor_opt.param_groups:
+            g["lr"] = lr
 
     @property
     def alpha(self) -> float:

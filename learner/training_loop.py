@@ -122,6 +122,10 @@ def run_training(learner: Learner, run_dir, drive: Callable[[], object], budget_
                 last_checkpoint = now
                 checkpoint()
             tot = learner.totals()
+            spent = max(tot["episodes"] / budget_episodes if budget_episodes else 0.0,
+                        learner.sac.updates / budget_updates if budget_updates else 0.0,
+                        (seconds_before + now) / (seconds_before + budget_seconds) if budget_seconds else 0.0)
+            learner.sac.set_progress(spent)
             done = ((budget_episodes is not None and tot["episodes"] >= budget_episodes)
                     or (budget_updates is not None and learner.sac.updates >= budget_updates)
                     or (budget_seconds is not None and now >= budget_seconds))

@@ -1,6 +1,6 @@
 """SAC's critic ensemble: twin critics by default, LayerNorm and REDQ-sized ensembles as
 options; the batched ensemble equals its members run one by one, and a saved agent
-restores exactly."""
+restores exactly; the actor's learning rate can fall over the budget."""
 import numpy as np
 import pytest
 import torch
@@ -110,3 +110,17 @@ def test_sac_learns_a_continuous_bandit():
             sac.update(buf.sample(64))
     after = mean_return(lambda s: sac.act(s, deterministic=True))
     assert after > -0.01 and after > before
+
+
+def test_actor_learning_rate_falls_linearly_over_the_budget():
+    sac = SAC(6, 5, SACConfig(actor_lr=1e-3, actor_lr_final_fraction=0.1, hidden=16), seed=0)
+    lr = lambda: sac.actor_opt.param_groups[0]["lr"]  # noqa: E731
+    assert lr() == pytest.approx(1e-3)
+    sac.set_progress(0.5)
+    assert lr() == pytest.approx(5.5e-4)
+    sac.set_progress(2.0)  # past the budget: held at the final fraction
+    assert lr() == pytest.approx(1e-4)
+    assert sac.q_opt.param_groups[0]["lr"] == pytest.approx(3e-4)  # the critics keep theirs
+    constant = SAC(6, 5, SACConfig(actor_lr=1e-3, hidden=16), seed=0)
+    constant.set_progress(0.9)
+    assert constant.actor_opt.param_groups[0]["lr"] == pytest.approx(1e-3)

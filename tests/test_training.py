@@ -1,5 +1,5 @@
 """`cbl train --local` and `cbl eval` end to end, on tiny budgets (learning itself is
-measured by the runs in the README, not here)."""
+measured by the runs in docs/results.md, not here)."""
 import csv
 import json
 
