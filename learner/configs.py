@@ -22,6 +22,10 @@ SAC_GMM = SACConfig(
     # slower actor (1e-4, 3e-5) lagged its critic and let the means of the components an
     # IC needs only sometimes drift (the end of the push); docs/results.md measures both.
     actor_lr=3e-4,
+    # ... falling linearly to a tenth of that over the run's budget: the policy settles
+    # where it has learned to succeed instead of wandering off it late (the difficult push's
+    # final weights at a constant rate: 84% and 88% in two of three seeds; annealed: 100%).
+    actor_lr_final_fraction=0.1,
     init_alpha=0.01,
     # An L2 pull of the actor's pre-tanh mean to zero: where Q is flat (the many dimensions
     # of delta theta an IC does not need) nothing else stops the mean from drifting, and
