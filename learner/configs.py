@@ -23,8 +23,8 @@ SAC_GMM = SACConfig(
     # IC needs only sometimes drift (the end of the push); docs/results.md measures both.
     actor_lr=3e-4,
     # ... falling linearly to a tenth of that over the run's budget: the policy settles
-    # where it has learned to succeed instead of wandering off it late (the difficult push's
-    # final weights at a constant rate: 84% and 88% in two of three seeds; annealed: 100%).
+    # where it has learned to succeed instead of wandering off it late (at a constant rate
+    # the difficult push's final weights fell well below its best validated ones).
     actor_lr_final_fraction=0.1,
     init_alpha=0.01,
     # An L2 pull of the actor's pre-tanh mean to zero: where Q is flat (the many dimensions
