@@ -124,7 +124,8 @@ def test_deploy_zenoh_configs_parse():
     assert json.loads(zenoh_config(config_file=str(files[[f.stem for f in files].index("router")])).get_json("mode")) == "router"
 
 
-def test_train_that_cannot_listen_gives_one_line(tmp_path):
+@pytest.mark.parametrize("role", ["train", "learner"])
+def test_a_taken_listen_gives_one_line(role, tmp_path):
     """The --listen port is taken: one line that names the option and the endpoint."""
     import socket
 
@@ -132,7 +133,7 @@ def test_train_that_cannot_listen_gives_one_line(tmp_path):
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        rc, _, err = run_cli("train", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir",
+        rc, _, err = run_cli(role, "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir",
                              str(tmp_path / "r"), "--budget-seconds", "5", "--listen", f"tcp/127.0.0.1:{port}",
                              "--json")
     assert_one_line_error(rc, err)
@@ -182,17 +183,7 @@ def test_a_second_run_on_one_host_takes_a_free_port_and_is_found_by_its_director
         assert train.returncode == 0, err
 
 
-def test_a_taken_explicit_listen_and_an_unreachable_connect_give_one_line(tmp_path):
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        s.listen()
-        port = s.getsockname()[1]
-        rc, _, err = run_cli("learner", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir",
-                             str(tmp_path / "r"), "--budget-seconds", "5", "--listen", f"tcp/127.0.0.1:{port}")
-    assert_one_line_error(rc, err)
-    assert "--listen" in err and f"tcp/127.0.0.1:{port}" in err and "taken" in err
+def test_a_run_dir_without_an_endpoint_file_gives_one_line(tmp_path):
     rc, _, err = run_cli("status", "--run-dir", str(tmp_path / "nothing-here"))
     assert_one_line_error(rc, err)
     assert "endpoint.json" in err
