@@ -49,7 +49,6 @@ class InProcessTransport:
     def __init__(self):
         self._subs: list = []
         self._queryables: dict = {}
-        self.closed = False
 
     def publisher(self, key: str, reliable: bool = True):
         def put(payload: bytes) -> None:
@@ -73,16 +72,15 @@ class InProcessTransport:
     def close(self) -> None:
         self._subs.clear()
         self._queryables.clear()
-        self.closed = True
 
 
 class ZenohTransport:
-    """`Transport` over one Zenoh session (opened from `open_session`'s arguments, or given)."""
+    """`Transport` over one Zenoh session, opened from `open_session`'s arguments."""
 
-    def __init__(self, session=None, **zenoh_args):
+    def __init__(self, **zenoh_args):
         from .zenoh_session import open_session
 
-        self.session = session if session is not None else open_session(**zenoh_args)
+        self.session = open_session(**zenoh_args)
         self._declared: list = []
 
     def publisher(self, key: str, reliable: bool = True):
