@@ -352,7 +352,8 @@ def _sb3_rows(speed: dict) -> list:
         return [("stable-baselines3 SAC, updates/s", "not installed (pip install .[bench])")]
     ratio = speed["ratio_over_stable_baselines3"]
     return [("stable-baselines3 SAC, same sizes, updates/s", f"{speed['stable_baselines3_updates_per_s']:.0f}"),
-            ("  cbl / stable-baselines3" + ("" if ratio >= 1.3 else "  MISSED (>= 1.3)"), f"{ratio:.2f}x")]
+            ("  cbl / stable-baselines3, median of pairs" + ("" if ratio >= 1.3 else "  MISSED (>= 1.3)"),
+             f"{ratio:.2f}x")]
 
 
 def cmd_bench_pipeline(args) -> int:

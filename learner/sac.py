@@ -83,7 +83,8 @@ class EnsembleLayerNorm(nn.Module):
         self.bias = nn.Parameter(torch.zeros(n, 1, width))
 
     def forward(self, x):
-        return F.layer_norm(x, x.shape[-1:]) * self.weight + self.bias
+        # addcmul: the gain and offset in one pass over the activations, not two
+        return torch.addcmul(self.bias, F.layer_norm(x, x.shape[-1:]), self.weight)
 
 
 class CriticEnsemble(nn.Module):
@@ -122,11 +123,11 @@ class SAC:
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.log_alpha = torch.tensor(np.log(c.init_alpha), device=self.device, requires_grad=True)
         self.target_entropy = -float(act_dim) if c.target_entropy is None else c.target_entropy
-        # foreach: one kernel per step for all of a network's tensors instead of one per
-        # tensor (torch's default off CUDA); on a CPU learner that is a measured part of the
-        # update's cost (cbl bench pipeline).
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr or c.lr, foreach=True)
-        self.q_opt = torch.optim.Adam(self.critic.parameters(), lr=c.lr, foreach=True)
+        # fused: one kernel per step for all of a network's tensors instead of several per
+        # tensor (torch's default off CUDA); on a CPU learner the optimiser is a measured
+        # part of the update's cost (cbl bench pipeline).
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.actor_lr or c.lr, fused=True)
+        self.q_opt = torch.optim.Adam(self.critic.parameters(), lr=c.lr, fused=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=c.lr)
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
@@ -159,8 +160,10 @@ class SAC:
         # critics (both of SAC's twins when n_critics = critic_subset = 2).
         with torch.no_grad():
             a2, logp2, _ = self.actor.sample(nxt)
-            subset = torch.randperm(c.n_critics, device=self.device)[:c.critic_subset]
-            q_next = self.critic_target(nxt, a2)[subset].min(0).values - alpha * logp2
+            q_next = self.critic_target(nxt, a2)
+            if c.critic_subset < c.n_critics:
+                q_next = q_next[torch.randperm(c.n_critics, device=self.device)[:c.critic_subset]]
+            q_next = q_next.min(0).values - alpha * logp2
             target = rew + c.gamma * (1 - done) * q_next
         q_loss = F.mse_loss(self.critic(obs, act), target.expand(c.n_critics, -1)) * c.n_critics
         self.q_opt.zero_grad()

@@ -175,27 +175,33 @@ def _sb3_learner(obs_dim: int, act_dim: int, hidden: int, batch: int):
     return run
 
 
-def learner_speed(obs_dim: int, act_dim: int, sac_cfg, batch: int = 256, updates: int = 100,
-                  rounds: int = 3) -> dict:
+def learner_speed(obs_dim: int, act_dim: int, sac_cfg, batch: int = 256, updates: int = 50,
+                  rounds: int = 12) -> dict:
     """Updates/s of cbl's learner and of stable-baselines3's SAC (where installed), timed
-    in alternating rounds in one process so the machine's drift hits both alike; the
-    figure of each is its best round."""
+    in alternating rounds in one process. Each round times both back to back, so the
+    ratio of that pair sees the same machine; on a shared machine whose speed drifts by
+    tens of percent within a minute, the median of the paired ratios is the figure that
+    repeats (the best round of each, kept beside it, does not)."""
     runs = {"cbl": _cbl_learner(obs_dim, act_dim, sac_cfg, batch)}
     sb3 = _sb3_learner(obs_dim, act_dim, sac_cfg.hidden, batch)
     if sb3 is not None:
         runs["stable_baselines3"] = sb3
-    best = dict.fromkeys(runs, 0.0)
+    rates = {name: [] for name in runs}
     for run in runs.values():
         run(20)  # warm-up
     for _ in range(rounds):
         for name, run in runs.items():
             t = time.perf_counter()
             run(updates)
-            best[name] = max(best[name], updates / (time.perf_counter() - t))
-    out = {"batch": batch, "cbl_updates_per_s": best["cbl"],
-           "stable_baselines3_updates_per_s": best.get("stable_baselines3")}
-    out["ratio_over_stable_baselines3"] = (best["cbl"] / best["stable_baselines3"]
-                                           if "stable_baselines3" in best else None)
+            rates[name].append(updates / (time.perf_counter() - t))
+    out = {"batch": batch, "rounds": rounds, "cbl_updates_per_s": float(np.median(rates["cbl"])),
+           "cbl_best_updates_per_s": max(rates["cbl"]), "stable_baselines3_updates_per_s": None,
+           "ratio_over_stable_baselines3": None}
+    if sb3 is not None:
+        theirs = rates["stable_baselines3"]
+        out.update(stable_baselines3_updates_per_s=float(np.median(theirs)),
+                   stable_baselines3_best_updates_per_s=max(theirs),
+                   ratio_over_stable_baselines3=float(np.median(np.divide(rates["cbl"], theirs))))
     return out
 
 
