@@ -9,9 +9,12 @@ Gaussian noise of `obs_noise_std` in training; `progress_obs` appends the batch 
 the accumulated delta theta); action delta theta in [-1, 1]^(7K)
 (cbl_core.refinement). One step of this env is one batch of N control steps of the
 underlying ManiSkill task (tracking below). theta resets to the
-base model at every reset. The constraint hook, if any, is called with the batch's
-predicted tool0 poses before they run: if it says no, the episode ends with a violation
-(counted apart from collisions) and the poses are never executed.
+base model at every reset. The constraint hook, if any, is asked about the batch's
+predicted tool0 poses before they run: the batch runs up to the first pose it refuses,
+and the episode ends there with a violation (counted apart from collisions); that pose
+and the rest are never executed. A hook with
+`set_ic_obstacles` (hap.roadmap.PoseConstraint) is told at every reset where the IC put the
+obstacles that move (the task's `ic_obstacles`).
 
 Tracking: the batch's poses become joint targets through the closed-form IK, each the
 solution nearest the previous one (`pose_controller.track_poses`, the choice the
@@ -151,10 +154,22 @@ class SkillRefinementEnv(gym.Env):
         if seed is not None:
             self._noise = np.random.default_rng(seed + 7919)
         _, info = self.env.reset(seed=seed, options=options)
+        if hasattr(self.constraint, "set_ic_obstacles"):
+            self.constraint.set_ic_obstacles(self.env.unwrapped.ic_obstacles())
         self.refinement.reset()
         self.batch = 0
         self._last = self._obs(info)
         return self._last.copy(), {"theta": self.refinement.theta.copy()}
+
+    def _pose_verdicts(self, poses: np.ndarray) -> np.ndarray | None:
+        """(N,) does each predicted pose pass the constraint (None without one)? A hook with
+        `passes` answers per pose; a plain callable answers for the whole batch."""
+        if self.constraint is None:
+            return None
+        passes = getattr(self.constraint, "passes", None)
+        if passes is not None:
+            return np.asarray(passes(poses), bool).reshape(len(poses))
+        return np.full(len(poses), bool(self.constraint(poses)))
 
     def step(self, action):
         cfg = self.config
@@ -162,35 +177,42 @@ class SkillRefinementEnv(gym.Env):
         poses = self.batch_poses(self.batch)
         info = {"success": False, "collision": False, "violation": False, "batch": self.batch,
                 "steps": 0}
-        if self.constraint is not None and not self.constraint(poses):
-            info["violation"] = True
-            self.batch += 1
-            return self._last.copy(), -cfg.violation_penalty, True, False, info
+        # The constraint is asked about every pose before the batch runs (paper section
+        # IV-B: each pose predicted at time step t, before continuing). The batch runs up
+        # to the first pose that fails, which never becomes a target: the episode ends
+        # there as a violation. What it says of poses after a success or a collision
+        # does not matter: they never run.
+        ok = self._pose_verdicts(poses)
+        allowed = len(poses) if ok is None or ok.all() else int(np.argmin(ok))
         dense = []
-        targets, reachable = track_poses(poses, self._qpos())
-        info["unreachable"] = int((~reachable).sum())
-        for q in targets:
-            _, r, _, _, ms_info = self.env.step(q.astype(np.float32))
-            info["steps"] += 1
-            dense.append(float(r))
-            if bool(ms_info["collision"]) or bool(ms_info["success"]):
-                break
-        info["success"] = bool(ms_info["success"])
-        info["collision"] = bool(ms_info["collision"])
+        if allowed:
+            targets, reachable = track_poses(poses[:allowed], self._qpos())
+            info["unreachable"] = int((~reachable).sum())
+            for q in targets:
+                _, r, _, _, ms_info = self.env.step(q.astype(np.float32))
+                info["steps"] += 1
+                dense.append(float(r))
+                if bool(ms_info["collision"]) or bool(ms_info["success"]):
+                    break
+            info["success"] = bool(ms_info["success"])
+            info["collision"] = bool(ms_info["collision"])
+        info["violation"] = allowed < len(poses) and not (info["success"] or info["collision"])
         self.batch += 1
-        reward = float(np.mean(dense)) if cfg.reward == "shaped" else 0.0
+        if allowed:
+            self._last = self._obs(ms_info)
+        reward = float(np.mean(dense)) if (cfg.reward == "shaped" and dense) else 0.0
         reward -= cfg.action_penalty * float(np.mean(np.square(np.clip(action, -1, 1))))
         reward += cfg.success_reward * info["success"] - cfg.collision_penalty * info["collision"]
+        reward -= cfg.violation_penalty * info["violation"]
         # The skill's last batch is a terminal state of this MDP, not a time limit: the
         # paper's objective (eq. 2) sums over the nu batches only, and after the last one
         # the trajectory is over. Marked as a truncation (as it once was), SAC bootstrapped
         # past it, so an episode that merely ran out was worth about r / (1 - gamma) = 100 x
         # its dense reward, more than a success; in our runs the policy then learned to park
         # the tool away from the cube and avoid every termination.
-        terminated = info["success"] or info["collision"] or self.batch >= cfg.batches
-        truncated = False
-        self._last = self._obs(ms_info)
-        return self._last.copy(), reward, terminated, truncated, info
+        terminated = (info["success"] or info["collision"] or info["violation"]
+                      or self.batch >= cfg.batches)
+        return self._last.copy(), reward, terminated, False, info
 
     def render(self):
         return self.env.render()

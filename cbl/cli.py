@@ -15,7 +15,7 @@ from cbl_core.names import MAX_SEED, METHODS, TASK_IDS as TASKS
 
 from .roles import cmd_actors, cmd_learner, cmd_router, cmd_status
 from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_experiment_bootstrap, cmd_refine, cmd_hap_build,
-                       cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
+                       cmd_hap_audit, cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
                        cmd_ur5_fk, cmd_ur5_ik, cmd_ur5_urdf)
 
 
@@ -321,6 +321,20 @@ def build_parser() -> argparse.ArgumentParser:
     hc.add_argument("--demos", required=True, help="trajectory .h5 or its directory")
     hc.add_argument("--json", action="store_true")
     hc.set_defaults(func=cmd_hap_coverage)
+    ha = hap_sub.add_parser(
+        "audit", help="does each constraint flag the batches that collide, and only those?",
+        description="Runs refinement episodes with no constraint (every batch executes) under two "
+        "explorations, uniform random delta theta and the learner's initial policy, and scores what "
+        "the baseline and HAP constraints would have said before each batch: recall (colliding "
+        "batches flagged), false_alarm (batches of successful episodes flagged), demo_flagged, "
+        "base_flagged (the GMM's own trajectory) and allowed_poses.")
+    ha.add_argument("--task", type=_task, required=True, help=" | ".join(TASKS))
+    ha.add_argument("--episodes", type=_positive_int, default=50, help="episodes per exploration (default 50)")
+    ha.add_argument("--seed", type=_seed, default=0, help="IC and exploration seed (default 0)")
+    ha.add_argument("--roadmap", default=None, help="a roadmap .npz of the task (default: the cached one, built if needed)")
+    ha.add_argument("--out", default=None, help="also write the audit with every batch's record to this .json")
+    ha.add_argument("--json", action="store_true")
+    ha.set_defaults(func=cmd_hap_audit)
 
     bench = sub.add_parser("bench", help="benchmarks (speed targets are checked here, not in tests)")
     bench_sub = bench.add_subparsers(dest="bench_command", metavar="BENCH", required=True,

@@ -306,6 +306,34 @@ def cmd_hap_coverage(args) -> int:
     return 0
 
 
+def cmd_hap_audit(args) -> int:
+    from actors.constraint_audit import run_audit
+    from cbl_core.atomic import atomic_write_text
+
+    constraints = epsilon = None
+    if args.roadmap is not None:
+        from hap.roadmap import Roadmap
+
+        rm = Roadmap.load(args.roadmap, task=args.task)
+        constraints = {k: rm.constraint(k) for k in ("baseline", "hap")}
+        epsilon = float(rm.meta["params"]["epsilon"])
+    res = run_audit(args.task, args.episodes, args.seed, constraints, epsilon, progress=not args.json)
+    if args.out:
+        atomic_write_text(args.out, json.dumps(res, indent=1))
+    res.pop("records")
+    lines = [f"{res['task']}: {res['episodes']} episodes x {len(res['explorations'])} explorations, "
+             f"{res['batches']} batches ({res['seconds']:.0f} s)"]
+    for name, c in res["constraints"].items():
+        def pct(x):
+            return "n/a" if x is None else f"{x:.1%}"
+        lines.append(f"  {name:8s} recall {pct(c['recall'])} of {c['colliding_batches']}, false alarms "
+                     f"{pct(c['false_alarm'])} of {c['successful_batches']}, demos flagged "
+                     f"{pct(c['demo_flagged'])}, base flagged {pct(c['base_flagged'])}, "
+                     f"{c['allowed_poses']} allowed poses")
+    _print(res, args.json, "\n".join(lines))
+    return 0
+
+
 def cmd_bench_gmr(args) -> int:
     from .bench.gmr import bench_gmr
 
@@ -334,7 +362,8 @@ def cmd_bench_hap(args) -> int:
     for kind, q in res["query"].items():
         ok = q["poses_per_s"] >= 100_000
         print(f"constraint query ({kind}): {q['poses_per_s']:,.0f} poses/s on one core "
-              f"({q['queries']} poses, {q['pass_fraction']:.1%} pass)  {'ok' if ok else 'MISSED'} (>=100,000)")
+              f"({q['queries']} poses, {q['pass_fraction']:.1%} pass, tool checked against "
+              f"{q['obstacles_checked']} boxes)  {'ok' if ok else 'MISSED'} (>=100,000)")
     c = res["smoothness"]
     print(f"straight task-space moves between nearby poses ({c['pairs']} pairs, {c['samples']} samples each):")
     print(f"  {'method':12s} {'path length rad (mean/median/max)':36s} {'largest joint jump rad (mean/median/max)'}")

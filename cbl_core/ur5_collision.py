@@ -47,6 +47,15 @@ class Box:
         return {"name": self.name, "centre": list(map(float, self.centre)),
                 "half": list(map(float, self.half)), "rot": np.asarray(self.rot).tolist()}
 
+    @classmethod
+    def from_json(cls, d: dict) -> "Box":
+        rot = np.asarray(d.get("rot", np.eye(3)), float)
+        centre, half = np.asarray(d["centre"], float), np.asarray(d["half"], float)
+        if centre.shape != (3,) or half.shape != (3,) or rot.shape != (3, 3) or not (
+                np.isfinite(centre).all() and np.isfinite(half).all() and np.isfinite(rot).all()):
+            raise ValueError(f"box {d.get('name')!r}: centre and half need 3 finite numbers, rot 3 x 3")
+        return cls(str(d.get("name", "")), tuple(centre), tuple(half), rot)
+
 
 def _link_frame_offsets() -> np.ndarray:
     """inv(Tx(a_i) Rx(alpha_i)): DH frame i -> the URDF link frame i (on the joint axis)."""
@@ -61,11 +70,12 @@ def _link_frame_offsets() -> np.ndarray:
 
 
 class UR5CollisionModel:
-    def __init__(self):
+    def __init__(self, capsules=CAPSULES):
+        """`capsules`: the robot's (default) or a part of it, e.g. the arm without the tool."""
         self._offsets = _link_frame_offsets()
         centres, radii, links = [], [], []
         self.segments = []  # (link index, p0, p1, radius, link name)
-        for c in CAPSULES:
+        for c in capsules:
             li = _LINK_INDEX[c.link]
             p0, p1 = np.asarray(c.p0, float), np.asarray(c.p1, float)
             self.segments.append((li, p0, p1, c.radius, c.link))
@@ -184,3 +194,77 @@ def segment_distance(p0, p1, q0, q1) -> np.ndarray:
     t = np.clip(t, 0, 1)
     diff = (p0 + d1 * s[..., None]) - (q0 + d2 * t[..., None])
     return np.sqrt(np.sum(diff * diff, -1))
+
+
+# The tool (pusher rod and paddle) as points along its capsule axes, every TOOL_POINT_STEP:
+# spheres of the capsule's radius there under-cover the capsule by at most
+# step^2 / (8 r) = 0.2 mm, against the 12% of a radius the arm's covering spheres add.
+TOOL_POINT_STEP = 0.005
+
+
+def _tool_points() -> tuple[np.ndarray, np.ndarray]:
+    pts, radii = [], []
+    for c in CAPSULES:
+        if c.link != "pusher_link":
+            continue
+        p0, p1 = np.asarray(c.p0, float), np.asarray(c.p1, float)
+        n = max(2, int(np.ceil(np.linalg.norm(p1 - p0) / TOOL_POINT_STEP)) + 1)
+        for t in np.linspace(0.0, 1.0, n):
+            pts.append(p0 + (p1 - p0) * t)
+            radii.append(c.radius)
+    return np.asarray(pts), np.asarray(radii)
+
+
+TOOL_POINTS, TOOL_RADII = _tool_points()  # in the tool0 frame
+# No part of the tool is further than this from tool0's origin: a box further than this
+# from tool0 cannot touch the tool, and the point checks skip it (the broad phase).
+TOOL_REACH = float(np.max(np.linalg.norm(TOOL_POINTS, axis=1) + TOOL_RADII))
+
+
+def _tool_points_world(poses: np.ndarray) -> np.ndarray:
+    R = kin.axis_angle_to_matrix(poses[:, 3:])  # (N, 3, 3)
+    return np.matmul(R, TOOL_POINTS.T).transpose(0, 2, 1) + poses[:, None, :3]  # (N, S, 3)
+
+
+def _box_excess(P: np.ndarray, box: Box) -> np.ndarray:
+    """Per point, its offset outside the box along each box axis (0 inside), in place of
+    a copy of P in the box frame."""
+    local = P - np.asarray(box.centre)
+    rot = np.asarray(box.rot)
+    if not np.allclose(rot, np.eye(3)):
+        local = local @ rot
+    ex = np.abs(local, out=local)
+    ex -= np.asarray(box.half)
+    return np.maximum(ex, 0.0, out=ex)
+
+
+def _near(poses: np.ndarray, boxes: list[Box], reach: float) -> list:
+    """Per box, the indices of the poses whose tool0 lies within `reach` of it."""
+    return [np.flatnonzero(box.distance(poses[:, :3]) < reach) for box in boxes]
+
+
+def tool_clearance(poses: np.ndarray, boxes: list[Box], horizon: float = 0.1) -> np.ndarray:
+    """Smallest distance (m) from the pusher rod and paddle at each tool0 pose (N, 6) to
+    the boxes; < 0 where they overlap. The tool is rigid on tool0, so this needs no IK: it
+    holds for whichever branch the arm takes. Clearances beyond `horizon` read +inf."""
+    poses = np.asarray(poses, float).reshape(-1, 6)
+    out = np.full(len(poses), np.inf)
+    for box, idx in zip(boxes, _near(poses, boxes, TOOL_REACH + horizon)):
+        if len(idx):
+            ex = _box_excess(_tool_points_world(poses[idx]), box)
+            d = np.min(np.sqrt(np.einsum("nsi,nsi->ns", ex, ex)) - TOOL_RADII, axis=1)
+            out[idx] = np.minimum(out[idx], np.where(d <= horizon, d, np.inf))
+    return out
+
+
+def tool_clear(poses: np.ndarray, boxes: list[Box], margin: float = 0.0) -> np.ndarray:
+    """(N,) True where the tool at each pose keeps at least `margin` (>= 0) from every box:
+    `tool_clearance(...) >= margin` without its square roots (the constraint's hot path)."""
+    poses = np.asarray(poses, float).reshape(-1, 6)
+    ok = np.ones(len(poses), bool)
+    reach2 = (TOOL_RADII + margin) ** 2
+    for box, idx in zip(boxes, _near(poses, boxes, TOOL_REACH + margin)):
+        if len(idx):
+            ex = _box_excess(_tool_points_world(poses[idx]), box)
+            ok[idx] &= ~np.any(np.einsum("nsi,nsi->ns", ex, ex) < reach2, axis=1)
+    return ok

@@ -12,9 +12,17 @@ One `.npz` per roadmap holds these arrays:
   the task space, coverage, build time and a fingerprint.
 The roadmap proper is the subspace with the largest coverage (`meta["roadmap_subspace"]`).
 
-The constraint query finds the nearest allowed pose for a batch of poses, using the
-metric of `metric.py` and a KD-tree. A pose passes when that distance is at most the
-threshold.
+The constraint query asks two things of each pose of a batch:
+- membership: the nearest allowed pose, in the metric of `metric.py` (a KD-tree), is at
+  most the threshold away; this is the paper's check, and it keeps the skill inside the
+  roadmap's reachable, smoothly connected poses;
+- tool clearance: the pusher rod and paddle at that very pose keep `tool_margin` from the
+  task's obstacles (`cbl_core.ur5_collision.tool_clear`). The tools of these tasks work
+  millimetres above the table and beside the wall, and a grid of poses centimetres apart
+  cannot draw that boundary: within the threshold of a grid pose 6 mm above the table lie
+  poses 3 cm inside it. The tool is rigid on tool0, so this needs no IK. The obstacles are
+  the task space's static ones (in `meta`), plus those the episode's IC placed
+  (`set_ic_obstacles`: the drawer's cabinet, which moves between ICs).
 """
 from __future__ import annotations
 
@@ -28,12 +36,17 @@ from scipy.spatial import cKDTree
 
 from cbl_core.atomic import atomic_path
 from cbl_core.errors import CBLError
+from cbl_core.ur5_collision import Box, tool_clear
 
 from .metric import ORIENTATION_WEIGHT, pose_embedding
 
 FORMAT = "cbl-hap-roadmap"
 FORMAT_VERSION = 1
 REQUIRED = {"poses": 2, "q": 2, "subspace": 1, "edges": 2, "meta": 0}
+# Clearance the tool must keep from every obstacle at each predicted pose (m). 0: the
+# tool may not touch. It stays above the demonstrations' own clearance (the pusher passes
+# 6 mm over the table), which a larger margin would flag; docs/hap.md measures the choice.
+TOOL_MARGIN = 0.0
 
 
 @dataclass
@@ -58,14 +71,21 @@ class Roadmap:
     def roadmap_mask(self) -> np.ndarray:
         return self.subspace == self.roadmap_subspace
 
-    def constraint(self, kind: str = "hap", threshold: float | None = None) -> "PoseConstraint":
-        """`hap`: the largest subspace; `baseline`: every pose with a valid IK solution."""
+    @property
+    def obstacles(self) -> list:
+        """The static obstacles the roadmap was built against (`cbl_core.ur5_collision.Box`)."""
+        return [Box.from_json(b) for b in self.meta["space"].get("obstacles", [])]
+
+    def constraint(self, kind: str = "hap", threshold: float | None = None,
+                   tool_margin: float | None = TOOL_MARGIN) -> "PoseConstraint":
+        """`hap`: the largest subspace; `baseline`: every pose with a valid IK solution.
+        `tool_margin=None` leaves out the tool check (membership alone, the paper's query)."""
         threshold = float(self.meta["params"]["threshold"] if threshold is None else threshold)
-        if kind == "hap":
-            return PoseConstraint(self.poses[self.roadmap_mask], threshold, f"hap:{self.task}")
-        if kind == "baseline":
-            return PoseConstraint(self.poses, threshold, f"baseline:{self.task}")
-        raise CBLError(f"unknown constraint kind {kind!r} (hap or baseline)")
+        if kind not in ("hap", "baseline"):
+            raise CBLError(f"unknown constraint kind {kind!r} (hap or baseline)")
+        allowed = self.poses[self.roadmap_mask] if kind == "hap" else self.poses
+        return PoseConstraint(allowed, threshold, f"{kind}:{self.task}", obstacles=self.obstacles,
+                              tool_margin=tool_margin)
 
     # ------------------------------------------------------------------ storage
     def save(self, path) -> None:
@@ -117,6 +137,11 @@ class Roadmap:
         missing = [k for k in ("task", "params", "space", "roadmap_subspace") if k not in meta]
         if missing or not all(k in meta.get("params", {}) for k in ("epsilon", "radius", "threshold")):
             raise CBLError(f"{path}: its meta lacks {', '.join(missing) or 'parameters'}")
+        try:
+            obstacles = meta["space"].get("obstacles", []) if isinstance(meta["space"], dict) else None
+            [Box.from_json(b) for b in obstacles]
+        except (TypeError, KeyError, AttributeError, ValueError) as e:
+            raise CBLError(f"{path}: its obstacles are malformed ({e})") from None
         sub = arrays["subspace"]
         if sub.min(initial=-1) < -1 or not np.any(sub == meta["roadmap_subspace"]):
             raise CBLError(f"{path}: subspace labels are out of range or the roadmap subspace is empty")
@@ -141,17 +166,29 @@ class Roadmap:
 
 
 class PoseConstraint:
-    """The constraint hook: are predicted poses within `threshold` of an allowed pose?"""
+    """The constraint hook: is every predicted pose within `threshold` of an allowed pose,
+    with the tool clear of the obstacles (module docstring)?"""
 
     def __init__(self, allowed_poses: np.ndarray, threshold: float, name: str = "",
-                 weight: float = ORIENTATION_WEIGHT):
+                 weight: float = ORIENTATION_WEIGHT, obstacles=(), tool_margin: float | None = TOOL_MARGIN):
         if len(allowed_poses) == 0:
             raise CBLError(f"constraint {name} has no allowed poses")
         self.allowed = np.asarray(allowed_poses, float)
         self.threshold = float(threshold)
         self.weight = weight
         self.name = name
+        self.static_obstacles = list(obstacles)
+        self.ic_obstacles: list = []
+        self.tool_margin = tool_margin
         self._tree = cKDTree(pose_embedding(self.allowed, weight))
+
+    def set_ic_obstacles(self, boxes) -> None:
+        """The obstacles this episode's IC placed (they replace the last episode's)."""
+        self.ic_obstacles = list(boxes)
+
+    @property
+    def obstacles(self) -> list:
+        return self.static_obstacles + self.ic_obstacles
 
     def distance(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(distance, index of the nearest allowed pose) for poses (N, 6); NaN rows get inf."""
@@ -163,8 +200,23 @@ class PoseConstraint:
             d[finite], idx[finite] = self._tree.query(pose_embedding(poses[finite], self.weight), k=1)
         return d, idx
 
-    def passes(self, poses: np.ndarray) -> np.ndarray:
+    def member(self, poses: np.ndarray) -> np.ndarray:
+        """(N,) within the threshold of an allowed pose (the paper's check alone)."""
         return self.distance(poses)[0] <= self.threshold
+
+    def tool_clear(self, poses: np.ndarray) -> np.ndarray:
+        """(N,) the tool keeps the margin from every obstacle (True without a tool check)."""
+        poses = np.asarray(poses, float).reshape(-1, 6)
+        ok = np.isfinite(poses).all(1)
+        if self.tool_margin is not None and ok.any():
+            ok[ok] = tool_clear(poses[ok], self.obstacles, self.tool_margin)
+        return ok
+
+    def passes(self, poses: np.ndarray) -> np.ndarray:
+        ok = self.member(poses)
+        if self.tool_margin is not None and ok.any():
+            ok[ok] = self.tool_clear(np.asarray(poses, float).reshape(-1, 6)[ok])
+        return ok
 
     def __call__(self, poses: np.ndarray) -> bool:
         """True when every pose of the batch passes (the episode may continue)."""

@@ -223,6 +223,35 @@ def test_episode_ends_on_constraint_violation(model):
     env.close()
 
 
+def test_batch_runs_up_to_the_first_refused_pose(model):
+    class RefuseFrom:
+        """Passes the first `k` poses of each batch, refuses the rest."""
+
+        def __init__(self, k):
+            self.k = k
+
+        def passes(self, poses):
+            return np.arange(len(poses)) < self.k
+
+        def __call__(self, poses):
+            return bool(self.passes(poses).all())
+
+    env = SkillRefinementEnv(TASK, model, constraint=RefuseFrom(7), config=default_config(TASK))
+    try:
+        env.reset(seed=4)
+        q0 = env._qpos()
+        _, r, term, trunc, info = env.step(np.zeros(env.action_space.shape))
+        assert term and info["violation"] and not info["collision"] and info["steps"] == 7
+        assert not np.allclose(env._qpos(), q0)  # the seven allowed poses ran
+        assert r < -env.config.violation_penalty + 1.0  # the penalty, plus at most the dense reward
+        env.constraint = RefuseFrom(10**6)
+        env.reset(seed=4)
+        _, _, term, _, info = env.step(np.zeros(env.action_space.shape))
+        assert not info["violation"] and info["steps"] == env.config.batch_steps
+    finally:
+        env.close()
+
+
 def test_observation_noise_is_seeded(model):
     cfg = default_config(TASK, training=True)
     env = SkillRefinementEnv(TASK, model, config=cfg)

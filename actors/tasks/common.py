@@ -285,6 +285,12 @@ class CBLTaskEnv(BaseEnv):
     def _target_position(self) -> torch.Tensor:
         raise NotImplementedError
 
+    def ic_obstacles(self) -> list:
+        """Obstacles that move between ICs, as `cbl_core.ur5_collision.Box`es in the base
+        frame where this IC put them (the first env). The static ones (table, wall) are in
+        the task's HAP task space; none move in the pushing tasks."""
+        return []
+
     def _task_success(self) -> torch.Tensor:
         raise NotImplementedError
 

@@ -19,11 +19,14 @@ x_g: the middle of the handle bar.
 """
 from __future__ import annotations
 
+import numpy as np
 import sapien
 import torch
 
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Pose
+
+from cbl_core.ur5_collision import Box
 
 from .common import CBLTaskEnv, yaw_quat
 
@@ -35,6 +38,22 @@ DRAWER_TRAVEL = 0.25
 HANDLE_STANDOFF = 0.07  # from the drawer front to the bar's centre
 HANDLE_HALF = (0.0075, 0.08, 0.0075)
 OPEN_SUCCESS = 0.15
+
+
+def body_plates() -> list:
+    """The cabinet body's plates as (centre, half size) boxes in the cabinet frame: the
+    scene builds them, and the constraint checks the tool against them (`ic_obstacles`)."""
+    d, w, h, t = BODY_DEPTH, BODY_HALF_WIDTH, BODY_HEIGHT, PANEL
+    dz0 = DRAWER_CENTRE_Z - DRAWER_HALF[2] - 2 * t  # shelf below the drawer
+    return [
+        ((d / 2, 0, t), (d / 2, w, t)),                      # bottom
+        ((d / 2, 0, h - t), (d / 2, w, t)),                  # top
+        ((d / 2, w - t, h / 2), (d / 2, t, h / 2)),          # left side
+        ((d / 2, -w + t, h / 2), (d / 2, t, h / 2)),         # right side
+        ((d - t, 0, h / 2), (t, w, h / 2)),                  # back
+        ((d / 2, 0, dz0 + t), (d / 2, w, t)),                # shelf
+        ((t, 0, (dz0 + 2 * t) / 2), (t, w, (dz0 + 2 * t) / 2)),  # front below the shelf
+    ]
 
 
 def _mat(rgba):
@@ -54,18 +73,7 @@ class DrawerPullEnv(CBLTaskEnv):
         body = builder.create_link_builder()
         body.set_name("cabinet_body")
         wood = _mat((0.55, 0.35, 0.2, 1))
-        d, w, h, t = BODY_DEPTH, BODY_HALF_WIDTH, BODY_HEIGHT, PANEL
-        dz0 = DRAWER_CENTRE_Z - DRAWER_HALF[2] - 2 * t  # shelf below the drawer
-        plates = [  # (centre, half size) in the cabinet frame
-            ((d / 2, 0, t), (d / 2, w, t)),                      # bottom
-            ((d / 2, 0, h - t), (d / 2, w, t)),                  # top
-            ((d / 2, w - t, h / 2), (d / 2, t, h / 2)),          # left side
-            ((d / 2, -w + t, h / 2), (d / 2, t, h / 2)),         # right side
-            ((d - t, 0, h / 2), (t, w, h / 2)),                  # back
-            ((d / 2, 0, dz0 + t), (d / 2, w, t)),                # shelf
-            ((t, 0, (dz0 + 2 * t) / 2), (t, w, (dz0 + 2 * t) / 2)),  # front below the shelf
-        ]
-        for centre, half in plates:
+        for centre, half in body_plates():
             body.add_box_collision(sapien.Pose(p=list(centre)), half_size=list(half))
             body.add_box_visual(sapien.Pose(p=list(centre)), half_size=list(half), material=wood)
 
@@ -145,6 +153,15 @@ class DrawerPullEnv(CBLTaskEnv):
 
     def _obstacle_boxes(self):
         return [(_BodyBox(self), (BODY_DEPTH / 2, BODY_HALF_WIDTH, BODY_HEIGHT / 2))]
+
+    def ic_obstacles(self) -> list:
+        """The cabinet body's plates where this IC put them (the first env), as boxes in
+        the base frame: the obstacle that moves between ICs, for the pose constraint."""
+        origin, yaw = (v[0].cpu().numpy().astype(float) for v in self.cabinet_frame())
+        c, s = np.cos(float(yaw)), np.sin(float(yaw))
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return [Box(f"cabinet_plate_{i}", tuple(origin + rot @ np.asarray(centre)), half, rot)
+                for i, (centre, half) in enumerate(body_plates())]
 
     def _target_position(self):
         return self.handle_position()

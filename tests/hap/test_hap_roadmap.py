@@ -161,7 +161,7 @@ def test_hap_constraint_allows_exactly_the_roadmap(rm):
 
 
 def test_hap_constraint_threshold_semantics(rm):
-    c = rm.constraint("hap")
+    c = rm.constraint("hap", tool_margin=None)  # membership alone (the tool check is below)
     allowed = c.allowed
     t = c.threshold
     found = 0

@@ -1,0 +1,130 @@
+"""The constraint's tool check, the audit's scores on crafted batches, and `cbl hap audit`
+end to end on a coarse roadmap."""
+import json
+
+import numpy as np
+import pytest
+
+from actors.constraint_audit import BatchRecord, score, tracked_bad
+from actors.demonstrator import R_DOWN
+from cbl_core import ur5_kinematics as kin
+from cbl_core.ur5_collision import TOOL_RADII, Box, tool_clear, tool_clearance
+from cbl_core.ur5_model import PADDLE_RADIUS, PUSHER_LENGTH
+from hap.roadmap import PoseConstraint
+from hap_helpers import OTHER_TASK, TASK
+from helpers import assert_one_line_error, run_cli
+
+DOWN = kin.matrix_to_axis_angle(R_DOWN)
+TABLE = Box("table", (0.0, 0.0, -0.05), (2.0, 2.0, 0.05))  # top face at z = 0
+
+
+def _down(x, y, z):
+    return np.concatenate([[x, y, z], DOWN])
+
+
+# ----------------------------------------------------------------------------- tool check
+def test_tool_clearance_is_the_paddle_height_over_the_table():
+    # Tool down: the paddle's axis sits PUSHER_LENGTH below tool0, its surface a radius lower.
+    for gap in (0.02, 0.006, 0.0, -0.004):
+        z = PUSHER_LENGTH + PADDLE_RADIUS + gap
+        c = tool_clearance(_down(0.4, 0.1, z)[None], [TABLE])[0]
+        assert c == pytest.approx(gap, abs=1e-9)
+        assert tool_clear(_down(0.4, 0.1, z)[None], [TABLE], 0.0)[0] == (gap >= 0)
+        assert tool_clear(_down(0.4, 0.1, z)[None], [TABLE], 0.005)[0] == (gap >= 0.005)
+    assert np.isinf(tool_clearance(_down(0.4, 0.1, 0.3)[None], [])[0])
+    assert TOOL_RADII.max() == PADDLE_RADIUS
+
+
+def test_tool_clearance_sees_a_turned_box():
+    # A wall 2 cm thick turned 30 degrees about z, the tool 1 cm from its face.
+    a = np.deg2rad(30)
+    rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    normal = rot[:, 1]
+    wall = Box("wall", tuple(0.5 * normal + np.array([0, 0, 0.2])), (0.3, 0.01, 0.2), rot)
+    tip = 0.5 * normal - (0.01 + 0.01 + PADDLE_RADIUS + 0.012) * normal  # beyond the paddle's half width
+    pose = _down(tip[0], tip[1], PUSHER_LENGTH + 0.2)
+    c = tool_clearance(pose[None], [wall])[0]
+    assert 0.0 < c < 0.02
+    inside = _down(*(0.5 * normal)[:2], PUSHER_LENGTH + 0.2)
+    assert tool_clearance(inside[None], [wall])[0] < -0.01
+
+
+def test_constraint_flags_a_pose_into_the_table_that_membership_passes():
+    over = _down(0.4, 0.1, PUSHER_LENGTH + PADDLE_RADIUS + 0.006)  # 6 mm above, as the pushes go
+    into = over - np.array([0, 0, 0.02, 0, 0, 0])  # 14 mm inside, 2 cm from the allowed pose
+    c = PoseConstraint(over[None], 0.04, "test", obstacles=[TABLE])
+    assert c.member(into[None])[0] and not c.passes(into[None])[0]
+    assert c(over[None]) is True and c(np.stack([over, into])) is False
+    loose = PoseConstraint(over[None], 0.04, "test", obstacles=[TABLE], tool_margin=None)
+    assert loose(into[None]) is True  # the paper's query alone lets it through
+    # Obstacles of the IC replace the last IC's, the static ones stay.
+    block = Box("cabinet", (0.42, 0.1, 0.08), (0.01, 0.05, 0.02))  # against the rod's side
+    c.set_ic_obstacles([block])
+    assert c(over[None]) is False and len(c.obstacles) == 2
+    c.set_ic_obstacles([])
+    assert c(over[None]) is True
+
+
+# ----------------------------------------------------------------------------- scores
+def _batch(outcome, flags, collides=False, jump=0.1, whole=None):
+    return BatchRecord("uniform", 0, 0, outcome, flags, whole or flags, 40, 0.01, collides, collides, jump)
+
+
+def test_scores_on_crafted_batches():
+    batches = (
+        [_batch("collision", {"a": True, "b": True})] * 3 + [_batch("collision", {"a": False, "b": True})]
+        + [_batch("success", {"a": False, "b": True})] * 2 + [_batch("success", {"a": False, "b": False})] * 6
+        + [_batch("neither", {"a": True, "b": True})] * 5)
+    a, b = score(batches, "a"), score(batches, "b")
+    assert a == {"recall": 0.75, "false_alarm": 0.0, "colliding_batches": 4, "successful_batches": 8}
+    assert b["recall"] == 1.0 and b["false_alarm"] == 0.25
+    # The whole batch's verdict, also on poses that never ran, is scored apart.
+    late = [_batch("success", {"a": False}, whole={"a": True}), _batch("success", {"a": False}, whole={"a": False})]
+    assert score(late, "a")["false_alarm"] == 0.0 and score(late, "a", whole_batch=True)["false_alarm"] == 0.5
+    # Nothing to score gives None, not a number.
+    assert score([_batch("neither", {"a": True})], "a") == {
+        "recall": None, "false_alarm": None, "colliding_batches": 0, "successful_batches": 0}
+
+
+def test_tracked_counts_only_admitted_batches():
+    batches = [_batch("neither", {"a": False}, collides=True), _batch("neither", {"a": False}, jump=1.5),
+               _batch("neither", {"a": False}), _batch("collision", {"a": True}, collides=True)]
+    t = tracked_bad(batches, "a", epsilon=1.0)
+    assert t["admitted_batches"] == 3 and t["tracked_arm_collides_or_jumps"] == 2 and t["fraction"] == 2 / 3
+    assert t["tracked_arm_collides"] == 1 and t["tracked_jumps"] == 1
+
+
+# ----------------------------------------------------------------------------- CLI
+@pytest.mark.slow
+def test_hap_audit_cli_on_a_coarse_roadmap(rm_file, tmp_path):
+    out = tmp_path / "audit.json"
+    rc, stdout, err = run_cli("hap", "audit", "--task", TASK, "--episodes", "2", "--seed", "3",
+                              "--roadmap", str(rm_file), "--out", str(out), "--json", timeout=900)
+    assert rc == 0, err
+    res = json.loads(stdout)
+    assert (res["task"], res["episodes"], res["seed"]) == (TASK, 2, 3)
+    assert set(res["constraints"]) == {"baseline", "hap"}
+    for c in res["constraints"].values():
+        for k in ("recall", "false_alarm"):
+            assert c[k] is None or 0.0 <= c[k] <= 1.0
+        assert 0.0 <= c["demo_flagged"] <= 1.0 and 0.0 <= c["base_flagged"] <= 1.0
+        assert c["allowed_poses"] > 0
+    assert res["constraints"]["hap"]["allowed_poses"] <= res["constraints"]["baseline"]["allowed_poses"]
+    full = json.loads(out.read_text())
+    assert len(full["records"]) == res["batches"] >= 2 * 2
+    # The recall the command reports is the one its records give.
+    coll = [b for b in full["records"] if b["outcome"] == "collision"]
+    if coll:
+        assert res["constraints"]["hap"]["recall"] == pytest.approx(np.mean([b["flagged"]["hap"] for b in coll]))
+
+
+def test_hap_audit_bad_input(rm_file, tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a roadmap")
+    for args, words in ((("--task", "CBL-Nope-v0"), "unknown task"),
+                        (("--task", OTHER_TASK, "--roadmap", str(rm_file)), "built for"),
+                        (("--task", TASK, "--roadmap", str(bad)), "not a readable"),
+                        (("--task", TASK, "--episodes", "0"), "episodes")):
+        rc, _, err = run_cli("hap", "audit", *args)
+        assert_one_line_error(rc, err)
+        assert words in err, err
