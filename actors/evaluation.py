@@ -30,9 +30,8 @@ def load_policy(data: dict, which: str = "best") -> TanhGaussianPolicy:
 
 
 def evaluate(task: str, method: str, checkpoint=None, episodes: int = 20, seed: int = 0,
-             progress: bool = False) -> dict:
-    from tqdm import tqdm
-
+             progress: bool = False, which: str = "best") -> dict:
+    """`which`: the checkpoint's "best" validated actor (where it has one) or its "final" one."""
     from learner.checkpoint import load_checkpoint
 
     check_task(task), check_method(method), check_seed(seed)
@@ -46,7 +45,7 @@ def evaluate(task: str, method: str, checkpoint=None, episodes: int = 20, seed: 
         if method in LEARNING:
             if "sac" not in data:
                 raise CBLError(f"{checkpoint} holds no policy")
-            policy = load_policy(data)
+            policy = load_policy(data, which)
     elif method in LEARNING:
         raise CBLError(f"method {method} needs --checkpoint (a policy.pt from cbl train)")
     else:
@@ -60,6 +59,26 @@ def evaluate(task: str, method: str, checkpoint=None, episodes: int = 20, seed: 
 
     def act(o):
         return policy.act(o, deterministic=True) if policy is not None else np.zeros(act_dim, np.float32)
+
+    return _evaluate_on(env, act, task, method, episodes, seed, progress)
+
+
+def evaluate_reference(task: str, episodes: int = 20, seed: int = 0, progress: bool = False) -> dict:
+    """The hand-written refinement (`reference_refinement`, not learned) on the same ICs
+    as `evaluate`, unconstrained, as the labelled reference row of Table I."""
+    from .reference_refinement import HandWrittenRefinement
+
+    check_task(task), check_seed(seed)
+    if episodes < 1:
+        raise CBLError(f"--episodes must be at least 1, got {episodes}")
+    env = make_method_env(task, "sac-gmm", base_skill_model(task, progress=progress),
+                          replace(default_config(task), obs_noise_std=0.0))
+    reference = HandWrittenRefinement(env)
+    return _evaluate_on(env, reference.act, task, "hand-written", episodes, seed, progress)
+
+
+def _evaluate_on(env, act, task: str, method: str, episodes: int, seed: int, progress: bool) -> dict:
+    from tqdm import tqdm
 
     results = [run_episode(env, eval_ic_seed(seed, i), act)
                for i in tqdm(range(episodes), desc=f"eval {method}", disable=not progress)]

@@ -14,7 +14,7 @@ from cbl_core.errors import CBLError
 from cbl_core.names import MAX_SEED, METHODS, TASK_IDS as TASKS
 
 from .roles import cmd_actors, cmd_learner, cmd_router, cmd_status
-from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_experiment_bootstrap, cmd_refine, cmd_hap_build,
+from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_experiment_bootstrap, cmd_experiment_table1, cmd_refine, cmd_hap_build,
                        cmd_hap_audit, cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
                        cmd_ur5_fk, cmd_ur5_ik, cmd_ur5_urdf)
 
@@ -249,6 +249,25 @@ def build_parser() -> argparse.ArgumentParser:
                     help="ICs searched for ones where pi-hat fails (default 200)")
     bs.add_argument("--json", action="store_true")
     bs.set_defaults(func=cmd_experiment_bootstrap)
+    t1 = ex_sub.add_parser(
+        "table1", help="the paper's Table I and Fig. 4: every method on every task, several seeds",
+        description="Trains gmm's four learning rivals (sac, sac-gmm, sac-gmm-baseline-poses, sac-gmm-hap) "
+        "through the distributed system with the same episode budget per task, --seeds seeds each, "
+        "evaluates every run and the GMM on the same held-out ICs, and writes OUT/table1.md, "
+        "OUT/table1.json and OUT/fig4.png. Finished runs are kept and skipped when run again, so the "
+        "table can be built one task at a time. Full settings: 3 seeds x 1000 episodes, 50 ICs; about "
+        "7 minutes per run on 2 cores.")
+    t1.add_argument("--out", required=True, help="output directory (runs/ and the table)")
+    t1.add_argument("--task", type=_task, default=None, help="one task only (default: all three)")
+    t1.add_argument("--quick", action="store_true",
+                    help="the same pipeline at a tiny budget (1 seed, 4 episodes, 2 ICs): a smoke test")
+    t1.add_argument("--seeds", type=_positive_int, default=None, help="training seeds per method (default 3)")
+    t1.add_argument("--episodes", type=_positive_int, default=None, help="training episodes per run (default 1000)")
+    t1.add_argument("--eval-episodes", type=_positive_int, default=None, help="held-out ICs per run (default 50)")
+    t1.add_argument("--eval-seed", type=_seed, default=99, help="seed of the held-out ICs (default 99)")
+    t1.add_argument("--actors", type=_positive_int, default=2, help="actor processes per run (default 2)")
+    t1.add_argument("--json", action="store_true")
+    t1.set_defaults(func=cmd_experiment_table1)
 
     ln = sub.add_parser("learner", help="the learner role alone (actors join it from other hosts)",
                         description="Serve a run: SAC updates on what the actors publish, weights "

@@ -205,6 +205,19 @@ def cmd_experiment_bootstrap(args) -> int:
     return 0
 
 
+def cmd_experiment_table1(args) -> int:
+    from .table1 import table1
+
+    res = table1(args.out, args.task, args.quick, args.seeds, args.episodes, args.eval_episodes,
+                 args.eval_seed, args.actors, progress=not args.json)
+    brief = {t: {m: {"mean": r["mean"], "min": r["min"]} for m, r in row["methods"].items()}
+             for t, row in res["tasks"].items()}
+    text = (Path(args.out) / "table1.md").read_text()
+    _print({"out": args.out, "tasks": brief, "git_commit": res["git_commit"]}, args.json,
+           text + f"\nwrote {args.out}/table1.md, table1.json and fig4.png")
+    return 0
+
+
 # ----------------------------------------------------------------------------- hap
 class _StageBars:
     """One tqdm bar per build stage, fed by hap's progress callback."""

@@ -1,0 +1,200 @@
+"""`cbl experiment table1`: the paper's Table I and Fig. 4 from one command.
+
+Every method of Table I on every task (or one, `--task`), each learning method trained
+through the distributed system (`launcher.train_distributed`: a learner and actors over
+Zenoh on loopback) for the same episode budget, with `seeds` training seeds. Each run is
+evaluated on the same `eval_episodes` ICs of `eval_seed`, a stream no training,
+validation or demonstration uses (`cbl_core.names.eval_ic_seed`), with its best validated
+weights (as `cbl eval`) and its final ones. The GMM is evaluated once: it has nothing to
+seed. Beside them: the hand-written refinement (`actors/reference_refinement.py`), the
+reference row, not learned.
+
+Resumable: each finished run leaves DIR/runs/<task>/<method>/seed-<s>/eval.json and is
+skipped next time; an unfinished one is started again from scratch. DIR gets
+- table1.md: the paper's layout, our mean (min) over seeds beside the paper's figure;
+- table1.json: every number, seed, budget, wall time and the git commit;
+- fig4.png: validation success against training episodes, a panel per task, a line per
+  method (mean over seeds, the band from the worst to the best seed).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+
+from actors.envs import check_task
+from cbl_core.atomic import atomic_path, atomic_write_text
+from cbl_core.errors import CBLError
+from cbl_core.names import LEARNING, METHODS, TASK_IDS
+
+# Table I of the paper (simulation, 20 ICs each). Plain SAC is not in it: the paper says
+# it "cannot produce any meaningful trajectory" (section V-D).
+PAPER = {
+    "CBL-DrawerPull-v0": {"gmm": 0.40, "sac-gmm": 0.60, "sac-gmm-baseline-poses": 1.00, "sac-gmm-hap": 1.00},
+    "CBL-CubePushSimple-v0": {"gmm": 0.60, "sac-gmm": 0.70, "sac-gmm-baseline-poses": 0.75, "sac-gmm-hap": 0.95},
+    "CBL-CubePushDifficult-v0": {"gmm": 0.50, "sac-gmm": 0.40, "sac-gmm-baseline-poses": 0.55, "sac-gmm-hap": 0.75},
+}
+ROW_NAMES = {"CBL-DrawerPull-v0": "Drawer pulling", "CBL-CubePushSimple-v0": "Cube pushing (simple)",
+             "CBL-CubePushDifficult-v0": "Cube pushing (difficult)"}
+COLUMN_NAMES = {"gmm": "GMM", "sac-gmm": "SAC-GMM", "sac-gmm-baseline-poses": "SAC-GMM with baseline poses",
+                "sac-gmm-hap": "SAC-GMM-HAP", "sac": "plain SAC"}
+FULL = {"seeds": 3, "episodes": 1000, "eval_episodes": 50, "validation": {"every": 50, "episodes": 20}}
+QUICK = {"seeds": 1, "episodes": 4, "eval_episodes": 2, "validation": {"every": 2, "episodes": 2}}
+
+
+def git_commit() -> str | None:
+    """The commit of this code, with "-dirty" where tracked files differ from it."""
+    here = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                              cwd=here).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, timeout=10, cwd=here).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (head + ("-dirty" if dirty else "")) or None
+
+
+def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, eval_seed: int,
+             actors: int, progress: bool) -> dict:
+    """Train (learning methods) and evaluate one run; its eval.json marks it finished."""
+    from actors.evaluation import evaluate
+
+    from .launcher import train_distributed
+
+    done = run_dir / "eval.json"
+    if done.is_file():
+        try:
+            return json.loads(done.read_text())
+        except ValueError:
+            pass  # a damaged record: run it again
+    if run_dir.exists():
+        shutil.rmtree(run_dir)  # an unfinished run of ours: start it again
+    run_dir.mkdir(parents=True)
+    t0 = time.perf_counter()
+    summary = {}
+    if method in LEARNING:
+        summary = train_distributed(task, method, actors, run_dir, budget_episodes=settings["episodes"],
+                                    seed=seed, progress=progress, validation=settings["validation"])
+    train_s = time.perf_counter() - t0
+    ckpt = run_dir / "policy.pt" if method in LEARNING else None
+    best = evaluate(task, method, ckpt, settings["eval_episodes"], eval_seed)
+    final = evaluate(task, method, ckpt, settings["eval_episodes"], eval_seed, which="final") if ckpt else best
+    record = {"task": task, "method": method, "seed": seed, "success": best["success_rate"],
+              "success_final": final["success_rate"], "collision_rate": best["collision_rate"],
+              "violation_rate": best["violation_rate"], "train_seconds": round(train_s, 1),
+              "episodes": summary.get("episodes", 0), "updates": summary.get("updates", 0),
+              "run_dir": str(run_dir)}
+    atomic_write_text(done, json.dumps(record, indent=1))
+    return record
+
+
+def table1(out_dir, task: str | None = None, quick: bool = False, seeds: int | None = None,
+           episodes: int | None = None, eval_episodes: int | None = None, eval_seed: int = 99,
+           actors: int = 2, progress: bool = True) -> dict:
+    from actors.evaluation import evaluate_reference
+
+    tasks = [check_task(task)] if task else list(TASK_IDS)
+    settings = dict(QUICK if quick else FULL)
+    for name, v in (("seeds", seeds), ("episodes", episodes), ("eval_episodes", eval_episodes)):
+        if v is not None:
+            if v < 1:
+                raise CBLError(f"--{name.replace('_', '-')} must be at least 1, got {v}")
+            settings[name] = v
+    out_dir = Path(out_dir)
+    say = print if progress else (lambda *a, **k: None)
+    res = {"tasks": {}, "settings": settings, "eval_seed": eval_seed, "actors": actors, "quick": quick,
+           "git_commit": git_commit(), "paper": PAPER}
+    for t in tasks:
+        rows = {}
+        for method in METHODS:
+            runs = []
+            for seed in (range(settings["seeds"]) if method in LEARNING else [0]):
+                run_dir = out_dir / "runs" / t / method / f"seed-{seed}"
+                say(f"[table1] {t} {method} seed {seed} ...", flush=True)
+                runs.append(_run_one(t, method, seed, run_dir, settings, eval_seed, actors, progress))
+            ok = [r["success"] for r in runs]
+            rows[method] = {"runs": runs, "mean": float(np.mean(ok)), "min": float(np.min(ok)),
+                            "mean_final": float(np.mean([r["success_final"] for r in runs])),
+                            "train_seconds": [r["train_seconds"] for r in runs]}
+        ref_file = out_dir / "runs" / t / "hand-written.json"
+        if ref_file.is_file():
+            ref = json.loads(ref_file.read_text())
+        else:
+            ref = evaluate_reference(t, settings["eval_episodes"], eval_seed)
+            atomic_write_text(ref_file, json.dumps(ref, indent=1))
+        res["tasks"][t] = {"methods": rows, "hand_written": ref["success_rate"]}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_dir / "table1.json", json.dumps(res, indent=1))
+    atomic_write_text(out_dir / "table1.md", table_markdown(res))
+    plot_fig4(res, out_dir / "fig4.png")
+    return res
+
+
+def _pct(x) -> str:
+    return "—" if x is None else f"{100 * x:.0f}%"
+
+
+def table_markdown(res: dict) -> str:
+    s = res["settings"]
+    seeds = f"{s['seeds']} training seed" + ("s" if s["seeds"] > 1 else "")
+    lines = ["# Table I: success rates in simulation", "",
+             f"Ours: mean (min) over {seeds} of {s['episodes']} episodes each, "
+             f"best validated weights, on the same {s['eval_episodes']} held-out ICs (eval seed "
+             f"{res['eval_seed']}); the paper's figure after the slash (20 ICs). Commit "
+             f"`{res['git_commit'] or 'unknown'}`.", ""]
+    cols = ["gmm", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap", "sac"]
+    lines.append("| Task | " + " | ".join(COLUMN_NAMES[c] for c in cols) + " | hand-written refinement (not learned) |")
+    lines.append("|---" * (len(cols) + 2) + "|")
+    for t, row in res["tasks"].items():
+        cells = []
+        for c in cols:
+            m = row["methods"][c]
+            ours = _pct(m["mean"]) if c == "gmm" else f"{_pct(m['mean'])} ({_pct(m['min'])})"
+            cells.append(f"{ours} / {_pct(PAPER[t].get(c))}")
+        lines.append(f"| {ROW_NAMES[t]} | " + " | ".join(cells) + f" | {_pct(row['hand_written'])} |")
+    lines += ["", "Each cell: ours / the paper's. Plain SAC is not in the paper's table (it \"cannot "
+              "produce any meaningful trajectory\", section V-D). The hand-written refinement is a "
+              "reference, not a method: it shows what the delta-theta space holds.", ""]
+    return "\n".join(lines)
+
+
+def plot_fig4(res: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from learner.metrics import read_metrics
+
+    tasks = list(res["tasks"])
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5.2 * len(tasks), 3.9), dpi=110, squeeze=False)
+    for ax, t in zip(axes[0], tasks):
+        for i, method in enumerate(LEARNING):
+            curves, key = [], "validation_success"
+            runs = [read_metrics(r["run_dir"]) for r in res["tasks"][t]["methods"][method]["runs"]]
+            if not any(x["validation_success"] is not None for rows in runs for x in rows):
+                key = "success_rate"  # a run too short to validate (--quick): training success
+            for rows in runs:
+                rows = [x for x in rows if x[key] is not None]
+                if rows:
+                    curves.append(([x["episodes"] for x in rows], [x[key] for x in rows]))
+            if not curves:
+                continue
+            grid = np.linspace(0, max(c[0][-1] for c in curves), 50)
+            ys = np.array([np.interp(grid, e, v) for e, v in curves])
+            ax.plot(grid, ys.mean(0), color=f"C{i}", ls="-" if key == "validation_success" else ":",
+                    label=COLUMN_NAMES[method] + ("" if key == "validation_success" else " (training success)"))
+            ax.fill_between(grid, ys.min(0), ys.max(0), color=f"C{i}", alpha=0.18, lw=0)
+        gmm = res["tasks"][t]["methods"]["gmm"]["mean"]
+        ax.axhline(gmm, color="grey", ls="--", lw=1, label="GMM")
+        ax.set_title(ROW_NAMES[t]), ax.set_xlabel("training episodes"), ax.set_ylabel("success")
+        ax.set_ylim(-0.02, 1.02), ax.grid(alpha=0.3), ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle("Fig. 4: success over training episodes (deterministic policy on validation ICs; "
+                 "band: worst to best seed)", fontsize=9)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", bbox_inches="tight")
+    plt.close(fig)

@@ -1,0 +1,56 @@
+"""`cbl experiment table1 --quick` end to end: every method of one task through the
+distributed system, the table, its JSON and Fig. 4; run again, it skips what is done."""
+import json
+import time
+
+import pytest
+
+from cbl.table1 import PAPER
+from cbl_core.names import LEARNING, METHODS
+from helpers import assert_one_line_error, run_cli
+
+pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
+
+TASK = "CBL-CubePushSimple-v0"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def test_table1_quick_end_to_end_and_resumable(tmp_path):
+    out = tmp_path / "t1"
+    rc, stdout, err = run_cli("experiment", "table1", "--out", str(out), "--task", TASK, "--quick", "--json",
+                              timeout=900)
+    assert rc == 0, err
+    res = json.loads(stdout)
+    assert set(res["tasks"][TASK]) == set(METHODS)
+    full = json.loads((out / "table1.json").read_text())
+    assert full["quick"] is True and full["settings"]["seeds"] == 1
+    row = full["tasks"][TASK]
+    for method in METHODS:
+        runs = row["methods"][method]["runs"]
+        assert len(runs) == 1 and 0.0 <= runs[0]["success"] <= 1.0
+        if method in LEARNING:  # trained through the learner, for the quick budget
+            assert runs[0]["episodes"] >= full["settings"]["episodes"] and runs[0]["train_seconds"] > 0
+            assert (out / "runs" / TASK / method / "seed-0" / "policy.pt").is_file()
+    assert 0.0 <= row["hand_written"] <= 1.0
+    md = (out / "table1.md").read_text()
+    assert "SAC-GMM-HAP" in md and "plain SAC" in md and "not learned" in md
+    assert f"{100 * PAPER[TASK]['sac-gmm-hap']:.0f}%" in md  # the paper's figure beside ours
+    assert (out / "fig4.png").read_bytes()[:8] == PNG_SIGNATURE
+
+    # Run again: every run is finished, so nothing trains and the records stay as they were.
+    marks = {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("eval.json")}
+    t0 = time.perf_counter()
+    rc, stdout, err = run_cli("experiment", "table1", "--out", str(out), "--task", TASK, "--quick", "--json",
+                              timeout=600)
+    assert rc == 0, err
+    assert {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("eval.json")} == marks
+    assert json.loads(stdout)["tasks"] == res["tasks"]
+    assert time.perf_counter() - t0 < 120
+
+
+def test_table1_bad_input(tmp_path):
+    for args, words in ((("--task", "CBL-Nope-v0"), "unknown task"), (("--seeds", "0"), "seeds"),
+                        (("--episodes", "-3"), "episodes")):
+        rc, _, err = run_cli("experiment", "table1", "--out", str(tmp_path / "x"), *args)
+        assert_one_line_error(rc, err)
+        assert words in err, err
