@@ -14,7 +14,7 @@ from cbl_core.errors import CBLError
 from cbl_core.names import MAX_SEED, METHODS, TASK_IDS as TASKS
 
 from .roles import cmd_actors, cmd_learner, cmd_router, cmd_status
-from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_experiment_bootstrap, cmd_experiment_table1, cmd_refine, cmd_hap_build,
+from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_experiment_bootstrap, cmd_experiment_exploration, cmd_experiment_table1, cmd_refine, cmd_hap_build,
                        cmd_hap_audit, cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
                        cmd_ur5_fk, cmd_ur5_ik, cmd_ur5_urdf)
 
@@ -59,6 +59,16 @@ def _task(text: str) -> str:
     if text not in TASKS:
         raise argparse.ArgumentTypeError(f"unknown task {text!r}; choose one of: {', '.join(TASKS)}")
     return text
+
+
+def _float_list(text: str) -> list:
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one number")
+    return values
 
 
 def _positive_float(text: str) -> float:
@@ -268,6 +278,23 @@ def build_parser() -> argparse.ArgumentParser:
     t1.add_argument("--actors", type=_positive_int, default=2, help="actor processes per run (default 2)")
     t1.add_argument("--json", action="store_true")
     t1.set_defaults(func=cmd_experiment_table1)
+    xp = ex_sub.add_parser(
+        "exploration", help="does the constraint matter? the SAC-GMM methods at wider and wider exploration",
+        description="For each exploration scale (the actor's initial std, held by a matching entropy "
+        "target), trains sac-gmm, sac-gmm-baseline-poses and sac-gmm-hap on one task in one process each, "
+        "and reports training success and collisions and the final weights' evaluation success. Writes "
+        "OUT/exploration.json and OUT/exploration.png; finished runs are kept and skipped.")
+    xp.add_argument("--task", type=_task, default="CBL-CubePushDifficult-v0", help=" | ".join(TASKS))
+    xp.add_argument("--out", required=True, help="output directory")
+    xp.add_argument("--scales", type=_float_list, default=[0.1, 0.3, 1.0],
+                    help="comma-separated stds (default 0.1,0.3,1.0: the default up to the widest)")
+    xp.add_argument("--methods", default="sac-gmm,sac-gmm-baseline-poses,sac-gmm-hap",
+                    help="comma-separated, of the three SAC-GMM methods (default all)")
+    xp.add_argument("--episodes", type=_positive_int, default=1000, help="training episodes per run")
+    xp.add_argument("--seeds", type=_positive_int, default=1, help="training seeds per point (default 1)")
+    xp.add_argument("--eval-episodes", type=_positive_int, default=50, help="held-out ICs per run (default 50)")
+    xp.add_argument("--json", action="store_true")
+    xp.set_defaults(func=cmd_experiment_exploration)
 
     ln = sub.add_parser("learner", help="the learner role alone (actors join it from other hosts)",
                         description="Serve a run: SAC updates on what the actors publish, weights "

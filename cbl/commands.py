@@ -218,6 +218,20 @@ def cmd_experiment_table1(args) -> int:
     return 0
 
 
+def cmd_experiment_exploration(args) -> int:
+    from .exploration import exploration_sweep
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    res = exploration_sweep(args.task, args.out, args.scales, methods, args.episodes, args.seeds,
+                            args.eval_episodes, progress=not args.json)
+    lines = [f"{r['method']:24s} std {r['sigma']:<5g} seed {r['seed']}: training success {r['train_success']:.0%}, "
+             f"collisions {r['train_collisions']:.0%}, violations {r['train_violations']:.0%}; "
+             f"evaluation {r['eval_success']:.0%}" for r in res["runs"]]
+    _print({k: v for k, v in res.items()}, args.json,
+           "\n".join(lines) + f"\nwrote {args.out}/exploration.json and exploration.png")
+    return 0
+
+
 # ----------------------------------------------------------------------------- hap
 class _StageBars:
     """One tqdm bar per build stage, fed by hap's progress callback."""

@@ -1,5 +1,6 @@
-"""`cbl experiment table1 --quick` end to end: every method of one task through the
-distributed system, the table, its JSON and Fig. 4; run again, it skips what is done."""
+"""The paper's experiments end to end at tiny budgets: `cbl experiment table1 --quick`
+(every method of one task through the distributed system, the table, its JSON and Fig. 4;
+run again, it skips what is done) and `cbl experiment exploration`."""
 import json
 import time
 
@@ -54,3 +55,23 @@ def test_table1_bad_input(tmp_path):
         rc, _, err = run_cli("experiment", "table1", "--out", str(tmp_path / "x"), *args)
         assert_one_line_error(rc, err)
         assert words in err, err
+
+
+def test_exploration_sweep_tiny(tmp_path):
+    out = tmp_path / "x"
+    args = ("experiment", "exploration", "--out", str(out), "--scales", "0.1,1", "--methods", "sac-gmm-hap",
+            "--episodes", "3", "--eval-episodes", "1", "--json")
+    rc, stdout, err = run_cli(*args, timeout=600)
+    assert rc == 0, err
+    res = json.loads(stdout)
+    assert [(r["method"], r["sigma"]) for r in res["runs"]] == [("sac-gmm-hap", 0.1), ("sac-gmm-hap", 1.0)]
+    for r in res["runs"]:
+        assert r["episodes"] == 3
+        for k in ("train_success", "train_collisions", "train_violations", "eval_success"):
+            assert 0.0 <= r[k] <= 1.0
+    # The wide scale holds its spread: a higher entropy target than the default's.
+    assert res["runs"][1]["target_entropy"] > res["runs"][0]["target_entropy"]
+    assert (out / "exploration.png").read_bytes()[:8] == PNG_SIGNATURE
+    assert json.loads((out / "exploration.json").read_text())["runs"] == res["runs"]
+    rc, _, err = run_cli("experiment", "exploration", "--out", str(out), "--methods", "gmm")
+    assert_one_line_error(rc, err)
