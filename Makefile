@@ -9,7 +9,7 @@ DEMOS   ?= demos
 NUM     ?= 30
 TRAIN_SECONDS ?= 240
 
-.PHONY: setup demo test test-fast bench roadmaps clean
+.PHONY: setup demo test test-fast test-experiments bench roadmaps clean
 
 setup: $(STAMP)
 
@@ -32,8 +32,14 @@ demo: setup
 	$(CBL) eval --task CBL-CubePushDifficult-v0 --method gmm --episodes 20 --seed 0
 	@echo "pictures in $(OUT)/, demonstrations in $(DEMOS)/, training run in $(OUT)/train-difficult-sac-gmm-hap/"
 
+# Everything but the paper's experiments end to end (under 10 minutes on 2 cores).
 test: setup
-	OMP_NUM_THREADS=1 $(PY) -m pytest tests
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not experiment"
+
+# `cbl experiment table1 --quick` and the exploration sweep at tiny budgets (about 4
+# minutes): every method through the distributed system; CI runs them after make test.
+test-experiments: setup
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m experiment
 
 # The quick loop while editing (under a minute): SAC, replay, checkpoints, wire protocol,
 # the learner over Zenoh, UR5 kinematics and collision model; no simulator, no training.

@@ -16,6 +16,7 @@ TASK = "CBL-CubePushSimple-v0"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.experiment
 def test_table1_quick_end_to_end_and_resumable(tmp_path):
     out = tmp_path / "t1"
     rc, stdout, err = run_cli("experiment", "table1", "--out", str(out), "--task", TASK, "--quick", "--json",
@@ -57,6 +58,7 @@ def test_table1_bad_input(tmp_path):
         assert words in err, err
 
 
+@pytest.mark.experiment
 def test_exploration_sweep_tiny(tmp_path):
     out = tmp_path / "x"
     args = ("experiment", "exploration", "--out", str(out), "--scales", "0.1,1", "--methods", "sac-gmm-hap",
