@@ -50,7 +50,8 @@ def test_transitions_arrive_and_weights_rise(run):
     out, res = run
     rows = rows_of(out)
     assert list(rows[0]) == METRICS
-    assert res["transitions"] > 100 and res["episodes"] > 30 and res["actors_seen"] == 2
+    # Floors a starved machine still clears (on an idle one: about 200 and 70).
+    assert res["transitions"] > 30 and res["episodes"] > 10 and res["actors_seen"] == 2
     assert res["updates"] > 0 and res["weights_version"] >= 2
     assert res["rejected_messages"] == 0 and res["actor_restarts"] == 0
     versions = [int(r["weights_version"]) for r in rows]
@@ -107,9 +108,12 @@ def test_faults_in_a_running_system(tmp_path):
     restarted, every bad message is counted, and the learner trains on throughout."""
     port = free_port()
     out = {}
+    # Updates from 64 transitions on, as in `run`: the learner must be training before the
+    # faults, however loaded the machine (the default waits for 400 transitions).
+    cfg = replace(sac_config("sac-gmm"), learning_starts=64, batch_size=64)
     t = threading.Thread(target=lambda: out.update(res=train_distributed(
         TASK, "sac-gmm", 2, tmp_path, budget_seconds=60, listen=f"tcp/127.0.0.1:{port}", progress=False,
-        report_every=1.0)))
+        report_every=1.0, sac_config=cfg)))
     t.start()
     deadline = time.time() + 40
     while time.time() < deadline and not (rows_of(tmp_path) and int(rows_of(tmp_path)[-1]["episodes"]) >= 10):
