@@ -261,12 +261,12 @@ def build_parser() -> argparse.ArgumentParser:
     bs.set_defaults(func=cmd_experiment_bootstrap)
     t1 = ex_sub.add_parser(
         "table1", help="the paper's Table I and Fig. 4: every method on every task, several seeds",
-        description="Trains gmm's four learning rivals (sac, sac-gmm, sac-gmm-baseline-poses, sac-gmm-hap) "
+        description="Trains the four learning methods (sac, sac-gmm, sac-gmm-baseline-poses, sac-gmm-hap) "
         "through the distributed system with the same episode budget per task, --seeds seeds each, "
         "evaluates every run and the GMM on the same held-out ICs, and writes OUT/table1.md, "
         "OUT/table1.json and OUT/fig4.png. Finished runs are kept and skipped when run again, so the "
-        "table can be built one task at a time. Full settings: 3 seeds x 1000 episodes, 50 ICs; about "
-        "7 minutes per run on 2 cores.")
+        "table can be built one task at a time. Full settings: 3 seeds x 1000 episodes, 50 ICs; 5 to 8 "
+        "minutes per run on 2 idle cores.")
     t1.add_argument("--out", required=True, help="output directory (runs/ and the table)")
     t1.add_argument("--task", type=_task, default=None, help="one task only (default: all three)")
     t1.add_argument("--quick", action="store_true",
