@@ -13,8 +13,9 @@ import sys
 from cbl_core.errors import CBLError
 from cbl_core.names import MAX_SEED, METHODS, TASK_IDS as TASKS
 
+from .experiment_commands import cmd_experiment_bootstrap, cmd_experiment_exploration, cmd_experiment_table1
 from .roles import cmd_actors, cmd_learner, cmd_router, cmd_status
-from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_experiment_bootstrap, cmd_experiment_exploration, cmd_experiment_table1, cmd_refine, cmd_hap_build,
+from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_refine, cmd_hap_build,
                        cmd_hap_audit, cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
                        cmd_ur5_fk, cmd_ur5_ik, cmd_ur5_urdf)
 
