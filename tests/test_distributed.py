@@ -110,10 +110,12 @@ def test_faults_in_a_running_system(tmp_path):
     port = free_port()
     out = {}
     # Updates from 64 transitions on, as in `run`: the learner must be training before the
-    # faults, however loaded the machine (the default waits for 400 transitions).
+    # faults, however loaded the machine (the default waits for 400 transitions). 90 s: on a
+    # starved host the faults come up to 40 s in, and the stopped actor's lease must lapse
+    # and its replacement start before the budget ends.
     cfg = replace(sac_config("sac-gmm"), learning_starts=64, batch_size=64)
     t = threading.Thread(target=lambda: out.update(res=train_distributed(
-        TASK, "sac-gmm", 2, tmp_path, budget_seconds=60, listen=f"tcp/127.0.0.1:{port}", progress=False,
+        TASK, "sac-gmm", 2, tmp_path, budget_seconds=90, listen=f"tcp/127.0.0.1:{port}", progress=False,
         report_every=1.0, sac_config=cfg)))
     t.start()
     deadline = time.time() + 40
