@@ -1,4 +1,4 @@
-"""The `cbl experiment ...` commands: the studies that make the paper's figures
+"""The `cbl experiment ...` parsers and commands: the studies that make the paper's figures
 (cbl/experiments.py, cbl/table1.py, cbl/exploration.py), wired to the CLI."""
 from __future__ import annotations
 
@@ -7,6 +7,65 @@ from pathlib import Path
 from cbl_core.errors import CBLError
 
 from .commands import _print, committed_policy
+
+
+def add_experiment_parsers(sub, t) -> None:
+    """`t`: the CLI's argument types and task list (cbl.cli), as attributes."""
+    _task, _positive_int, _seed, _float_list, TASKS = t._task, t._positive_int, t._seed, t._float_list, t.TASKS
+    ex = sub.add_parser("experiment", help="studies that make the paper's figures")
+    ex_sub = ex.add_subparsers(dest="experiment", required=True)
+    bs = ex_sub.add_parser("bootstrap", help="few-shot refinement from pi-hat vs from the GMM on new ICs",
+                           description="On --ics random new ICs and on up to --ics new ICs where pi-hat fails "
+                           "zero-shot: pi-hat zero-shot, refinement from pi-hat for up to --short episodes, and "
+                           "refinement from an untrained policy (the GMM) for up to --short and --long. Writes "
+                           "OUT/bootstrap.json and OUT/bootstrap.png.")
+    bs.add_argument("--task", type=_task, required=True, help=" | ".join(TASKS))
+    bs.add_argument("--checkpoint", default=None,
+                    help="pi-hat (default: the committed results/policies/<task>-sac-gmm-hap.pt)")
+    bs.add_argument("--out", required=True, help="output directory")
+    bs.add_argument("--ics", type=_positive_int, default=20, help="ICs per set (default 20)")
+    bs.add_argument("--short", type=_positive_int, default=5, help="few-shot budget (default 5 episodes)")
+    bs.add_argument("--long", type=_positive_int, default=50, help="long budget from the GMM (default 50)")
+    bs.add_argument("--search", type=_positive_int, default=200,
+                    help="ICs searched for ones where pi-hat fails (default 200)")
+    bs.add_argument("--json", action="store_true")
+    bs.set_defaults(func=cmd_experiment_bootstrap)
+    t1 = ex_sub.add_parser(
+        "table1", help="the paper's Table I and Fig. 4: every method on every task, several seeds",
+        description="Trains the four learning methods (sac, sac-gmm, sac-gmm-baseline-poses, sac-gmm-hap) "
+        "through the distributed system with the same episode budget per task, --seeds seeds each, "
+        "evaluates every run and the GMM on the same held-out ICs, and writes OUT/table1.md, "
+        "OUT/table1.json and OUT/fig4.png. Finished runs are kept and skipped when run again, so the "
+        "table can be built one task at a time. Full settings: 3 seeds x 1000 episodes, 50 ICs; 5 to 8 "
+        "minutes per run on 2 idle cores.")
+    t1.add_argument("--out", required=True, help="output directory (runs/ and the table)")
+    t1.add_argument("--task", type=_task, default=None, help="one task only (default: all three)")
+    t1.add_argument("--quick", action="store_true",
+                    help="the same pipeline at a tiny budget (1 seed, 4 episodes, 2 ICs): a smoke test")
+    t1.add_argument("--seeds", type=_positive_int, default=None, help="training seeds per method (default 3)")
+    t1.add_argument("--episodes", type=_positive_int, default=None, help="training episodes per run (default 1000)")
+    t1.add_argument("--eval-episodes", type=_positive_int, default=None, help="held-out ICs per run (default 50)")
+    t1.add_argument("--eval-seed", type=_seed, default=99, help="seed of the held-out ICs (default 99)")
+    t1.add_argument("--actors", type=_positive_int, default=2, help="actor processes per run (default 2)")
+    t1.add_argument("--json", action="store_true")
+    t1.set_defaults(func=cmd_experiment_table1)
+    xp = ex_sub.add_parser(
+        "exploration", help="does the constraint matter? the SAC-GMM methods at wider and wider exploration",
+        description="For each exploration scale (the actor's initial std, held by a matching entropy "
+        "target), trains sac-gmm, sac-gmm-baseline-poses and sac-gmm-hap on one task in one process each, "
+        "and reports training success and collisions and the final weights' evaluation success. Writes "
+        "OUT/exploration.json and OUT/exploration.png; finished runs are kept and skipped.")
+    xp.add_argument("--task", type=_task, default="CBL-CubePushDifficult-v0", help=" | ".join(TASKS))
+    xp.add_argument("--out", required=True, help="output directory")
+    xp.add_argument("--scales", type=_float_list, default=[0.1, 0.3, 1.0],
+                    help="comma-separated stds (default 0.1,0.3,1.0: the default up to the widest)")
+    xp.add_argument("--methods", default="sac-gmm,sac-gmm-baseline-poses,sac-gmm-hap",
+                    help="comma-separated, of the three SAC-GMM methods (default all)")
+    xp.add_argument("--episodes", type=_positive_int, default=1000, help="training episodes per run")
+    xp.add_argument("--seeds", type=_positive_int, default=1, help="training seeds per point (default 1)")
+    xp.add_argument("--eval-episodes", type=_positive_int, default=50, help="held-out ICs per run (default 50)")
+    xp.add_argument("--json", action="store_true")
+    xp.set_defaults(func=cmd_experiment_exploration)
 
 
 def cmd_experiment_bootstrap(args) -> int:
