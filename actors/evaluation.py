@@ -87,4 +87,5 @@ def _evaluate_on(env, act, task: str, method: str, episodes: int, seed: int, pro
             "success_rate": float(np.mean([r["success"] for r in results])),
             "collision_rate": float(np.mean([r["collision"] for r in results])),
             "violation_rate": float(np.mean([r["violation"] for r in results])),
-            "mean_return": float(np.mean([r["return"] for r in results]))}
+            "mean_return": float(np.mean([r["return"] for r in results])),
+            "success_by_ic": [bool(r["success"]) for r in results]}

@@ -10,9 +10,12 @@ seed. Beside them: the hand-written refinement (`actors/reference_refinement.py`
 reference row, not learned.
 
 Resumable: each finished run leaves DIR/runs/<task>/<method>/seed-<s>/eval.json and is
-skipped next time; an unfinished one is started again from scratch. DIR gets
+skipped next time; an unfinished one is started again from scratch. A task not asked for
+this time stays in the table where all its runs finished before. DIR gets
 - table1.md: the paper's layout, our mean (min) over seeds beside the paper's figure;
-- table1.json: every number, seed, budget, wall time and the git commit;
+- table1.json: every number, seed, budget, wall time, per-IC outcome, learning curve and
+  the git commit;
+- policies/<task>-<method>.pt: the policy of each row's median seed (`policy_seed`);
 - fig4.png: validation success against training episodes, a panel per task, a line per
   method (mean over seeds, the band from the worst to the best seed).
 """
@@ -67,11 +70,13 @@ def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, e
     from .launcher import train_distributed
 
     done = run_dir / "eval.json"
-    if done.is_file():
-        try:
-            return json.loads(done.read_text())
-        except ValueError:
-            pass  # a damaged record: run it again
+    record = _finished(done)  # a damaged record is run again
+    if record is not None:
+        budget = (record.get("budget_episodes"), record.get("eval_episodes"))
+        if budget != (settings["episodes"], settings["eval_episodes"]):
+            raise CBLError(f"{run_dir} was run with {budget[0]} episodes and {budget[1]} held-out ICs, not "
+                           f"{settings['episodes']} and {settings['eval_episodes']}: use another --out")
+        return record
     if run_dir.exists():
         shutil.rmtree(run_dir)  # an unfinished run of ours: start it again
     run_dir.mkdir(parents=True)
@@ -88,17 +93,93 @@ def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, e
               "success_final": final["success_rate"], "collision_rate": best["collision_rate"],
               "violation_rate": best["violation_rate"], "train_seconds": round(train_s, 1),
               "episodes": summary.get("episodes", 0), "updates": summary.get("updates", 0),
+              "budget_episodes": settings["episodes"], "eval_episodes": settings["eval_episodes"],
+              "success_by_ic": best["success_by_ic"], "curve": _curve(run_dir) if ckpt else None,
               "run_dir": str(run_dir)}
     atomic_write_text(done, json.dumps(record, indent=1))
     return record
 
 
+def _curve(run_dir: Path) -> dict:
+    """The run's training and validation success against episodes, kept in its record so
+    that Fig. 4 can be drawn again from table1.json alone."""
+    from learner.metrics import read_metrics
+
+    rows = read_metrics(run_dir)
+    return {"episodes": [r["episodes"] for r in rows], "success_rate": [r["success_rate"] for r in rows],
+            "validation_success": [r["validation_success"] for r in rows]}
+
+
+def _finished(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _median_run(runs: list) -> dict:
+    """The run whose held-out success is the median of its seeds (the lower one of two):
+    the policy that represents the row, neither its best seed nor its worst."""
+    order = sorted(runs, key=lambda r: (r["success"], r["seed"]))
+    return order[(len(order) - 1) // 2]
+
+
+def _summary(runs: list) -> dict:
+    ok = [r["success"] for r in runs]
+    return {"runs": runs, "mean": float(np.mean(ok)), "min": float(np.min(ok)),
+            "mean_final": float(np.mean([r["success_final"] for r in runs])),
+            "train_seconds": [r["train_seconds"] for r in runs], "policy_seed": _median_run(runs)["seed"]}
+
+
+def _seeds(method: str, settings: dict) -> range:
+    return range(settings["seeds"]) if method in LEARNING else range(1)
+
+
+def _task_row(task: str, settings: dict, out_dir: Path, eval_seed: int, actors: int, progress: bool) -> dict:
+    """Train and evaluate what is not finished of one task; copy each method's median-seed
+    policy to OUT/policies/<task>-<method>.pt."""
+    from actors.evaluation import evaluate_reference
+
+    say = print if progress else (lambda *a, **k: None)
+    rows = {}
+    for method in METHODS:
+        runs = []
+        for seed in _seeds(method, settings):
+            say(f"[table1] {task} {method} seed {seed} ...", flush=True)
+            run_dir = out_dir / "runs" / task / method / f"seed-{seed}"
+            runs.append(_run_one(task, method, seed, run_dir, settings, eval_seed, actors, progress))
+        rows[method] = _summary(runs)
+        if method in LEARNING:
+            src = out_dir / "runs" / task / method / f"seed-{rows[method]['policy_seed']}" / "policy.pt"
+            dst = out_dir / "policies" / f"{task}-{method}.pt"
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            with atomic_path(dst) as tmp:
+                shutil.copyfile(src, tmp)
+    ref_file = out_dir / "runs" / task / "hand-written.json"
+    ref = _finished(ref_file)
+    if ref is None:
+        ref = evaluate_reference(task, settings["eval_episodes"], eval_seed)
+        atomic_write_text(ref_file, json.dumps(ref, indent=1))
+    return {"methods": rows, "hand_written": ref["success_rate"]}
+
+
+def _finished_row(task: str, settings: dict, out_dir: Path) -> dict | None:
+    """The row of a task whose every run (and the reference) finished earlier, else None."""
+    rows = {}
+    for method in METHODS:
+        runs = [_finished(out_dir / "runs" / task / method / f"seed-{s}" / "eval.json")
+                for s in _seeds(method, settings)]
+        if None in runs:
+            return None
+        rows[method] = _summary(runs)
+    ref = _finished(out_dir / "runs" / task / "hand-written.json")
+    return None if ref is None else {"methods": rows, "hand_written": ref["success_rate"]}
+
+
 def table1(out_dir, task: str | None = None, quick: bool = False, seeds: int | None = None,
            episodes: int | None = None, eval_episodes: int | None = None, eval_seed: int = 99,
            actors: int = 2, progress: bool = True) -> dict:
-    from actors.evaluation import evaluate_reference
-
-    tasks = [check_task(task)] if task else list(TASK_IDS)
+    chosen = [check_task(task)] if task else list(TASK_IDS)
     settings = dict(QUICK if quick else FULL)
     for name, v in (("seeds", seeds), ("episodes", episodes), ("eval_episodes", eval_episodes)):
         if v is not None:
@@ -106,28 +187,13 @@ def table1(out_dir, task: str | None = None, quick: bool = False, seeds: int | N
                 raise CBLError(f"--{name.replace('_', '-')} must be at least 1, got {v}")
             settings[name] = v
     out_dir = Path(out_dir)
-    say = print if progress else (lambda *a, **k: None)
     res = {"tasks": {}, "settings": settings, "eval_seed": eval_seed, "actors": actors, "quick": quick,
            "git_commit": git_commit(), "paper": PAPER}
-    for t in tasks:
-        rows = {}
-        for method in METHODS:
-            runs = []
-            for seed in (range(settings["seeds"]) if method in LEARNING else [0]):
-                run_dir = out_dir / "runs" / t / method / f"seed-{seed}"
-                say(f"[table1] {t} {method} seed {seed} ...", flush=True)
-                runs.append(_run_one(t, method, seed, run_dir, settings, eval_seed, actors, progress))
-            ok = [r["success"] for r in runs]
-            rows[method] = {"runs": runs, "mean": float(np.mean(ok)), "min": float(np.min(ok)),
-                            "mean_final": float(np.mean([r["success_final"] for r in runs])),
-                            "train_seconds": [r["train_seconds"] for r in runs]}
-        ref_file = out_dir / "runs" / t / "hand-written.json"
-        if ref_file.is_file():
-            ref = json.loads(ref_file.read_text())
-        else:
-            ref = evaluate_reference(t, settings["eval_episodes"], eval_seed)
-            atomic_write_text(ref_file, json.dumps(ref, indent=1))
-        res["tasks"][t] = {"methods": rows, "hand_written": ref["success_rate"]}
+    for t in TASK_IDS:
+        row = (_task_row(t, settings, out_dir, eval_seed, actors, progress) if t in chosen
+               else _finished_row(t, settings, out_dir))  # a task not chosen joins where it is done
+        if row is not None:
+            res["tasks"][t] = row
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out_dir / "table1.json", json.dumps(res, indent=1))
     atomic_write_text(out_dir / "table1.md", table_markdown(res))
@@ -168,20 +234,18 @@ def plot_fig4(res: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from learner.metrics import read_metrics
-
     tasks = list(res["tasks"])
     fig, axes = plt.subplots(1, len(tasks), figsize=(5.2 * len(tasks), 3.9), dpi=110, squeeze=False)
     for ax, t in zip(axes[0], tasks):
         for i, method in enumerate(LEARNING):
             curves, key = [], "validation_success"
-            runs = [read_metrics(r["run_dir"]) for r in res["tasks"][t]["methods"][method]["runs"]]
-            if not any(x["validation_success"] is not None for rows in runs for x in rows):
+            runs = [r["curve"] for r in res["tasks"][t]["methods"][method]["runs"]]
+            if not any(v is not None for c in runs for v in c["validation_success"]):
                 key = "success_rate"  # a run too short to validate (--quick): training success
-            for rows in runs:
-                rows = [x for x in rows if x[key] is not None]
-                if rows:
-                    curves.append(([x["episodes"] for x in rows], [x[key] for x in rows]))
+            for c in runs:
+                pts = [(e, v) for e, v in zip(c["episodes"], c[key]) if v is not None]
+                if pts:
+                    curves.append(tuple(map(list, zip(*pts))))
             if not curves:
                 continue
             grid = np.linspace(0, max(c[0][-1] for c in curves), 50)

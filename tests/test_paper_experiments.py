@@ -33,6 +33,9 @@ def test_table1_quick_end_to_end_and_resumable(tmp_path):
         if method in LEARNING:  # trained through the learner, for the quick budget
             assert runs[0]["episodes"] >= full["settings"]["episodes"] and runs[0]["train_seconds"] > 0
             assert (out / "runs" / TASK / method / "seed-0" / "policy.pt").is_file()
+            assert (out / "policies" / f"{TASK}-{method}.pt").is_file()  # the median seed's
+            assert row["methods"][method]["policy_seed"] == 0 and runs[0]["curve"]["episodes"]
+        assert len(runs[0]["success_by_ic"]) == full["settings"]["eval_episodes"]
     assert 0.0 <= row["hand_written"] <= 1.0
     md = (out / "table1.md").read_text()
     assert "SAC-GMM-HAP" in md and "plain SAC" in md and "not learned" in md
@@ -48,6 +51,12 @@ def test_table1_quick_end_to_end_and_resumable(tmp_path):
     assert {p: p.stat().st_mtime_ns for p in (out / "runs").rglob("eval.json")} == marks
     assert json.loads(stdout)["tasks"] == res["tasks"]
     assert time.perf_counter() - t0 < 120
+
+    # Another budget in the same folder would mix runs of two budgets in one table.
+    rc, _, err = run_cli("experiment", "table1", "--out", str(out), "--task", TASK, "--quick",
+                         "--episodes", "6", timeout=300)
+    assert_one_line_error(rc, err)
+    assert "use another --out" in err, err
 
 
 def test_table1_bad_input(tmp_path):

@@ -17,7 +17,8 @@ from learner.checkpoint import load_checkpoint
 pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
 
 TASK = "CBL-CubePushSimple-v0"
-EVAL_KEYS = {"task", "method", "episodes", "success_rate", "collision_rate", "violation_rate", "mean_return"}
+EVAL_KEYS = {"task", "method", "episodes", "success_rate", "collision_rate", "violation_rate", "mean_return",
+             "success_by_ic"}
 
 
 @pytest.fixture(autouse=True)
