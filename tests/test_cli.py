@@ -103,7 +103,8 @@ def test_help_on_every_subcommand():
     for args in (["--help"], ["ur5", "--help"], ["ur5", "fk", "--help"], ["ur5", "ik", "--help"],
                  ["demos", "--help"], ["render", "--help"], ["replay", "--help"],
                  ["bench", "--help"], ["bench", "sim", "--help"], ["learner", "--help"], ["actors", "--help"],
-                 ["router", "--help"], ["status", "--help"], ["train", "--help"]):
+                 ["router", "--help"], ["status", "--help"], ["train", "--help"],
+                 ["aruco", "--help"], ["aruco", "detect", "--help"]):
         with pytest.raises(SystemExit) as e:
             main(args)
         assert e.value.code == 0
