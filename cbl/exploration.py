@@ -26,7 +26,7 @@ from actors.envs import check_task
 from cbl_core.atomic import atomic_path, atomic_write_text
 from cbl_core.errors import CBLError
 
-from .table1 import COLUMN_NAMES, git_commit
+from .table1 import COLUMN_NAMES, finished_run, git_commit
 
 METHODS = ("sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap")
 SCALES = (0.1, 0.3, 1.0)
@@ -45,11 +45,9 @@ def _run_one(task, method, sigma, seed, run_dir: Path, episodes, eval_episodes, 
     from .launcher import train_local
 
     done = run_dir / "eval.json"
-    if done.is_file():
-        try:
-            return json.loads(done.read_text())
-        except ValueError:
-            pass
+    record = finished_run(run_dir, episodes, eval_episodes)
+    if record is not None:
+        return record
     if run_dir.exists():
         shutil.rmtree(run_dir)
     act_dim = base_skill_model(task).theta_dim()
@@ -61,7 +59,7 @@ def _run_one(task, method, sigma, seed, run_dir: Path, episodes, eval_episodes, 
     record = {"task": task, "method": method, "sigma": sigma, "seed": seed, "episodes": s["episodes"],
               "train_success": s["successes"] / n, "train_collisions": s["collisions"] / n,
               "train_violations": s["violations"] / n, "eval_success": ev["success_rate"],
-              "target_entropy": cfg.target_entropy, "train_seconds": round(time.perf_counter() - t0, 1),
+              "target_entropy": cfg.target_entropy, "budget_episodes": episodes, "eval_episodes": eval_episodes, "train_seconds": round(time.perf_counter() - t0, 1),
               "run_dir": str(run_dir)}
     atomic_write_text(done, json.dumps(record, indent=1))
     return record

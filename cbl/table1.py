@@ -70,12 +70,8 @@ def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, e
     from .launcher import train_distributed
 
     done = run_dir / "eval.json"
-    record = _finished(done)  # a damaged record is run again
+    record = finished_run(run_dir, settings["episodes"], settings["eval_episodes"])
     if record is not None:
-        budget = (record.get("budget_episodes"), record.get("eval_episodes"))
-        if budget != (settings["episodes"], settings["eval_episodes"]):
-            raise CBLError(f"{run_dir} was run with {budget[0]} episodes and {budget[1]} held-out ICs, not "
-                           f"{settings['episodes']} and {settings['eval_episodes']}: use another --out")
         return record
     if run_dir.exists():
         shutil.rmtree(run_dir)  # an unfinished run of ours: start it again
@@ -115,6 +111,18 @@ def _finished(path: Path) -> dict | None:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+
+
+def finished_run(run_dir: Path, episodes: int, eval_episodes: int) -> dict | None:
+    """RUN_DIR/eval.json where the run finished (None: none, or a damaged one to run again);
+    a run of another budget is refused, so one table never mixes two budgets."""
+    record = _finished(Path(run_dir) / "eval.json")
+    if record is not None:
+        budget = (record.get("budget_episodes"), record.get("eval_episodes"))
+        if budget != (episodes, eval_episodes):
+            raise CBLError(f"{run_dir} was run with {budget[0]} episodes and {budget[1]} held-out ICs, not "
+                           f"{episodes} and {eval_episodes}: use another --out")
+    return record
 
 
 def _median_run(runs: list) -> dict:
