@@ -11,7 +11,7 @@ import pytest
 
 from bridge import aruco
 from bridge.aruco import (AMBIGUITY_RATIO, MarkerFilter, camera_to_base, detect_markers, load_intrinsics,
-                          load_markers, marker_in_base, pose_matrix, rotation_angle, rpy_matrix, save_intrinsics)
+                          load_markers, marker_in_base, rotation_angle, rpy_matrix, save_intrinsics)
 from bridge.calibration import board_images, calibrate
 from cbl_core.errors import CBLError
 from helpers import assert_one_line_error, run_cli
