@@ -100,8 +100,12 @@ def plot_exploration(res: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     panels = (("train_success", "training success"), ("train_collisions", "training episodes that collided"),
+              ("train_violations", "training episodes ended as violations"),
               ("eval_success", "evaluation success, final weights"))
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8), dpi=110)
+    fig, axes = plt.subplots(1, len(panels), figsize=(18, 3.8), dpi=110)
+    # Markers of falling size, so that methods with equal figures (the baseline and HAP
+    # constraints often are) still show one above the other.
+    styles = [dict(marker="o", ms=10, ls="-"), dict(marker="s", ms=7, ls="--"), dict(marker="^", ms=4, ls=":")]
     for ax, (key, title) in zip(axes, panels):
         for i, method in enumerate(res["methods"]):
             xs, mean, lo, hi = [], [], [], []
@@ -109,7 +113,7 @@ def plot_exploration(res: dict, path: Path) -> None:
                 v = [r[key] for r in res["runs"] if r["method"] == method and r["sigma"] == sigma]
                 if v:
                     xs.append(sigma), mean.append(np.mean(v)), lo.append(min(v)), hi.append(max(v))
-            ax.plot(xs, mean, "o-", color=f"C{i + 1}", label=COLUMN_NAMES[method])
+            ax.plot(xs, mean, color=f"C{i + 1}", label=COLUMN_NAMES[method], **styles[i % len(styles)])
             ax.fill_between(xs, lo, hi, color=f"C{i + 1}", alpha=0.15, lw=0)
         ax.set_xscale("log"), ax.set_xticks(res["scales"], [f"{s:g}" for s in res["scales"]])
         ax.set_xlabel("exploration scale: the actor's std (0.1 = default)"), ax.set_title(title, fontsize=10)
