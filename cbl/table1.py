@@ -213,28 +213,42 @@ def _pct(x) -> str:
     return "—" if x is None else f"{100 * x:.0f}%"
 
 
+def _budget(row: dict):
+    """A row's training episodes per run, from its records (rows built apart may differ)."""
+    runs = [r for c in LEARNING for r in row["methods"][c]["runs"]]
+    return max((r.get("budget_episodes") or r.get("episodes", 0) for r in runs), default=None)
+
+
 def table_markdown(res: dict) -> str:
     s = res["settings"]
     seeds = f"{s['seeds']} training seed" + ("s" if s["seeds"] > 1 else "")
     lines = ["# Table I: success rates in simulation", "",
-             f"Ours: mean (min) over {seeds} of {s['episodes']} episodes each, "
-             f"best validated weights, on the same {s['eval_episodes']} held-out ICs (eval seed "
-             f"{res['eval_seed']}); the paper's figure after the slash (20 ICs). Commit "
-             f"`{res['git_commit'] or 'unknown'}`.", ""]
+             f"Ours: mean (min) over {seeds}, best validated weights (what `cbl eval` uses), on the "
+             f"same {s['eval_episodes']} held-out ICs (eval seed {res['eval_seed']}); the paper's figure "
+             f"after the slash (20 ICs). Commit `{res['git_commit'] or 'unknown'}`.", ""]
     cols = ["gmm", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap", "sac"]
-    lines.append("| Task | " + " | ".join(COLUMN_NAMES[c] for c in cols) + " | hand-written refinement (not learned) |")
-    lines.append("|---" * (len(cols) + 2) + "|")
+    head = " | ".join(COLUMN_NAMES[c] for c in cols)
+    lines.append(f"| Task | training episodes per run | {head} | hand-written refinement (not learned) |")
+    lines.append("|---" * (len(cols) + 3) + "|")
     for t, row in res["tasks"].items():
         cells = []
         for c in cols:
             m = row["methods"][c]
             ours = _pct(m["mean"]) if c == "gmm" else f"{_pct(m['mean'])} ({_pct(m['min'])})"
             cells.append(f"{ours} / {_pct(PAPER[t].get(c))}")
-        lines.append(f"| {ROW_NAMES[t]} | " + " | ".join(cells) + f" | {_pct(row['hand_written'])} |")
+        lines.append(f"| {ROW_NAMES[t]} | {_budget(row)} | " + " | ".join(cells) + f" | {_pct(row['hand_written'])} |")
     lines += ["", "Each cell: ours / the paper's. Plain SAC is not in the paper's table (it \"cannot "
               "produce any meaningful trajectory\", section V-D). The hand-written refinement is a "
-              "reference, not a method: it shows what the delta-theta space holds.", ""]
-    return "\n".join(lines)
+              "reference, not a method: it shows what the delta-theta space holds.", "",
+              "The same runs' final weights (learning, not selection): mean (min) over seeds.", "",
+              "| Task | " + " | ".join(COLUMN_NAMES[c] for c in LEARNING) + " |", "|---" * (len(LEARNING) + 1) + "|"]
+    for t, row in res["tasks"].items():
+        cells = []
+        for c in LEARNING:
+            final = [r["success_final"] for r in row["methods"][c]["runs"]]
+            cells.append(f"{_pct(np.mean(final))} ({_pct(np.min(final))})")
+        lines.append(f"| {ROW_NAMES[t]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def plot_fig4(res: dict, path: Path) -> None:
