@@ -91,7 +91,7 @@ def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, e
               "episodes": summary.get("episodes", 0), "updates": summary.get("updates", 0),
               "budget_episodes": settings["episodes"], "eval_episodes": settings["eval_episodes"],
               "success_by_ic": best["success_by_ic"], "curve": _curve(run_dir) if ckpt else None,
-              "run_dir": str(run_dir)}
+              "git_commit": git_commit(), "run_dir": str(run_dir)}
     atomic_write_text(done, json.dumps(record, indent=1))
     return record
 
@@ -159,16 +159,24 @@ def _task_row(task: str, settings: dict, out_dir: Path, eval_seed: int, actors: 
         rows[method] = _summary(runs)
         if method in LEARNING:
             src = out_dir / "runs" / task / method / f"seed-{rows[method]['policy_seed']}" / "policy.pt"
-            dst = out_dir / "policies" / f"{task}-{method}.pt"
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            with atomic_path(dst) as tmp:
-                shutil.copyfile(src, tmp)
+            _publish_policy(src, out_dir / "policies" / f"{task}-{method}.pt", task, method)
     ref_file = out_dir / "runs" / task / "hand-written.json"
     ref = _finished(ref_file)
     if ref is None:
         ref = evaluate_reference(task, settings["eval_episodes"], eval_seed)
         atomic_write_text(ref_file, json.dumps(ref, indent=1))
     return {"methods": rows, "hand_written": ref["success_rate"]}
+
+
+def _publish_policy(src: Path, dst: Path, task: str, method: str) -> None:
+    """The run's checkpoint without its replay buffer (only a resume needs it): what
+    `cbl eval` and `cbl refine` load, a quarter of the size or less."""
+    from learner.checkpoint import load_checkpoint, save_checkpoint
+
+    data = load_checkpoint(src, task=task, method=method)
+    data.pop("replay", None)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(dst, data)
 
 
 def _finished_row(task: str, settings: dict, out_dir: Path) -> dict | None:
@@ -219,13 +227,20 @@ def _budget(row: dict):
     return max((r.get("budget_episodes") or r.get("episodes", 0) for r in runs), default=None)
 
 
+def _commits(res: dict) -> str:
+    found = sorted({r.get("git_commit") or "unknown" for row in res["tasks"].values()
+                    for m in row["methods"].values() for r in m["runs"]})
+    return ", ".join(f"`{c}`" for c in found)
+
+
 def table_markdown(res: dict) -> str:
     s = res["settings"]
     seeds = f"{s['seeds']} training seed" + ("s" if s["seeds"] > 1 else "")
     lines = ["# Table I: success rates in simulation", "",
              f"Ours: mean (min) over {seeds}, best validated weights (what `cbl eval` uses), on the "
              f"same {s['eval_episodes']} held-out ICs (eval seed {res['eval_seed']}); the paper's figure "
-             f"after the slash (20 ICs). Commit `{res['git_commit'] or 'unknown'}`.", ""]
+             f"after the slash (20 ICs). Runs at commit {_commits(res)}; table at "
+             f"`{res['git_commit'] or 'unknown'}`.", ""]
     cols = ["gmm", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap", "sac"]
     head = " | ".join(COLUMN_NAMES[c] for c in cols)
     lines.append(f"| Task | training episodes per run | {head} | hand-written refinement (not learned) |")

@@ -86,3 +86,28 @@ def test_exploration_sweep_tiny(tmp_path):
     assert json.loads((out / "exploration.json").read_text())["runs"] == res["runs"]
     rc, _, err = run_cli("experiment", "exploration", "--out", str(out), "--methods", "gmm")
     assert_one_line_error(rc, err)
+
+
+def test_cbl_eval_on_a_committed_policy_reproduces_its_table_row():
+    """results/table1.json and results/policies/<task>-<method>.pt: `cbl eval` on the row's
+    committed policy (its median seed) over the first ICs of the table's held-out stream
+    gives what the table recorded for those ICs, within sampling error."""
+    from pathlib import Path
+
+    results = Path(__file__).resolve().parent.parent / "results"
+    table = json.loads((results / "table1.json").read_text())
+    task = "CBL-CubePushDifficult-v0"
+    row = table["tasks"][task]["methods"]["sac-gmm-hap"]
+    record = next(r for r in row["runs"] if r["seed"] == row["policy_seed"])
+    k = 10
+    rc, stdout, err = run_cli("eval", "--task", task, "--method", "sac-gmm-hap", "--checkpoint",
+                              str(results / "policies" / f"{task}-sac-gmm-hap.pt"), "--episodes", str(k),
+                              "--seed", str(table["eval_seed"]), "--json", timeout=600)
+    assert rc == 0, err
+    ours = json.loads(stdout)["success_rate"]
+    recorded = sum(record["success_by_ic"][:k]) / k
+    # The same ICs, a deterministic policy and no observation noise: only the simulator's
+    # floating point could differ; allow one IC either way, and the whole row's mean too.
+    assert abs(ours - recorded) <= 1 / k + 1e-9, (ours, recorded)
+    p = record["success"]
+    assert abs(ours - p) <= 2.6 * max(p * (1 - p), 0.05) ** 0.5 / k ** 0.5 + 1e-9, (ours, p)
