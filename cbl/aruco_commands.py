@@ -108,7 +108,8 @@ def _floats(a) -> list:
 
 
 def cmd_aruco_detect(args) -> int:
-    from bridge.aruco import detect_markers, load_intrinsics, load_markers
+    from bridge.aruco import detect_markers
+    from bridge.aruco_files import load_intrinsics, load_markers
 
     markers = load_markers(args.markers) if args.markers else None
     if args.marker_length is None and markers is None:
@@ -148,7 +149,7 @@ def _image_files(spec: str) -> list:
 
 
 def cmd_aruco_calibrate(args) -> int:
-    from bridge.aruco import save_intrinsics
+    from bridge.aruco_files import save_intrinsics
     from bridge.calibration import calibrate_views, charuco_views
 
     files = _image_files(args.images)

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from bridge import aruco
-from bridge.aruco import (AMBIGUITY_RATIO, MarkerFilter, camera_to_base, detect_markers, load_intrinsics,
-                          load_markers, marker_in_base, rotation_angle, rpy_matrix, save_intrinsics)
+from bridge.aruco import (AMBIGUITY_RATIO, MarkerFilter, camera_to_base, detect_markers, marker_in_base,
+                          rotation_angle, rpy_matrix)
+from bridge.aruco_files import load_intrinsics, load_markers, save_intrinsics
 from bridge.calibration import board_images, calibrate
 from cbl_core.errors import CBLError
 from helpers import assert_one_line_error, run_cli
