@@ -59,7 +59,8 @@ def _run_one(task, method, sigma, seed, run_dir: Path, episodes, eval_episodes, 
     record = {"task": task, "method": method, "sigma": sigma, "seed": seed, "episodes": s["episodes"],
               "train_success": s["successes"] / n, "train_collisions": s["collisions"] / n,
               "train_violations": s["violations"] / n, "eval_success": ev["success_rate"],
-              "target_entropy": cfg.target_entropy, "budget_episodes": episodes, "eval_episodes": eval_episodes, "train_seconds": round(time.perf_counter() - t0, 1),
+              "target_entropy": cfg.target_entropy, "budget_episodes": episodes, "eval_episodes": eval_episodes,
+              "train_seconds": round(time.perf_counter() - t0, 1),
               "run_dir": str(run_dir)}
     atomic_write_text(done, json.dumps(record, indent=1))
     return record
