@@ -40,6 +40,7 @@ from typing import Callable
 import gymnasium as gym
 import numpy as np
 
+from cbl_core import ur5_kinematics as kin
 from cbl_core.refinement import DeltaThetaConfig, ThetaRefinement
 from cbl_core.skill_model import SkillModel
 
@@ -63,6 +64,11 @@ class EpisodeConfig:
     # theta (each entry over its bound), both times 0.1 to sit on the metre scale of x_o and
     # x_g. Without them the value of s depends on what s does not show.
     progress_obs: bool = False
+    # Control steps over which a batch eases from the skill before this decision's delta
+    # theta to the skill after it (smoothstep in position and rotation); 0: the new skill
+    # from the batch's first step. A real arm cannot jump where delta theta moves the
+    # trajectory: the hardware bridge's mirror refines with the eased batches it executes.
+    junction_steps: int = 0
     delta: DeltaThetaConfig = None
 
     def __post_init__(self):
@@ -74,6 +80,8 @@ class EpisodeConfig:
             raise ValueError(f"reward must be 'shaped' or 'sparse', got {self.reward!r}")
         if self.batch_steps < 1 or self.batches < 1:
             raise ValueError("batch_steps and batches must be at least 1")
+        if not 0 <= self.junction_steps <= self.batch_steps:
+            raise ValueError(f"junction_steps must be in [0, batch_steps], got {self.junction_steps}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -149,6 +157,23 @@ class SkillRefinementEnv(gym.Env):
         return self.model.to_poses(self.model.regress(ph, self.refinement.theta if theta is None else theta))
 
     # ------------------------------------------------------------------ gym API
+    def junction_poses(self, batch: int, theta: np.ndarray, theta_before: np.ndarray) -> np.ndarray:
+        """The batch's poses under theta, eased over `junction_steps` from those under
+        theta_before (where the arm is heading when the decision comes)."""
+        new = self.batch_poses(batch, theta)
+        j = min(self.config.junction_steps, len(new))
+        if j == 0:
+            return new
+        old = self.batch_poses(batch, theta_before)[:j]
+        t = np.arange(1, j + 1) / j
+        w = t * t * (3.0 - 2.0 * t)
+        R_old, R_new = kin.axis_angle_to_matrix(old[:, 3:]), kin.axis_angle_to_matrix(new[:j, 3:])
+        rel = kin.matrix_to_axis_angle(np.swapaxes(R_old, -1, -2) @ R_new)
+        R = R_old @ kin.axis_angle_to_matrix(rel * w[:, None])
+        new[:j, :3] = old[:, :3] + w[:, None] * (new[:j, :3] - old[:, :3])
+        new[:j, 3:] = kin.matrix_to_axis_angle(R)
+        return new
+
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         if seed is not None:
@@ -173,8 +198,9 @@ class SkillRefinementEnv(gym.Env):
 
     def step(self, action):
         cfg = self.config
+        theta_before = self.refinement.theta.copy()
         self.refinement.apply(action)
-        poses = self.batch_poses(self.batch)
+        poses = self.junction_poses(self.batch, self.refinement.theta, theta_before)
         info = {"success": False, "collision": False, "violation": False, "batch": self.batch,
                 "steps": 0}
         # The constraint is asked about every pose before the batch runs (paper section

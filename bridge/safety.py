@@ -5,7 +5,8 @@ that is outside the box, too fast, without an IK solution within the joint limit
 outside the HAP envelope; its watchdog stops the robot when the markers go stale or the
 servo loop misses a deadline; a protective stop pauses it, too many abort (`BridgeAbort`).
 The limits and the run log are in `bridge.safety_limits`, the operator's abort key in
-`bridge.operator_key`. Times passed in (`now`) are time.monotonic() seconds.
+`bridge.operator_key`. Times passed in (`now`) are seconds of the monitor's clock:
+time.monotonic() on hardware, the twin's simulated time on the twin (`clock`).
 """
 from __future__ import annotations
 
@@ -30,6 +31,10 @@ __all__ = ["BridgeAbort", "OperatorKey", "RunLog", "SafetyLimits", "SafetyMonito
 
 log = logging.getLogger(__name__)
 
+# m/s: a step slower than this has not set the tool moving; a robot settling on its last
+# target still creeps (the twin: 0.013 m/s three periods after its last command).
+REST_SPEED = 0.025
+
 
 class SafetyMonitor:
     """See the module docstring. `envelope` is the HAP constraint (its `passes`) or any
@@ -39,8 +44,8 @@ class SafetyMonitor:
     Lock order is always monitor, then backend; the backend calls back (`on_event`) from
     its servo thread holding no lock, so a stop from there is immediate."""
 
-    def __init__(self, limits: SafetyLimits, backend, log_path, envelope=None, ik=None):
-        self.limits, self.backend, self.envelope = limits, backend, envelope
+    def __init__(self, limits: SafetyLimits, backend, log_path, envelope=None, ik=None, clock=time.monotonic):
+        self.limits, self.backend, self.envelope, self.clock = limits, backend, envelope, clock
         self._ik = ik or functools.partial(kin.ik_within_limits, lower=np.array(limits.joint_lower),
                                            upper=np.array(limits.joint_upper))
         self.log = RunLog(log_path)
@@ -67,6 +72,12 @@ class SafetyMonitor:
     def _refusal(self):
         return (f"aborted: {self.aborted}" if self.aborted else
                 f"paused: {self._paused}" if self._paused else self._hold)
+
+    @property
+    def holding(self):
+        """Why commands are refused before any check (an abort, a pause, a hold), else None."""
+        with self._lock:
+            return self._refusal()
 
     def _raise_if_fatal(self) -> None:
         if self._fatal:
@@ -100,7 +111,7 @@ class SafetyMonitor:
         with self._lock:
             if self.aborted:
                 return
-            now, window = time.monotonic(), self.limits.protective_stop_window
+            now, window = self.clock(), self.limits.protective_stop_window
             most = self.limits.max_protective_stops
             count = int(getattr(b, "protective_stops", 0))
             new, self._seen_pstops = count - self._seen_pstops, count
@@ -207,10 +218,12 @@ class SafetyMonitor:
         joints, at rest. The servo loop and the controller's lookahead lag behind the
         commands, so measuring from the TCP mid-motion would refuse any move at full speed."""
         L, last = self.limits, self._last
-        if last is not None and time.monotonic() - last[3] <= 2 * dt:
+        if last is not None and self.clock() - last[3] <= 2 * dt:
             ref, ref_v, q_ref = last[:3]
         else:
             ref, ref_v, q_ref = self.backend.tcp_pose(), None, self.backend.joint_positions()
+        if ref_v is not None and float(np.linalg.norm(ref_v)) <= REST_SPEED:
+            ref_v = None  # commanded to creep: still at rest, as check_batch saw it
         with np.errstate(all="ignore"):
             seq = np.vstack([np.asarray(ref, float)[None], P])
             dpos, drot = kin.pose_distance(seq[:-1], seq[1:])
@@ -218,7 +231,10 @@ class SafetyMonitor:
             V_before = np.vstack([np.zeros(3) if ref_v is None else ref_v, V[:-1]])
             acc = np.linalg.norm(V - V_before, axis=1) / dt
             if ref_v is None:
-                acc[0] = 0.0  # from rest only the speed binds, as in diffusion_policy's servo loop
+                # From rest only the speed binds, as in diffusion_policy's servo loop, up to
+                # the first step that moves: a batch may begin where the tool already stands.
+                moving = np.flatnonzero(dpos / dt > REST_SPEED)
+                acc[:(int(moving[0]) if moving.size else len(acc) - 1) + 1] = 0.0
             lo, hi, pos = np.array(L.workspace_min), np.array(L.workspace_max), P[:, :3]
 
             def box(i):
@@ -314,7 +330,7 @@ class SafetyMonitor:
                 except CBLError as e:
                     reason = f"the robot refused: {e}"
             if reason is None:
-                self._last = (pose.copy(), V[0], qs[0], time.monotonic())
+                self._last = (pose.copy(), V[0], qs[0], self.clock())
                 self.log.write("command", pose)
             else:
                 self.log.write("refused", pose, reason)

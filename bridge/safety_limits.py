@@ -141,6 +141,7 @@ class RunLog:
 
     def __init__(self, path):
         self.path, self._lock = Path(path), threading.Lock()
+        self.counts = {}  # lines written, by kind
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "a", encoding="utf-8")
@@ -152,6 +153,7 @@ class RunLog:
             pose = [float(x) if math.isfinite(x) else None for x in np.ravel(pose).astype(float)]
         line = json.dumps({"time": time.time(), "kind": kind, "pose": pose, "reason": reason, **extra})
         with self._lock:
+            self.counts[kind] = self.counts.get(kind, 0) + 1
             if not self._file.closed:
                 self._file.write(line + "\n")
                 self._file.flush()

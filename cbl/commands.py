@@ -176,7 +176,7 @@ def cmd_eval(args) -> int:
 
 
 def cmd_refine(args) -> int:
-    from .few_shot import refine
+    from bridge.few_shot import refine
 
     res = refine(args.task, args.checkpoint, args.ic_seed, args.episodes, method=args.method, seed=args.seed)
     marks = "".join("+" if ok else "-" for ok in res["success_by_episode"])

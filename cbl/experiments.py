@@ -20,7 +20,7 @@ from cbl_core.atomic import atomic_path, atomic_write_text
 from cbl_core.errors import CBLError
 from cbl_core.names import BOOTSTRAP_RANDOM_ICS, BOOTSTRAP_SEARCH_ICS
 
-from .few_shot import FewShotRefiner
+from bridge.few_shot import FewShotRefiner
 
 
 def _curve(results: list, episodes: int) -> list:

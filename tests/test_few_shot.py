@@ -12,7 +12,7 @@ from actors.episode_rollout import run_episode
 from actors.methods import make_method_env
 from actors.skill_episode import default_config
 from actors.skills import base_skill_model
-from cbl.few_shot import FewShotConfig, refine
+from bridge.few_shot import FewShotConfig, refine
 from cbl_core.errors import CBLError
 from helpers import assert_one_line_error, run_cli
 

@@ -154,7 +154,13 @@ class CBLTaskEnv(BaseEnv):
             n = self.robot_start_noise
             qpos = rest + self._uniform(env_idx, [-n] * 6, [n] * 6)
         self.agent.reset(qpos)
-        self.agent.robot.set_pose(sapien.Pose())
+        # `robot_base` (x, y, z): where the robot's base stands in the scene, the origin unless
+        # given. The hardware bridge's twin puts it off the nominal place, and its mirror where
+        # perception saw it; every other entry and reading stays in the scene's frame.
+        base = np.asarray(ic.get("robot_base", (0.0, 0.0, 0.0)), float).reshape(3)
+        if not np.all(np.isfinite(base)):
+            raise ValueError(f"initial condition 'robot_base' is not finite: {ic['robot_base']}")
+        self.agent.robot.set_pose(sapien.Pose(p=base.tolist()))
         if not hasattr(self, "_collided"):
             self._collided = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         self._collided[env_idx] = False

@@ -43,7 +43,7 @@ class FewShotRefiner:
     `run` starts again from the same policy."""
 
     def __init__(self, task: str, checkpoint=None, method: str = "sac-gmm-hap",
-                 config: FewShotConfig | None = None, seed: int = 0):
+                 config: FewShotConfig | None = None, seed: int = 0, episode_overrides: dict | None = None):
         self.task, self.config, self.seed = task, config or FewShotConfig(), seed
         if checkpoint is not None:
             data = load_checkpoint(checkpoint, task=task)
@@ -60,7 +60,8 @@ class FewShotRefiner:
         if method == "sac":
             raise CBLError("few-shot refinement refines a skill (sac-gmm methods), not plain SAC")
         self.method, self.batches = method, ep_cfg.batches
-        self.env = make_method_env(task, method, model, replace(ep_cfg, obs_noise_std=0.0),
+        self.episode_config = replace(ep_cfg, obs_noise_std=0.0, **(episode_overrides or {}))
+        self.env = make_method_env(task, method, model, self.episode_config,
                                    constraint_for(task, method))
         dims = (self.env.observation_space.shape[0], self.env.action_space.shape[0])
         if self.start is not None and dims != (int(self.start["obs_dim"]), int(self.start["act_dim"])):
@@ -101,6 +102,7 @@ class FewShotRefiner:
                     sac.update(replay.sample(cfg.batch_size))
                 ok = execute()
             successes.append(ok)
+        self.agent = sac  # the refined policy, for the bridge to execute
         first = next((i + 1 for i, ok in enumerate(successes) if ok), None)
         return {"task": self.task, "ic_seed": ic_seed, "episodes": episodes, "success_by_episode": successes,
                 "first_success": first, "zero_shot": zero_shot, "seconds": round(time.perf_counter() - t0, 2)}

@@ -1,0 +1,112 @@
+"""The sim mirror: the bridge's own SAPIEN scene, set from what perception sees.
+
+Before each refinement the perceived bodies (in the robot's base frame) become the mirror's
+initial condition: the wall, which the mirror's scene holds at its nominal place, fixes
+where the robot's base stands (`robot_base`, a translation: the mirror models a base that
+is off its place, not one that is turned); the cube goes where it was seen, the goal lies
+the task's push distance beyond the cube's start; the robot's joints are the robot's own
+readings. The few-shot refinement (bridge.few_shot) then runs on that IC, and the
+observation s of every batch comes from the same scene set to the state of that moment.
+
+The constraint of a refining method is asked about poses in the scene's frame, so the
+mirror shifts the base-frame poses by the perceived base (`BaseShiftedConstraint`); the
+bridge's safety monitor uses the same shifted envelope.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from cbl_core.errors import CBLError
+
+from .few_shot import FewShotConfig, FewShotRefiner
+
+def _wall_centre() -> np.ndarray:
+    """The wall's centre in the pushing tasks' scene (actors/tasks/cube_push_simple.py)."""
+    from actors.tasks import cube_push_simple as push
+
+    return np.array([0.5, push.WALL_FACE_Y - push.WALL_HALF[1], push.WALL_HALF[2]])
+
+
+class BaseShiftedConstraint:
+    """A pose constraint of the scene's frame, asked about base-frame poses of a robot whose
+    base stands at `base` (x, y, z) in that frame."""
+
+    def __init__(self, constraint, base=(0.0, 0.0, 0.0)):
+        self.constraint, self.base = constraint, np.asarray(base, float).reshape(3)
+
+    def _shift(self, poses) -> np.ndarray:
+        P = np.array(poses, float, copy=True)
+        P[..., :3] += self.base
+        return P
+
+    def passes(self, poses) -> np.ndarray:
+        check = getattr(self.constraint, "passes", self.constraint)
+        return np.asarray(check(self._shift(poses)), bool)
+
+    def __call__(self, poses) -> bool:
+        return bool(np.all(self.passes(poses)))
+
+    def set_ic_obstacles(self, boxes) -> None:
+        if hasattr(self.constraint, "set_ic_obstacles"):
+            self.constraint.set_ic_obstacles(boxes)
+
+
+class SimMirror:
+    """The mirrored scene and the refinement that runs in it. `checkpoint` None with method
+    "gmm": the GMM alone (no policy, nothing to refine)."""
+
+    def __init__(self, task: str, checkpoint=None, method: str = "sac-gmm-hap",
+                 config: FewShotConfig | None = None, junction_steps: int = 15, seed: int = 0):
+        from actors.tasks import cube_push_simple as push
+
+        self.task, self.push_distance = task, push.PUSH_DISTANCE
+        self.refiner = FewShotRefiner(task, checkpoint, "sac-gmm" if method == "gmm" else method, config, seed,
+                                      episode_overrides={"junction_steps": junction_steps})
+        self.method = "gmm" if method == "gmm" else self.refiner.method
+        self.env = self.refiner.env
+        self._constraint = self.env.constraint
+        self.policy = None if self.method == "gmm" else self.refiner._starting_agent()
+        self.base = np.zeros(3)
+
+    @property
+    def constraint(self):
+        """The method's constraint on base-frame poses (None for the unconstrained methods)."""
+        return None if self._constraint is None else BaseShiftedConstraint(self._constraint, self.base)
+
+    # ------------------------------------------------------------------ the scene
+    def scene_ic(self, bodies: dict, q, goal_xy=None) -> dict:
+        """The mirror's IC from perceived bodies ({role: 4x4 in the base frame}) and joints."""
+        missing = [r for r in ("obstacle", "object") if r not in bodies]
+        if missing:
+            raise CBLError(f"the mirror needs the {' and '.join(missing)} in view")
+        base = _wall_centre() - bodies["obstacle"][:3, 3]
+        base[2] = 0.0  # the base stands on the table, as the scene has it
+        cube = base[:2] + bodies["object"][:2, 3]
+        goal = cube + np.array([self.push_distance, 0.0]) if goal_xy is None else np.asarray(goal_xy, float)
+        self.base = base
+        self.env.constraint = self.constraint
+        return {"robot_base": base.tolist(), "cube_xy": cube.tolist(), "goal_xy": goal.tolist(),
+                "robot_qpos": np.asarray(q, float).tolist()}
+
+    def observe(self, ic: dict) -> np.ndarray:
+        """s of the mirrored scene in the state `ic`."""
+        obs, _ = self.env.reset(seed=0, options={"initial_condition": ic})
+        return obs
+
+    # ------------------------------------------------------------------ the refinement
+    def refine(self, ic: dict, episodes: int) -> dict | None:
+        """Few-shot refinement on the mirrored IC, from the starting policy every time (a new
+        scene is a new IC); the refined policy is the one the batches then come from."""
+        if self.method == "gmm" or episodes <= 0:
+            return None
+        result = self.refiner.run(0, episodes, initial_condition=ic)
+        self.policy = self.refiner.agent
+        return result
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if self.policy is None:
+            return np.zeros(self.env.action_space.shape, np.float32)
+        return self.policy.act(obs, deterministic=True)
+
+    def close(self) -> None:
+        self.refiner.close()

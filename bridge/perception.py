@@ -1,0 +1,96 @@
+"""What the bridge perceives: the scene's bodies in the robot's base frame, from ArUco markers.
+
+`ScenePerception` folds every camera image into per-marker tracks (bridge.aruco's
+detection, planar-ambiguity choice and filter), recovers the camera-to-base transform from
+the base marker and gives each role's body pose in the base frame with the age of the
+image it comes from. Where the markers are glued (`push_marker_mounts`: each marker's pose
+on its body) is the setup's to know; the twin (bridge.twin) glues its markers the same way.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .aruco import MarkerFilter, camera_to_base, detect_markers, invert, make_detector
+
+# Marker ids of the roles, on the twin and in its M.yaml.
+MARKER_IDS = {"end_effector": 1, "base": 2, "obstacle": 3, "object": 4}
+# The roles without which the bridge may not move: the scene it refines in. The end
+# effector's marker checks the calibration (forward kinematics gives the pose) and may be
+# hidden by the arm without stopping it.
+REQUIRED_ROLES = ("base", "obstacle", "object")
+
+
+def _rotation(x, y, z) -> np.ndarray:
+    """4x4 with the marker's x, y, z axes (columns) given in the body's frame."""
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, y, z])
+    return T
+
+
+def _at(T: np.ndarray, p) -> np.ndarray:
+    T = T.copy()
+    T[:3, 3] = p
+    return T
+
+
+# Where the markers sit on the pushing tasks' bodies (the marker frame of bridge.aruco in
+# the body's frame), with the length of each one's black square and its white quiet zone
+# in cells. The mirror (bridge.mirror) reads the same table to go from marker to body.
+def push_marker_mounts(cube_half: float, wall_half) -> dict:
+    up = _rotation([1, 0, 0], [0, 1, 0], [0, 0, 1])
+    return {
+        # on the table beside the robot, fixed to its base: pose_in_base of M.yaml
+        "base": (_at(up, [0.30, 0.24, 0.0005]), 0.08, 1.0),
+        # on the wall's face towards the robot, past the furthest goal, image up = +z
+        "obstacle": (_at(_rotation([-1, 0, 0], [0, 0, 1], [0, 1, 0]), [0.20, wall_half[1] + 0.0005, 0.02]), 0.08, 1.0),
+        # on the cube's top face, as large as the face allows with half a cell of white
+        "object": (_at(up, [0.0, 0.0, cube_half + 0.0005]), 0.032, 0.5),
+        # on a plate on the tool, 3 cm down the rod and 5 cm beside it, facing up the rod
+        "end_effector": (_at(_rotation([1, 0, 0], [0, -1, 0], [0, 0, -1]), [0.0, 0.05, 0.03]), 0.04, 1.0),
+    }
+
+
+
+
+class ScenePerception:
+    """`markers`: the MarkerSet of M.yaml; `mounts`: {role: (4x4 of the marker on its body, ...)}."""
+
+    def __init__(self, markers, K, dist, mounts: dict, time_constant: float = 0.05):
+        self.markers, self.K, self.dist, self.mounts = markers, np.asarray(K, float), np.asarray(dist, float), mounts
+        self.filter = MarkerFilter(time_constant=time_constant)
+        self._detector = make_detector(markers.dictionary)
+        self.frames = 0
+
+    def update(self, image, stamp: float) -> list:
+        """Fold one image in; returns the roles seen in it."""
+        if image is None:
+            return []
+        dets = detect_markers(image, self.K, self.dist, lengths=self.markers.lengths,
+                              dictionary=self.markers.dictionary, detector=self._detector)
+        self.frames += 1
+        tracks = self.filter.update(dets, stamp)
+        return [r for r in (self.markers.role_of(t.id) for t in tracks) if r is not None]
+
+    def ages(self, now: float, roles=REQUIRED_ROLES) -> dict:
+        """{role: age (s) of its newest image, None if never seen}: what the watchdog checks."""
+        out = {}
+        for role in roles:
+            tr = self.filter.tracks.get(self.markers.roles[role].id)
+            out[role] = None if tr is None else tr.age(now)
+        return out
+
+    def T_base_cam(self, now: float, max_age: float):
+        base = self.filter.get(self.markers.roles["base"].id, now, max_age)
+        return None if base is None else camera_to_base(base, self.markers.roles["base"].pose_in_base)
+
+    def bodies(self, now: float, max_age: float) -> dict:
+        """{role: 4x4 pose of its body in the base frame} for the roles seen within max_age."""
+        T_base_cam = self.T_base_cam(now, max_age)
+        if T_base_cam is None:
+            return {}
+        out = {}
+        for role, spec in self.markers.roles.items():
+            tr = self.filter.get(spec.id, now, max_age)
+            if tr is not None and role in self.mounts:
+                out[role] = T_base_cam @ tr.T_cam_marker @ invert(self.mounts[role][0])
+        return out

@@ -1,0 +1,210 @@
+"""The bridge's episodes (paper section IV-C): perceive, mirror, refine, execute, batch
+after batch, with every command through the safety monitor.
+
+An episode:
+1. (twin) the twin samples its IC and puts its discrepancies on it; the robot holds while
+   the camera takes `settle_pictures` pictures, which fill the marker tracks; then the
+   tool eases to the skill's first pose (`_move_to`);
+2. the perceived bodies and the robot's joints set the mirror's scene (bridge.mirror);
+3. the few-shot refinement runs there for up to `refine_episodes` episodes, from pi-hat;
+4. for each of the nu batches: s from the mirror set to the perceived state of the moment,
+   delta theta from the (refined) policy, the batch's poses from f_(theta + delta theta)
+   eased into the running trajectory (SkillRefinementEnv.junction_poses), the batch checked
+   by the safety monitor and executed pose by pose, a picture every `picture_every`
+   control periods, the watchdog ticking every period.
+A refused pose ends the episode as the constraint's violation does in simulation; a hold
+(stale markers, a protective stop) waits up to `hold_periods` for the markers to be fresh
+and the robot free again, then ends the episode. The refinement runs on the bridge's own
+CPU before the first batch; its time is reported per batch executed.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from cbl_core import ur5_kinematics as kin
+from cbl_core.refinement import ThetaRefinement
+
+from .aruco import MarkerFilter, rotation_angle
+from .perception import REQUIRED_ROLES
+
+
+@dataclasses.dataclass
+class BridgeConfig:
+    refine_episodes: int = 5     # few-shot refinement episodes in the mirror per episode
+    picture_every: int = 2       # control periods between pictures: 10 Hz at the tasks' 20 Hz
+    settle_pictures: int = 3     # pictures before the first batch, the robot holding still
+    hold_periods: int = 20       # control periods a held robot waits before the episode ends
+
+
+def _median(values) -> float | None:
+    return None if not values else round(float(np.median(values)), 2)
+
+
+class BridgeSession:
+    def __init__(self, robot, camera, perception, mirror, monitor, world=None, config=BridgeConfig()):
+        self.robot, self.camera, self.perception, self.mirror = robot, camera, perception, mirror
+        self.monitor, self.world, self.config = monitor, world, config
+        self.period = robot.period
+        self.max_age = monitor.limits.marker_max_age
+
+    # ------------------------------------------------------------------ time and pictures
+    def _now(self) -> float:
+        return self.monitor.clock()
+
+    def _wait_one_period(self) -> None:
+        if self.world is not None:
+            self.robot.hold()
+        else:
+            time.sleep(self.period)
+
+    def _picture(self, errors: dict) -> None:
+        image, stamp = self.camera.read()
+        self.perception.update(image, stamp)
+        now = self._now()
+        self.monitor.feed_markers(now, self.perception.ages(now))
+        if self.world is not None:  # perception against the twin's ground truth
+            truth = self.world.truth()
+            for role, T in self.perception.bodies(now, self.max_age).items():
+                errors.setdefault(role, {"mm": [], "xy_mm": [], "deg": []})
+                errors[role]["mm"].append(1000.0 * float(np.linalg.norm(T[:3, 3] - truth[role][:3, 3])))
+                errors[role]["xy_mm"].append(1000.0 * float(np.linalg.norm(T[:2, 3] - truth[role][:2, 3])))
+                errors[role]["deg"].append(float(np.degrees(rotation_angle(T[:3, :3], truth[role][:3, :3]))))
+
+    def _scene(self, errors: dict, goal_xy=None):
+        """The mirror's IC from the freshest perception, waiting (holding) for it if need be."""
+        for _ in range(self.config.hold_periods + 1):
+            bodies = self.perception.bodies(self._now(), self.max_age)
+            if all(r in bodies for r in REQUIRED_ROLES):
+                return self.mirror.scene_ic(bodies, self.robot.joint_positions(), goal_xy)
+            self._wait_one_period()
+            self._picture(errors)
+        return None
+
+    def _command(self, pose, errors: dict, stats: dict) -> str | None:
+        """Send one pose, waiting out a hold; the reason it could not go, else None."""
+        for _ in range(self.config.hold_periods + 1):
+            self.monitor.tick(self._now())
+            if self.monitor.command(pose, self.period):
+                return None
+            held = self.monitor.holding
+            if held is None:
+                return "refused"
+            stats["held_periods"] += 1
+            if self.world is not None and self.world.collision:
+                return "protective stop"
+            self._wait_one_period()
+            self._picture(errors)
+        return f"held: {self.monitor.holding}"
+
+    def _hold_for(self, seconds: float, errors: dict) -> None:
+        """Hold still for `seconds` (at least three periods, so the next batch starts from
+        rest), taking pictures as during motion."""
+        for i in range(max(3, int(np.ceil(seconds / self.period)))):
+            self._wait_one_period()
+            if (i + 1) % self.config.picture_every == 0:
+                self._picture(errors)
+
+    def _move_to(self, target, errors: dict, stats: dict) -> str | None:
+        """Ease the tool from where it is to `target` (smoothstep), slowly enough that the
+        peak speed and acceleration stay at half the limits: the skill's first pose is seldom
+        exactly where the robot stands."""
+        L, dt = self.monitor.limits, self.period
+        start = self.robot.tcp_pose()
+        d, angle = (float(np.ravel(x)[0]) for x in kin.pose_distance(start[None], np.asarray(target, float)[None]))
+        steps = max(2, int(np.ceil(max(3.0 * d / (L.max_speed * dt), 3.0 * angle / (L.max_angular_speed * dt),
+                                       np.sqrt(12.0 * d / L.max_acceleration) / dt))))
+        t = np.arange(1, steps + 1) / steps
+        w = t * t * (3.0 - 2.0 * t)
+        R0, R1 = kin.axis_angle_to_matrix(start[3:]), kin.axis_angle_to_matrix(np.asarray(target[3:], float))
+        rel = kin.matrix_to_axis_angle(R0.T @ R1)
+        for wi in w:
+            pose = np.concatenate([start[:3] + wi * (np.asarray(target[:3]) - start[:3]),
+                                   kin.matrix_to_axis_angle(R0 @ kin.axis_angle_to_matrix(rel * wi))])
+            why = self._command(pose, errors, stats)
+            if why is not None:
+                return why
+            stats["steps"] += 1
+            if stats["steps"] % self.config.picture_every == 0:
+                self._picture(errors)
+        return None
+
+    # ------------------------------------------------------------------ one episode
+    def episode(self, ic_seed: int | None = None) -> dict:
+        t_start, cfg, log = time.perf_counter(), self.config, self.monitor.log
+        before = {k: log.counts.get(k, 0) for k in ("refused", "stop", "protective_stop")}
+        if self.world is not None:
+            self.world.reset(ic_seed)
+            self.robot.sync()
+        self.perception.filter = MarkerFilter(self.perception.filter.time_constant)
+        errors, stats = {}, {"held_periods": 0, "steps": 0}
+        for _ in range(cfg.settle_pictures):
+            self._wait_one_period()
+            self._picture(errors)
+        env = self.mirror.env
+        end, ic, refine, refine_s, batches = None, None, None, 0.0, 0
+        if self.monitor.holding is None:
+            end = self._move_to(env.batch_poses(0, env.refinement.base)[0], errors, stats)
+        else:
+            end = f"held: {self.monitor.holding}"
+        if end is None:
+            ic = self._scene(errors)
+            end = "scene not seen" if ic is None else None
+        if ic is not None:
+            goal = ic["goal_xy"]
+            self.monitor.envelope = self.mirror.constraint
+            t = time.perf_counter()
+            refine = self.mirror.refine(ic, cfg.refine_episodes)
+            refine_s = time.perf_counter() - t
+            # the robot holds still while the bridge refines: on the twin that time passes too
+            self._hold_for(refine_s, errors)
+            theta = ThetaRefinement(env.model, env.config.delta)
+            theta.reset()
+            for b in range(env.config.batches):
+                ic_now = ic if b == 0 else self._scene(errors, goal)
+                if ic_now is None:
+                    end = "scene lost"
+                    break
+                obs = self.mirror.observe(ic_now)
+                self.monitor.envelope = self.mirror.constraint
+                before_theta = theta.theta.copy()
+                theta.apply(self.mirror.act(obs))
+                poses = env.junction_poses(b, theta.theta, before_theta)
+                allowed, reason = self.monitor.check_batch(poses, self.period)
+                batches += 1
+                for pose in poses[:allowed]:
+                    why = self._command(pose, errors, stats)
+                    if why is not None:
+                        end = why
+                        break
+                    stats["steps"] += 1
+                    if stats["steps"] % cfg.picture_every == 0:
+                        self._picture(errors)
+                    if self.world is not None and (self.world.success or self.world.collision):
+                        break
+                if self.world is not None and (self.world.success or self.world.collision):
+                    break
+                if end is None and allowed < len(poses):
+                    end = f"refused: {reason}"
+                if end is not None:
+                    break
+        counts = {k: log.counts.get(k, 0) - v for k, v in before.items()}
+        return {
+            "ic_seed": ic_seed,
+            "success": bool(self.world.success) if self.world is not None else None,
+            "collision": bool(self.world.collision) if self.world is not None else None,
+            "refusals": counts["refused"], "watchdog_stops": counts["stop"],
+            "protective_stops": counts["protective_stop"], "ended_by": end, "batches": batches,
+            "steps": stats["steps"], "held_periods": stats["held_periods"],
+            "refinement": None if refine is None else {
+                "episodes": len(refine["success_by_episode"]), "zero_shot": refine["zero_shot"],
+                "success_by_episode": refine["success_by_episode"]},
+            "refinement_seconds": round(refine_s, 2),
+            "refinement_seconds_per_batch": round(refine_s / batches, 2) if batches else None,
+            "perception_error": {role: {"median_mm": _median(e["mm"]), "median_xy_mm": _median(e["xy_mm"]),
+                                        "median_deg": _median(e["deg"])}
+                                 for role, e in sorted(errors.items())},
+            "seconds": round(time.perf_counter() - t_start, 2),
+        }
