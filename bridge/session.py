@@ -67,7 +67,12 @@ class BridgeSession:
         self.monitor.feed_markers(now, self.perception.ages(now))
         if self.world is not None:  # perception against the twin's ground truth
             truth = self.world.truth()
-            for role, T in self.perception.bodies(now, self.max_age).items():
+            bodies = self.perception.bodies(now, self.max_age)
+            if "base" in bodies:  # the base is the frame itself: its error is the camera's place
+                truth["camera_to_base"] = np.linalg.inv(self.world.body_pose("base")) @ np.linalg.inv(self.camera.T_cam_world())
+                bodies["camera_to_base"] = self.perception.T_base_cam(now, self.max_age)
+                del bodies["base"]
+            for role, T in bodies.items():
                 errors.setdefault(role, {"mm": [], "xy_mm": [], "deg": []})
                 errors[role]["mm"].append(1000.0 * float(np.linalg.norm(T[:3, 3] - truth[role][:3, 3])))
                 errors[role]["xy_mm"].append(1000.0 * float(np.linalg.norm(T[:2, 3] - truth[role][:2, 3])))

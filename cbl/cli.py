@@ -14,6 +14,7 @@ from cbl_core.errors import CBLError
 from cbl_core.names import MAX_SEED, METHODS, TASK_IDS as TASKS
 
 from .aruco_commands import add_aruco_parsers
+from .bridge_command import add_bridge_parser
 from .experiment_commands import add_experiment_parsers
 from .roles import cmd_actors, cmd_learner, cmd_router, cmd_status
 from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_refine, cmd_hap_build,
@@ -245,6 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     rf.set_defaults(func=cmd_refine)
     add_experiment_parsers(sub, sys.modules[__name__])
     add_aruco_parsers(sub, sys.modules[__name__])
+    add_bridge_parser(sub, sys.modules[__name__])
 
     ln = sub.add_parser("learner", help="the learner role alone (actors join it from other hosts)",
                         description="Serve a run: SAC updates on what the actors publish, weights "

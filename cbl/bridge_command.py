@@ -1,0 +1,210 @@
+"""`cbl bridge`: the hardware bridge's episodes (bridge/session.py), wired to a robot, a
+camera, a policy and a run directory. `--robot twin --camera twin` runs it all on the twin
+(bridge/twin.py): a second SAPIEN scene with the discrepancies of --discrepancy."""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from cbl_core.atomic import atomic_write_text
+from cbl_core.errors import CBLError
+
+from .commands import _print
+
+METHODS = ("gmm", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap")
+IC_STREAM = 77  # the bridge's own IC stream on the twin (eval_ic_seed(77, i)): no run trains on it
+
+
+def add_bridge_parser(sub, t) -> None:
+    br = sub.add_parser(
+        "bridge", help="few-shot refinement beside the robot: perceive, mirror, refine, execute",
+        description="Runs --episodes episodes of the hardware bridge. Each: ArUco perception of the base, "
+        "obstacle, object and tool markers; the perceived scene set into the bridge's own SAPIEN mirror; "
+        "few-shot refinement of the policy there (--refine-episodes); then, for each of the skill's "
+        "batches, the next poses of the refined skill checked by the safety monitor and executed. "
+        "With --robot twin --camera twin the robot and scene are a second SAPIEN instance with "
+        "the discrepancies of --discrepancy, rendered through a camera with textured markers. "
+        "Prints per episode and in total: success, collisions, refusals, watchdog stops, perception "
+        "error against the twin's ground truth, refinement time per batch.")
+    br.add_argument("--task", type=t._task, required=True, help="CBL-CubePushSimple-v0 | CBL-CubePushDifficult-v0")
+    br.add_argument("--robot", required=True, help="ur-rtde://HOST (the UR5) or twin")
+    br.add_argument("--camera", required=True, help="a camera index for OpenCV, or twin")
+    br.add_argument("--intrinsics", default=None, help="K.yaml (default with --camera twin: the twin's own)")
+    br.add_argument("--markers", default=None, help="M.yaml (default with --camera twin: the twin's own)")
+    src = br.add_mutually_exclusive_group()
+    src.add_argument("--checkpoint", default=None,
+                     help="policy.pt to start from (default: the task's committed policy of --method)")
+    src.add_argument("--connect", default=None, help="a learner's Zenoh endpoint, to start from its newest weights")
+    br.add_argument("--method", default="sac-gmm-hap", choices=METHODS,
+                    help="gmm: the skill alone; else the refining method (default sac-gmm-hap)")
+    br.add_argument("--episodes", type=t._positive_int, default=10, help="episodes (default 10)")
+    br.add_argument("--refine-episodes", type=t._nonneg_int, default=5,
+                    help="few-shot refinement episodes in the mirror per episode (default 5; 0: zero-shot)")
+    br.add_argument("--discrepancy", default="table2", choices=("table2", "none"),
+                    help="the twin's discrepancies: table2 (base 1.1 cm and cube 1 cm off, pixel noise, "
+                    "friction 0.7x, mass 1.3x, one period of latency; the default) or none")
+    br.add_argument("--seed", type=t._seed, default=IC_STREAM, help=f"the twin's IC stream (default {IC_STREAM})")
+    br.add_argument("--run-dir", default=None, help="where the run log and report go (default runs/bridge-<time>)")
+    br.add_argument("--json", action="store_true", help="print the report as JSON")
+    br.set_defaults(func=cmd_bridge)
+
+
+def _policy_file(task: str, method: str, checkpoint) -> Path | None:
+    if method == "gmm":
+        return None
+    if checkpoint is not None:
+        return Path(checkpoint)
+    path = Path(__file__).resolve().parent.parent / "results" / "policies" / f"{task}-{method}.pt"
+    if not path.is_file():
+        raise CBLError(f"no committed policy for {method} on {task}: give --checkpoint")
+    return path
+
+
+def _totals(episodes: list) -> dict:
+    n = len(episodes)
+
+    def rate(key):
+        return sum(bool(e[key]) for e in episodes) / n if n else 0.0
+
+    per_batch = [e["refinement_seconds_per_batch"] for e in episodes if e["refinement_seconds_per_batch"] is not None]
+    roles = sorted({r for e in episodes for r in e["perception_error"]})
+    import numpy as np
+
+    def med(role, key):
+        v = [e["perception_error"][role][key] for e in episodes
+             if role in e["perception_error"] and e["perception_error"][role][key] is not None]
+        return round(float(np.median(v)), 2) if v else None
+
+    return {"episodes": n, "success_rate": rate("success"), "collision_rate": rate("collision"),
+            "refusals": sum(e["refusals"] for e in episodes),
+            "watchdog_stops": sum(e["watchdog_stops"] for e in episodes),
+            "protective_stops": sum(e["protective_stops"] for e in episodes),
+            "perception_error": {r: {k: med(r, k) for k in ("median_mm", "median_xy_mm", "median_deg")} for r in roles},
+            "refinement_seconds_per_batch": round(float(np.mean(per_batch)), 2) if per_batch else None}
+
+
+def run_bridge(task: str, robot: str, camera: str, method: str = "sac-gmm-hap", checkpoint=None,
+               episodes: int = 10, refine_episodes: int = 5, discrepancy: str = "table2", seed: int = IC_STREAM,
+               intrinsics=None, markers=None, run_dir=None, progress: bool = True) -> dict:
+    """The bridge's run: its report (per episode and in total), also written to RUN_DIR/report.json."""
+    from actors.envs import check_task, eval_ic_seed
+    from bridge.few_shot import FewShotConfig
+    from bridge.mirror import SimMirror
+    from bridge.perception import ScenePerception
+    from bridge.safety import SafetyLimits, SafetyMonitor
+    from bridge.session import BridgeConfig, BridgeSession
+    from bridge.twin import PUSH_TASKS, TABLE_II, TwinDiscrepancy
+
+    check_task(task)
+    if task not in PUSH_TASKS:
+        raise CBLError(f"the bridge's scene mirror covers the pushing tasks ({', '.join(PUSH_TASKS)}), not {task}")
+    twin_robot, twin_camera = robot == "twin", camera == "twin"
+    if twin_robot != twin_camera:
+        raise CBLError("--robot twin and --camera twin go together: the twin's camera sees the twin's scene")
+    policy = _policy_file(task, method, checkpoint)
+    run_dir = Path(run_dir or f"runs/bridge-{time.strftime('%Y%m%d-%H%M%S')}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not twin_robot:
+        return _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes, intrinsics, markers,
+                             run_dir)
+    from bridge.aruco_files import load_intrinsics, load_markers
+    from bridge.twin import TwinRobot, TwinWorld
+    from tqdm import tqdm
+
+    world = TwinWorld(task, TABLE_II if discrepancy == "table2" else TwinDiscrepancy(), seed=seed)
+    cam = world.camera()
+    markers_file = Path(markers) if markers else run_dir / "M.yaml"
+    if markers is None:
+        import yaml
+        atomic_write_text(markers_file, yaml.safe_dump(world.marker_spec()))
+    marker_set = load_markers(markers_file)
+    K, dist = (load_intrinsics(intrinsics) if intrinsics else (cam.K, cam.dist))
+    perception = ScenePerception(marker_set, K, dist, world.mounts)
+    mirror = SimMirror(task, policy, method, FewShotConfig())
+    results = []
+    with TwinRobot(world) as bot:
+        monitor = SafetyMonitor(SafetyLimits(), bot, run_dir / "run.jsonl", clock=lambda: world.time)
+        session = BridgeSession(bot, cam, perception, mirror, monitor, world=world,
+                                config=BridgeConfig(refine_episodes=refine_episodes))
+        try:
+            for i in tqdm(range(episodes), desc=f"bridge {method} {task}", disable=not progress):
+                results.append(session.episode(eval_ic_seed(seed, i)))
+        finally:
+            monitor.close()
+            mirror.close()
+            world.close()
+    report = {"task": task, "method": method, "robot": robot, "camera": camera,
+              "checkpoint": None if policy is None else str(policy), "refine_episodes": refine_episodes,
+              "discrepancy": world.discrepancy.to_dict(), "ic_seeds": [r["ic_seed"] for r in results],
+              "episodes": results, "total": _totals(results), "run_log": str(run_dir / "run.jsonl")}
+    atomic_write_text(run_dir / "report.json", json.dumps(report, indent=2))
+    return report
+
+
+def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes, intrinsics, markers,
+                  run_dir) -> dict:
+    """The UR5 over ur-rtde and a real camera; the operator puts the scene back between
+    episodes (Enter). Success is not known to the bridge here (None): the report says what
+    it executed, refused and perceived."""
+    from actors.tasks import cube_push_simple as push
+    from bridge.aruco_files import load_intrinsics, load_markers
+    from bridge.few_shot import FewShotConfig
+    from bridge.mirror import SimMirror
+    from bridge.perception import ScenePerception, push_marker_mounts
+    from bridge.robot import RTDEBackend
+    from bridge.safety import SafetyLimits, SafetyMonitor
+    from bridge.session import BridgeConfig, BridgeSession
+    from bridge.twin_camera import OpenCVCamera
+
+    if not robot.startswith("ur-rtde://") or not robot[len("ur-rtde://"):]:
+        raise CBLError(f"--robot must be ur-rtde://HOST or twin, got {robot!r}")
+    try:
+        index = int(camera)
+    except ValueError:
+        raise CBLError(f"--camera must be a camera index or twin, got {camera!r}") from None
+    if intrinsics is None or markers is None:
+        raise CBLError("a real camera needs --intrinsics K.yaml and --markers M.yaml")
+    K, dist = load_intrinsics(intrinsics)
+    perception = ScenePerception(load_markers(markers), K, dist, push_marker_mounts(push.CUBE_HALF, push.WALL_HALF))
+    cam = OpenCVCamera(index, K, dist, time.monotonic)
+    mirror = SimMirror(task, policy, method, FewShotConfig())
+    results = []
+    try:
+        with RTDEBackend(robot[len("ur-rtde://"):]) as bot:
+            monitor = SafetyMonitor(SafetyLimits(), bot, run_dir / "run.jsonl")
+            monitor.start_watchdog()
+            session = BridgeSession(bot, cam, perception, mirror, monitor,
+                                    config=BridgeConfig(refine_episodes=refine_episodes))
+            try:
+                for i in range(episodes):
+                    input(f"episode {i + 1}/{episodes}: set the scene up, then press Enter ")
+                    results.append(session.episode(i))
+            finally:
+                monitor.close()
+    finally:
+        cam.close()
+        mirror.close()
+    report = {"task": task, "method": method, "robot": robot, "camera": camera,
+              "checkpoint": None if policy is None else str(policy), "refine_episodes": refine_episodes,
+              "episodes": results, "total": _totals(results), "run_log": str(run_dir / "run.jsonl")}
+    atomic_write_text(run_dir / "report.json", json.dumps(report, indent=2))
+    return report
+
+
+def cmd_bridge(args) -> int:
+    if args.connect:
+        raise CBLError("--connect (the learner's newest weights) is not built yet; give --checkpoint")
+    report = run_bridge(args.task, args.robot, args.camera, args.method, args.checkpoint, args.episodes,
+                        args.refine_episodes, args.discrepancy, args.seed, args.intrinsics, args.markers,
+                        args.run_dir, progress=not args.json and sys.stderr.isatty())
+    tot = report["total"]
+    lines = [f"bridge {report['method']} on {report['task']} ({report['robot']}): "
+             f"{tot['success_rate']:.0%} success over {tot['episodes']} episodes, "
+             f"{tot['collision_rate']:.0%} collisions, {tot['refusals']} refusals, "
+             f"{tot['watchdog_stops']} watchdog stops, refinement {tot['refinement_seconds_per_batch']} s per batch"]
+    for role, e in tot["perception_error"].items():
+        lines.append(f"  perception {role}: {e['median_mm']} mm ({e['median_xy_mm']} mm in xy), {e['median_deg']} deg")
+    _print(report, args.json, "\n".join(lines))
+    return 0
