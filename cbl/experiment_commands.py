@@ -49,6 +49,19 @@ def add_experiment_parsers(sub, t) -> None:
     t1.add_argument("--actors", type=_positive_int, default=2, help="actor processes per run (default 2)")
     t1.add_argument("--json", action="store_true")
     t1.set_defaults(func=cmd_experiment_table1)
+    t2 = ex_sub.add_parser(
+        "table2", help="the paper's Table II analogue: the bridge on the twin with discrepancies",
+        description="Runs cbl bridge --robot twin --camera twin for each of --methods on the same --episodes "
+        "ICs with the Table II discrepancies (base 1.1 cm off, cube 1 cm off, pixel noise, friction 0.7x, "
+        "mass 1.3x, one control period of latency), and writes OUT/table2.md and OUT/table2.json. A "
+        "method's finished report (OUT/table2/<task>/<method>/report.json) is kept and reused.")
+    t2.add_argument("--out", required=True, help="output directory")
+    t2.add_argument("--task", type=_task, default="CBL-CubePushDifficult-v0", help="a pushing task")
+    t2.add_argument("--methods", default="gmm,sac-gmm,sac-gmm-hap", help="comma-separated (default gmm,sac-gmm,sac-gmm-hap)")
+    t2.add_argument("--episodes", type=_positive_int, default=20, help="ICs (default 20)")
+    t2.add_argument("--refine-episodes", type=t._nonneg_int, default=5, help="refinement episodes per IC (default 5)")
+    t2.add_argument("--json", action="store_true")
+    t2.set_defaults(func=cmd_experiment_table2)
     xp = ex_sub.add_parser(
         "exploration", help="does the constraint matter? the SAC-GMM methods at wider and wider exploration",
         description="For each exploration scale (the actor's initial std, held by a matching entropy "
@@ -108,4 +121,13 @@ def cmd_experiment_exploration(args) -> int:
              f"evaluation {r['eval_success']:.0%}" for r in res["runs"]]
     _print({k: v for k, v in res.items()}, args.json,
            "\n".join(lines) + f"\nwrote {args.out}/exploration.json and exploration.png")
+    return 0
+
+
+def cmd_experiment_table2(args) -> int:
+    from .table2 import table2
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    res = table2(args.out, args.task, methods, args.episodes, args.refine_episodes, progress=not args.json)
+    _print(res, args.json, (Path(args.out) / "table2.md").read_text() + f"wrote {args.out}/table2.md and table2.json")
     return 0
