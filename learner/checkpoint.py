@@ -67,13 +67,12 @@ def load_checkpoint(path, task: str | None = None, method: str | None = None) ->
 
 def policy_from_checkpoint(data: dict, which: str = "best"):
     """The refinement policy of a loaded checkpoint: "best" (the validated actor where
-    there is one) or "final" (the last one published)."""
+    there is one) or "final" (the last one trained)."""
     from cbl_core.policy import TanhGaussianPolicy
 
     s, cfg = data["sac"], data["sac_config"]
     policy = TanhGaussianPolicy(int(s["obs_dim"]), int(s["act_dim"]), int(cfg["hidden"]), float(cfg["input_scale"]))
-    # "final": the published actor, the Polyak average where the run kept one (SACConfig.actor_average)
-    weights = data["actor_best"] if which == "best" and "actor_best" in data else s.get("actor_avg", s["actor"])
+    weights = data["actor_best"] if which == "best" and "actor_best" in data else s["actor"]
     try:
         policy.load_state_dict(weights)
     except (RuntimeError, KeyError) as e:

@@ -138,7 +138,7 @@ class Learner:
 
     # ------------------------------------------------------------------ the learner's work
     def _encode_weights(self) -> bytes:
-        tensors = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.sac.policy.state_dict().items()}
+        tensors = {k: v.detach().cpu().numpy().astype(np.float32) for k, v in self.sac.actor.state_dict().items()}
         with self._lock:
             self._snapshots[self.version] = tensors
             while len(self._snapshots) > SNAPSHOTS:

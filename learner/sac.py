@@ -56,11 +56,6 @@ class SACConfig:
     # The actor's learning rate falls linearly over the run's budget to this fraction of
     # actor_lr (1.0: constant). The run loop reports the budget's progress (set_progress).
     actor_lr_final_fraction: float = 1.0
-    # Polyak average of the actor's weights, moved by this factor after every actor step
-    # (0: off). Where it is on, the averaged actor is the policy the run publishes: actors
-    # act with it, validation scores it and a checkpoint's final policy is it; the critics'
-    # targets and the gradient steps use the trained actor as SAC does.
-    actor_average: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -125,13 +120,6 @@ class SAC:
             return CriticEnsemble(c.n_critics, obs_dim, act_dim, c.hidden, c.input_scale,
                                   c.critic_layer_norm).to(self.device)
         self.critic, self.critic_target = critic(), critic()
-        self.actor_avg = None
-        if c.actor_average:
-            if not 0.0 < c.actor_average <= 1.0:
-                raise ValueError(f"actor_average must be in (0, 1], got {c.actor_average}")
-            self.actor_avg = TanhGaussianPolicy(obs_dim, act_dim, c.hidden, c.input_scale, c.init_std).to(self.device)
-            self.actor_avg.load_state_dict(self.actor.state_dict())
-            self.actor_avg.requires_grad_(False)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.log_alpha = torch.tensor(np.log(c.init_alpha), device=self.device, requires_grad=True)
         self.target_entropy = -float(act_dim) if c.target_entropy is None else c.target_entropy
@@ -154,16 +142,11 @@ class SAC:
             g["lr"] = lr
 
     @property
-    def policy(self) -> TanhGaussianPolicy:
-        """The actor the run publishes: the averaged one where `actor_average` is on."""
-        return self.actor if self.actor_avg is None else self.actor_avg
-
-    @property
     def alpha(self) -> float:
         return float(self.log_alpha.detach().exp())
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
-        return self.policy.act(obs, deterministic)
+        return self.actor.act(obs, deterministic)
 
     def update(self, batch: dict) -> dict:
         c = self.config
@@ -210,10 +193,6 @@ class SAC:
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
-        if self.actor_avg is not None:
-            with torch.no_grad():
-                torch._foreach_lerp_(list(self.actor_avg.parameters()), list(self.actor.parameters()),
-                                     c.actor_average)
 
         # Temperature: towards the target entropy.
         alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
@@ -230,7 +209,7 @@ class SAC:
         """Set every network's input normaliser to the mean and std of `obs` (N, obs_dim)."""
         mean = obs.mean(0)
         scale = 1.0 / obs.std(0).clamp_min(self.config.obs_std_floor)
-        for net in (self.actor, self.critic, self.critic_target) + ((self.actor_avg,) if self.actor_avg is not None else ()):
+        for net in (self.actor, self.critic, self.critic_target):
             net.obs_mean.copy_(mean)
             net.obs_scale.copy_(scale)
 
@@ -244,11 +223,10 @@ class SAC:
                 "log_alpha": self.log_alpha.detach().cpu(), "actor_opt": self.actor_opt.state_dict(),
                 "q_opt": self.q_opt.state_dict(), "alpha_opt": self.alpha_opt.state_dict(),
                 "updates": self.updates, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
-                "config": self.config.to_dict(),
-                **({} if self.actor_avg is None else {"actor_avg": self.actor_avg.state_dict()})}
+                "config": self.config.to_dict()}
 
     def load_state_dict(self, d: dict) -> None:
-        for k in ("actor", "critic", "critic_target") + (("actor_avg",) if self.actor_avg is not None else ()):
+        for k in ("actor", "critic", "critic_target"):
             getattr(self, k).load_state_dict(d[k])
         with torch.no_grad():
             self.log_alpha.copy_(d["log_alpha"].to(self.device))
