@@ -39,8 +39,9 @@ def _at(T: np.ndarray, p) -> np.ndarray:
 def push_marker_mounts(cube_half: float, wall_half) -> dict:
     up = _rotation([1, 0, 0], [0, 1, 0], [0, 0, 1])
     return {
-        # on the table beside the robot, fixed to its base: pose_in_base of M.yaml
-        "base": (_at(up, [0.30, 0.24, 0.0005]), 0.08, 1.0),
+        # on the table beside the push, fixed to the robot's base (pose_in_base of M.yaml),
+        # where the camera sees it past the arm
+        "base": (_at(up, [0.42, 0.12, 0.0005]), 0.08, 1.0),
         # on the wall's face towards the robot, past the furthest goal, image up = +z
         "obstacle": (_at(_rotation([-1, 0, 0], [0, 0, 1], [0, 1, 0]), [0.20, wall_half[1] + 0.0005, 0.02]), 0.08, 1.0),
         # on the cube's top face, as large as the face allows with half a cell of white

@@ -159,7 +159,8 @@ class SafetyMonitor:
                     self._hold = bad
                     self._stop("stop", bad)
             else:
-                self._marker_time = now - max(float(a) for _, a in items)
+                self._oldest_marker, oldest = max(items, key=lambda kv: float(kv[1]))
+                self._marker_time = now - float(oldest)
                 cleared = False
                 if self._paused and not self.backend.protective_stopped():
                     self._paused, cleared = None, True
@@ -180,7 +181,8 @@ class SafetyMonitor:
             if not self.aborted and self._hold is None:
                 age = math.inf if self._marker_time is None else now - self._marker_time
                 if age > self.limits.marker_max_age:
-                    self._hold = f"markers stale ({age:.3f} s > {self.limits.marker_max_age:g} s)"
+                    self._hold = (f"markers stale: marker {getattr(self, '_oldest_marker', '?')} is {age:.3f} s old "
+                                  f"(> {self.limits.marker_max_age:g} s)")
                     self._stop("stop", self._hold)
         self._raise_if_fatal()
 

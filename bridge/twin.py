@@ -60,9 +60,9 @@ class TwinDiscrepancy:
 
 
 # The discrepancies of the Table II analogue (the minimum, each a little past it):
-# the base 1.1 cm off, the cube 1 cm further along the push than the IC says, pixel noise,
+# the base 1.1 cm off, the cube 1 cm back from where the IC says (a longer push), pixel noise,
 # 30% less friction and 30% more mass on the cube, one control period of latency.
-TABLE_II = TwinDiscrepancy(base_offset=(0.008, 0.008, 0.0), object_offset=(0.01, 0.0), marker_noise=3.0,
+TABLE_II = TwinDiscrepancy(base_offset=(0.008, 0.008, 0.0), object_offset=(-0.01, 0.0), marker_noise=3.0,
                            friction_scale=0.7, mass_scale=1.3, latency_steps=1)
 
 

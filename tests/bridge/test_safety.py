@@ -197,7 +197,7 @@ def test_stale_markers_stop_at_the_first_tick_after_they_go_stale(rig):
     monitor.tick(t0 + 0.151)
     assert len(robot.of("servoStop")) == 1
     assert not monitor.command(steps((0.01, 0, 0))[0], DT)
-    assert read_log(monitor)[-1]["reason"] == "markers stale (0.201 s > 0.2 s)"
+    assert read_log(monitor)[-1]["reason"] == "markers stale: marker end_effector is 0.201 s old (> 0.2 s)"
     monitor.tick(t0 + 0.2)
     assert len(robot.of("servoStop")) == 1  # held: not stopped again and again
     monitor.feed_markers(t0 + 0.3, {"end_effector": 0.0, "object": 0.0})
