@@ -38,19 +38,20 @@ def _at(T: np.ndarray, p) -> np.ndarray:
 # in cells. The mirror (bridge.mirror) reads the same table to go from marker to body.
 def push_marker_mounts(cube_half: float, wall_half) -> dict:
     up = _rotation([1, 0, 0], [0, 1, 0], [0, 0, 1])
+    front = _rotation([0, 1, 0], [0, 0, 1], [1, 0, 0])  # facing +x, image up = +z
     return {
         # on the table beside the push, fixed to the robot's base (pose_in_base of M.yaml),
         # where the camera sees it past the arm
-        "base": (_at(up, [0.42, 0.12, 0.0005]), 0.08, 1.0),
-        # on the wall's face towards the robot, past the furthest goal, image up = +z
-        "obstacle": (_at(_rotation([-1, 0, 0], [0, 0, 1], [0, 1, 0]), [0.20, wall_half[1] + 0.0005, 0.02]), 0.08, 1.0),
-        # on the cube's top face, as large as the face allows with half a cell of white
-        "object": (_at(up, [0.0, 0.0, cube_half + 0.0005]), 0.032, 0.5),
-        # on a plate on the tool, 3 cm down the rod and 5 cm beside it, facing up the rod
-        "end_effector": (_at(_rotation([1, 0, 0], [0, -1, 0], [0, 0, -1]), [0.0, 0.05, 0.03]), 0.04, 1.0),
+        "base": (_at(up, [0.55, 0.16, 0.0005]), 0.08, 1.0),
+        # on a plate across the wall's far end, facing the camera
+        "obstacle": (_at(front, [wall_half[0] + 0.0005, 0.0, 0.0]), 0.08, 1.0),
+        # on the cube's front face, which the camera sees and the tool (pushing the back
+        # face, and over the top) never hides; as large as the face allows
+        "object": (_at(front, [cube_half + 0.0005, 0.0, 0.0]), 0.032, 0.5),
+        # on a plate on the tool, 3 cm down the rod and 5 cm beside it (away from the wall),
+        # facing up the rod
+        "end_effector": (_at(_rotation([1, 0, 0], [0, -1, 0], [0, 0, -1]), [0.0, -0.05, 0.03]), 0.04, 1.0),
     }
-
-
 
 
 class ScenePerception:

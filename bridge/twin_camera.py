@@ -21,11 +21,11 @@ from .aruco import get_dictionary
 IMAGE_SIZE = (1280, 720)
 FOCAL_PX = 900.0  # about 70 degrees across, a common webcam's field of view
 PIXELS_PER_CELL = 16  # texture resolution of the marker image
-# The camera of the pushing tasks: in front of and beside the workspace, above it, so that
-# the base, the wall's face, the cube's top and the tool plate are all in view and the arm,
-# which reaches in from the base at the origin, stays behind the cube.
-PUSH_CAMERA_EYE = (0.80, 0.30, 0.45)
-PUSH_CAMERA_TARGET = (0.48, -0.04, 0.04)
+# The camera of the pushing tasks: low in front of the workspace (+x), looking back along
+# the push at the cube's front face and the wall's far end, which the tool (behind the cube
+# and over it) never hides; the base marker lies on the table beside the push.
+PUSH_CAMERA_EYE = (1.05, 0.05, 0.40)
+PUSH_CAMERA_TARGET = (0.50, -0.04, 0.05)
 
 
 def _look_at(eye, target, up=(0.0, 0.0, 1.0)) -> sapien.Pose:
