@@ -9,7 +9,8 @@ An episode:
 3. the few-shot refinement runs there for up to `refine_episodes` episodes, from pi-hat;
 4. for each of the nu batches: s from the mirror set to the perceived state of the moment,
    delta theta from the (refined) policy, the batch's poses from f_(theta + delta theta)
-   eased into the running trajectory (SkillRefinementEnv.junction_poses), the batch checked
+   eased into the running trajectory (SkillRefinementEnv.junction_poses) and slowed down
+   where it would pass the speed limits (`_within_speed`), the batch checked
    by the safety monitor and executed pose by pose, a picture every `picture_every`
    control periods, the watchdog ticking every period.
 A refused pose ends the episode as the constraint's violation does in simulation; a hold
@@ -29,6 +30,10 @@ from cbl_core.refinement import ThetaRefinement
 
 from .aruco import MarkerFilter, rotation_angle
 from .perception import REQUIRED_ROLES
+
+
+# The bridge slows a batch down to stay under this share of the monitor's speed limits.
+SPEED_MARGIN = 0.9
 
 
 @dataclasses.dataclass
@@ -104,6 +109,30 @@ class BridgeSession:
             self._picture(errors)
         return f"held: {self.monitor.holding}"
 
+    def _within_speed(self, poses: np.ndarray) -> np.ndarray:
+        """The batch's path, slowed down uniformly where the skill would go faster or
+        accelerate harder than SPEED_MARGIN of the monitor's limits (a refined skill may: the
+        mirror does not know them). The path is resampled linearly between the skill's poses, so a change of
+        velocity at one of them still happens within one step: slowing down by a factor divides
+        the speeds and these accelerations by it (a smooth path's by its square)."""
+        L, dt = self.monitor.limits, self.period
+        dpos, drot = kin.pose_distance(poses[:-1], poses[1:])
+        acc = np.linalg.norm(np.diff(poses[:, :3], n=2, axis=0), axis=1) / dt ** 2
+        factor = max(float(np.max(dpos, initial=0.0)) / (SPEED_MARGIN * L.max_speed * dt),
+                     float(np.max(drot, initial=0.0)) / (SPEED_MARGIN * L.max_angular_speed * dt),
+                     float(np.max(acc, initial=0.0)) / (SPEED_MARGIN * L.max_acceleration), 1.0)
+        if factor == 1.0:
+            return poses
+        t = np.linspace(0.0, len(poses) - 1, int(np.ceil((len(poses) - 1) * factor)) + 1)
+        i = np.minimum(t.astype(int), len(poses) - 2)
+        f = (t - i)[:, None]
+        P = poses[i].copy()
+        P[:, :3] += f * (poses[i + 1, :3] - poses[i, :3])
+        R0, R1 = kin.axis_angle_to_matrix(poses[i, 3:]), kin.axis_angle_to_matrix(poses[i + 1, 3:])
+        rel = kin.matrix_to_axis_angle(np.swapaxes(R0, -1, -2) @ R1)
+        P[:, 3:] = kin.matrix_to_axis_angle(R0 @ kin.axis_angle_to_matrix(rel * f))
+        return P
+
     def _hold_for(self, seconds: float, errors: dict) -> None:
         """Hold still for `seconds` (at least three periods, so the next batch starts from
         rest), taking pictures as during motion."""
@@ -176,7 +205,7 @@ class BridgeSession:
                 self.monitor.envelope = self.mirror.constraint
                 before_theta = theta.theta.copy()
                 theta.apply(self.mirror.act(obs))
-                poses = env.junction_poses(b, theta.theta, before_theta)
+                poses = self._within_speed(env.junction_poses(b, theta.theta, before_theta))
                 allowed, reason = self.monitor.check_batch(poses, self.period)
                 batches += 1
                 for pose in poses[:allowed]:
