@@ -166,12 +166,7 @@ class SkillRefinementEnv(gym.Env):
             return new
         old = self.batch_poses(batch, theta_before)[:j]
         t = np.arange(1, j + 1) / j
-        w = t * t * (3.0 - 2.0 * t)
-        R_old, R_new = kin.axis_angle_to_matrix(old[:, 3:]), kin.axis_angle_to_matrix(new[:j, 3:])
-        rel = kin.matrix_to_axis_angle(np.swapaxes(R_old, -1, -2) @ R_new)
-        R = R_old @ kin.axis_angle_to_matrix(rel * w[:, None])
-        new[:j, :3] = old[:, :3] + w[:, None] * (new[:j, :3] - old[:, :3])
-        new[:j, 3:] = kin.matrix_to_axis_angle(R)
+        new[:j] = kin.interpolate_poses(old, new[:j], t * t * (3.0 - 2.0 * t))
         return new
 
     def reset(self, *, seed=None, options=None):

@@ -125,13 +125,7 @@ class BridgeSession:
             return poses
         t = np.linspace(0.0, len(poses) - 1, int(np.ceil((len(poses) - 1) * factor)) + 1)
         i = np.minimum(t.astype(int), len(poses) - 2)
-        f = (t - i)[:, None]
-        P = poses[i].copy()
-        P[:, :3] += f * (poses[i + 1, :3] - poses[i, :3])
-        R0, R1 = kin.axis_angle_to_matrix(poses[i, 3:]), kin.axis_angle_to_matrix(poses[i + 1, 3:])
-        rel = kin.matrix_to_axis_angle(np.swapaxes(R0, -1, -2) @ R1)
-        P[:, 3:] = kin.matrix_to_axis_angle(R0 @ kin.axis_angle_to_matrix(rel * f))
-        return P
+        return kin.interpolate_poses(poses[i], poses[i + 1], t - i)
 
     def _hold_for(self, seconds: float, errors: dict) -> None:
         """Hold still for `seconds` (at least three periods, so the next batch starts from
@@ -151,12 +145,7 @@ class BridgeSession:
         steps = max(2, int(np.ceil(max(3.0 * d / (L.max_speed * dt), 3.0 * angle / (L.max_angular_speed * dt),
                                        np.sqrt(12.0 * d / L.max_acceleration) / dt))))
         t = np.arange(1, steps + 1) / steps
-        w = t * t * (3.0 - 2.0 * t)
-        R0, R1 = kin.axis_angle_to_matrix(start[3:]), kin.axis_angle_to_matrix(np.asarray(target[3:], float))
-        rel = kin.matrix_to_axis_angle(R0.T @ R1)
-        for wi in w:
-            pose = np.concatenate([start[:3] + wi * (np.asarray(target[:3]) - start[:3]),
-                                   kin.matrix_to_axis_angle(R0 @ kin.axis_angle_to_matrix(rel * wi))])
+        for pose in kin.interpolate_poses(start, target, t * t * (3.0 - 2.0 * t)):
             why = self._command(pose, errors, stats)
             if why is not None:
                 return why

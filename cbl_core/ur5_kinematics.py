@@ -147,6 +147,17 @@ def _angle_from_fro(fro):
     return 2.0 * np.arcsin(np.clip(fro / (2.0 * np.sqrt(2.0)), 0.0, 1.0))
 
 
+def interpolate_poses(p1, p2, w):
+    """Poses (..., 6) the fraction w (...) of the way from p1 to p2: position linearly,
+    rotation along the geodesic (the relative rotation's axis, w of its angle)."""
+    p1, p2 = np.asarray(p1, float), np.asarray(p2, float)
+    w = np.asarray(w, float)[..., None]
+    R1 = axis_angle_to_matrix(p1[..., 3:])
+    rel = matrix_to_axis_angle(np.swapaxes(R1, -1, -2) @ axis_angle_to_matrix(p2[..., 3:]))
+    rot = matrix_to_axis_angle(R1 @ axis_angle_to_matrix(rel * w))
+    return np.concatenate([p1[..., :3] + w * (p2[..., :3] - p1[..., :3]), rot], -1)
+
+
 def pose_distance(p1, p2):
     """(position error [m], rotation angle error [rad]) between poses or matrices."""
     T1, T2 = _as_matrix(p1), _as_matrix(p2)

@@ -298,3 +298,14 @@ def test_ik_timing_smoke():
     T = kin.fk_matrix(_random_q(rng, 20000))
     res = kin.ik(T)
     assert res.valid.any(-1).all()
+
+
+def test_interpolate_poses_ends_at_both_poses_and_halves_the_rotation():
+    a = np.array([0.3, 0.1, 0.4, np.pi, 0.0, 0.0])
+    b = np.array([0.5, -0.1, 0.2, 2.6, 0.3, 0.1])
+    P = kin.interpolate_poses(np.stack([a, a, a]), np.stack([b, b, b]), np.array([0.0, 0.5, 1.0]))
+    np.testing.assert_allclose(P[0], a, atol=1e-9)
+    np.testing.assert_allclose(kin.pose_to_matrix(P[2]), kin.pose_to_matrix(b), atol=1e-9)
+    d_half, r_half = kin.pose_distance(a, P[1])
+    d_all, r_all = kin.pose_distance(a, b)
+    assert d_half == pytest.approx(d_all / 2) and r_half == pytest.approx(r_all / 2)
