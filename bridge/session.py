@@ -74,7 +74,8 @@ class BridgeSession:
             truth = self.world.truth()
             bodies = self.perception.bodies(now, self.max_age)
             if "base" in bodies:  # the base is the frame itself: its error is the camera's place
-                truth["camera_to_base"] = np.linalg.inv(self.world.body_pose("base")) @ np.linalg.inv(self.camera.T_cam_world())
+                T_world_cam = np.linalg.inv(self.camera.T_cam_world())
+                truth["camera_to_base"] = np.linalg.inv(self.world.body_pose("base")) @ T_world_cam
                 bodies["camera_to_base"] = self.perception.T_base_cam(now, self.max_age)
                 del bodies["base"]
             for role, T in bodies.items():
@@ -112,9 +113,10 @@ class BridgeSession:
     def _within_speed(self, poses: np.ndarray) -> np.ndarray:
         """The batch's path, slowed down uniformly where the skill would go faster or
         accelerate harder than SPEED_MARGIN of the monitor's limits (a refined skill may: the
-        mirror does not know them). The path is resampled linearly between the skill's poses, so a change of
-        velocity at one of them still happens within one step: slowing down by a factor divides
-        the speeds and these accelerations by it (a smooth path's by its square)."""
+        mirror does not know them). The path is resampled linearly between the skill's
+        poses, so a change of velocity at one of them still happens within one step: slowing
+        down by a factor divides the speeds and these accelerations by it (a smooth path's
+        by its square)."""
         L, dt = self.monitor.limits, self.period
         dpos, drot = kin.pose_distance(poses[:-1], poses[1:])
         acc = np.linalg.norm(np.diff(poses[:, :3], n=2, axis=0), axis=1) / dt ** 2
@@ -181,8 +183,9 @@ class BridgeSession:
             t = time.perf_counter()
             refine = self.mirror.refine(ic, cfg.refine_episodes)
             refine_s = time.perf_counter() - t
-            # the robot holds still while the bridge refines: on the twin that time passes too
-            self._hold_for(refine_s, errors)
+            # The robot held still while the bridge refined: on the twin that time passes now
+            # (on hardware it has passed); then it starts from rest.
+            self._hold_for(refine_s if self.world is not None else 0.0, errors)
             theta = ThetaRefinement(env.model, env.config.delta)
             theta.reset()
             for b in range(env.config.batches):

@@ -108,7 +108,8 @@ class TwinWorld:
         body = self.u.cube._objs[0].find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
         if not hasattr(self, "_nominal_mass"):
             m = body.collision_shapes[0].physical_material
-            self._nominal_mass, self._nominal_friction = body.mass, (m.static_friction, m.dynamic_friction, m.restitution)
+            self._nominal_mass = body.mass
+            self._nominal_friction = (m.static_friction, m.dynamic_friction, m.restitution)
         body.mass = self._nominal_mass * d.mass_scale
         sf, df, rest = self._nominal_friction
         material = sapien.physx.PhysxMaterial(sf * d.friction_scale, df * d.friction_scale, rest)
