@@ -79,23 +79,29 @@ class FewShotRefiner:
         sac = self._starting_agent()
         return run_episode(self.env, ic_seed, lambda o: sac.act(o, True))["success"]
 
-    def run(self, ic_seed: int, episodes: int, initial_condition: dict | None = None) -> dict:
+    def run(self, ic_seed: int, episodes: int, initial_condition: dict | None = None,
+            variants: list | None = None) -> dict:
+        """`variants`: more ICs (full initial-condition dicts) that an execution must also
+        succeed on, and that the exploration visits in turn: the bridge's mirror passes the
+        scene displaced by perception's error, so that a kept skill does not hang on it."""
         t0 = time.perf_counter()
         if episodes < 1:
             raise CBLError(f"--episodes must be at least 1, got {episodes}")
         cfg, env, sac = self.config, self.env, self._starting_agent()
-        options = {"initial_condition": initial_condition} if initial_condition else None
+        options = [{"initial_condition": initial_condition} if initial_condition else None]
+        options += [{"initial_condition": v} for v in variants or []]
         replay = ReplayBuffer(episodes * cfg.explore * self.batches, *self.dims, seed=self.seed)
 
         def execute() -> bool:
-            return run_episode(env, ic_seed, lambda o: sac.act(o, True), options=options)["success"]
+            return all(run_episode(env, ic_seed, lambda o: sac.act(o, True), options=o)["success"] for o in options)
 
         zero_shot = ok = execute()
-        successes = []
+        successes, rollouts = [], 0
         for _ in range(episodes):
             if not ok:
                 for _ in range(cfg.explore):
-                    for tr in run_episode(env, ic_seed, sac.act, options=options)["transitions"]:
+                    visit, rollouts = options[rollouts % len(options)], rollouts + 1
+                    for tr in run_episode(env, ic_seed, sac.act, options=visit)["transitions"]:
                         replay.add(*tr)
                 for _ in range(cfg.updates_per_episode):
                     sac.update(replay.sample(cfg.batch_size))

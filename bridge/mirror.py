@@ -20,6 +20,11 @@ from cbl_core.errors import CBLError
 
 from .few_shot import FewShotConfig, FewShotRefiner
 
+# m: the kept skill must also succeed with the cube this far off its perceived place, along
+# x and y (the twin's cube is perceived 5 mm off, median; docs/results.md).
+PERCEPTION_MARGIN = 0.005
+
+
 def _wall_centre() -> np.ndarray:
     """The wall's centre in the pushing tasks' scene (actors/tasks/cube_push_simple.py)."""
     from actors.tasks import cube_push_simple as push
@@ -96,10 +101,15 @@ class SimMirror:
     # ------------------------------------------------------------------ the refinement
     def refine(self, ic: dict, episodes: int) -> dict | None:
         """Few-shot refinement on the mirrored IC, from the starting policy every time (a new
-        scene is a new IC); the refined policy is the one the batches then come from."""
+        scene is a new IC); the refined policy is the one the batches then come from. A skill
+        is kept when it succeeds on the IC and with the cube PERCEPTION_MARGIN off it."""
         if self.method == "gmm" or episodes <= 0:
             return None
-        result = self.refiner.run(0, episodes, initial_condition=ic)
+        variants = []
+        for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            v = dict(ic, cube_xy=[ic["cube_xy"][0] + dx * PERCEPTION_MARGIN, ic["cube_xy"][1] + dy * PERCEPTION_MARGIN])
+            variants.append(v)
+        result = self.refiner.run(0, episodes, initial_condition=ic, variants=variants)
         self.policy = self.refiner.agent
         return result
 
