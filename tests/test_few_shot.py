@@ -57,6 +57,27 @@ def test_a_success_is_kept_without_updates():
     assert res["seconds"] < 60
 
 
+def test_a_success_must_hold_on_every_variant_of_the_ic():
+    """The bridge's check against perception's error: a skill that succeeds on the IC but
+    not on one of its variants (here the cube far from where the skill pushes) is no success."""
+    from bridge.few_shot import FewShotRefiner
+
+    ok_seed = next(s for s, ok in _gmm_outcomes(12) if ok)
+    refiner = FewShotRefiner(TASK, None, "sac-gmm", FewShotConfig(updates_per_episode=4))
+    try:
+        refiner.env.reset(seed=ok_seed)
+        u = refiner.env.env.unwrapped
+        ic = {"cube_xy": u.cube.pose.p[0, :2].tolist(), "goal_xy": u._goal_xy[0].tolist(),
+              "robot_qpos": u.agent.robot.get_qpos()[0].tolist()}
+        alone = refiner.run(ok_seed, 1, initial_condition=ic)
+        far = dict(ic, cube_xy=[ic["cube_xy"][0], ic["cube_xy"][1] + 0.10])  # 10 cm beside the goal
+        both = refiner.run(ok_seed, 1, initial_condition=ic, variants=[far])
+    finally:
+        refiner.close()
+    assert alone["zero_shot"] and alone["success_by_episode"] == [True]
+    assert not both["zero_shot"] and both["success_by_episode"] == [False]
+
+
 def test_refine_contract_and_bad_input(tmp_path):
     with pytest.raises(CBLError, match="episodes"):
         refine(TASK, None, 1, episodes=0, method="sac-gmm")
