@@ -38,8 +38,7 @@ def _table() -> Box:
 
 
 def _wall() -> Box:
-    centre = (0.5, push.WALL_FACE_Y - push.WALL_HALF[1], push.WALL_HALF[2])
-    return Box("wall", centre, push.WALL_HALF)
+    return Box("wall", push.WALL_CENTRE, push.WALL_HALF)
 
 
 def _cabinet_core() -> Box:

@@ -17,7 +17,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, replace
 
-
 from actors.episode_rollout import run_episode
 from actors.methods import LEARNING, check_method, constraint_for, make_method_env
 from actors.skill_episode import EpisodeConfig, default_config

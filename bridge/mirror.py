@@ -25,13 +25,6 @@ from .few_shot import FewShotConfig, FewShotRefiner
 PERCEPTION_MARGIN = 0.005
 
 
-def _wall_centre() -> np.ndarray:
-    """The wall's centre in the pushing tasks' scene (actors/tasks/cube_push_simple.py)."""
-    from actors.tasks import cube_push_simple as push
-
-    return np.array([0.5, push.WALL_FACE_Y - push.WALL_HALF[1], push.WALL_HALF[2]])
-
-
 class BaseShiftedConstraint:
     """A pose constraint of the scene's frame, asked about base-frame poses of a robot whose
     base stands at `base` (x, y, z) in that frame."""
@@ -64,7 +57,7 @@ class SimMirror:
                  config: FewShotConfig | None = None, junction_steps: int = 15, seed: int = 0):
         from actors.tasks import cube_push_simple as push
 
-        self.task, self.push_distance = task, push.PUSH_DISTANCE
+        self.task, self.push_distance, self.wall_centre = task, push.PUSH_DISTANCE, np.array(push.WALL_CENTRE)
         self.refiner = FewShotRefiner(task, checkpoint, "sac-gmm" if method == "gmm" else method, config, seed,
                                       episode_overrides={"junction_steps": junction_steps})
         self.method = "gmm" if method == "gmm" else self.refiner.method
@@ -84,7 +77,7 @@ class SimMirror:
         missing = [r for r in ("obstacle", "object") if r not in bodies]
         if missing:
             raise CBLError(f"the mirror needs the {' and '.join(missing)} in view")
-        base = _wall_centre() - bodies["obstacle"][:3, 3]
+        base = self.wall_centre - bodies["obstacle"][:3, 3]
         base[2] = 0.0  # the base stands on the table, as the scene has it
         cube = base[:2] + bodies["object"][:2, 3]
         goal = cube + np.array([self.push_distance, 0.0]) if goal_xy is None else np.asarray(goal_xy, float)
@@ -105,10 +98,9 @@ class SimMirror:
         is kept when it succeeds on the IC and with the cube PERCEPTION_MARGIN off it."""
         if self.method == "gmm" or episodes <= 0:
             return None
-        variants = []
-        for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            v = dict(ic, cube_xy=[ic["cube_xy"][0] + dx * PERCEPTION_MARGIN, ic["cube_xy"][1] + dy * PERCEPTION_MARGIN])
-            variants.append(v)
+        x, y = ic["cube_xy"]
+        variants = [dict(ic, cube_xy=[x + dx * PERCEPTION_MARGIN, y + dy * PERCEPTION_MARGIN])
+                    for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))]
         result = self.refiner.run(0, episodes, initial_condition=ic, variants=variants)
         self.policy = self.refiner.agent
         return result

@@ -61,7 +61,6 @@ class ScenePerception:
         self.markers, self.K, self.dist, self.mounts = markers, np.asarray(K, float), np.asarray(dist, float), mounts
         self.filter = MarkerFilter(time_constant=time_constant)
         self._detector = make_detector(markers.dictionary)
-        self.frames = 0
 
     def update(self, image, stamp: float) -> list:
         """Fold one image in; returns the roles seen in it."""
@@ -69,7 +68,6 @@ class ScenePerception:
             return []
         dets = detect_markers(image, self.K, self.dist, lengths=self.markers.lengths,
                               dictionary=self.markers.dictionary, detector=self._detector)
-        self.frames += 1
         tracks = self.filter.update(dets, stamp)
         return [r for r in (self.markers.role_of(t.id) for t in tracks) if r is not None]
 

@@ -55,6 +55,7 @@ class SafetyMonitor:
         self._hold = "waiting for fresh markers"  # refused until fresh markers (stale, deadline)
         self._paused = None                 # a protective stop: refused until it clears
         self._marker_time = None            # capture time of the oldest marker of the last fresh feed
+        self._oldest_marker = None          # and which marker that was
         self._last = None                   # (pose, velocity, q, time) of the last command
         self._dt = None
         self._pstop_times = collections.deque()
@@ -181,7 +182,7 @@ class SafetyMonitor:
             if not self.aborted and self._hold is None:
                 age = math.inf if self._marker_time is None else now - self._marker_time
                 if age > self.limits.marker_max_age:
-                    self._hold = (f"markers stale: marker {getattr(self, '_oldest_marker', '?')} is {age:.3f} s old "
+                    self._hold = (f"markers stale: marker {self._oldest_marker} is {age:.3f} s old "
                                   f"(> {self.limits.marker_max_age:g} s)")
                     self._stop("stop", self._hold)
         self._raise_if_fatal()

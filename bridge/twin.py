@@ -4,7 +4,8 @@
 configurable discrepancies from what the mirror assumes (`TwinDiscrepancy`): the robot's
 base off its nominal place, the object off where the IC put it, noisy camera pixels, a
 different friction and mass of the object, and command latency. Its camera
-(bridge.twin_camera) renders the ArUco markers mounted on its bodies (`MARKERS`), so the
+(bridge.twin_camera) renders the ArUco markers mounted on its bodies
+(bridge.perception.push_marker_mounts), so the
 bridge perceives the twin as it would the real scene, through pixels.
 
 `TwinRobot` is the robot backend (bridge.robot.RobotBackend) on the twin: the bridge's
@@ -89,7 +90,6 @@ class TwinWorld:
         self.mounts = push_marker_mounts(push.CUBE_HALF, push.WALL_HALF)
         self.time = 0.0
         self.period = 1.0 / self.u.control_freq
-        self.ic = None
         self._camera = None
         self.last_info = None
 
@@ -117,7 +117,7 @@ class TwinWorld:
             shape.set_physical_material(material)
         # The twin's clock runs on across episodes (the watchdog and the protective-stop
         # window read it); between two episodes someone puts the scene back.
-        self.ic, self.last_info = ic, info
+        self.last_info = info
         self.time += RESET_SECONDS
         return ic
 

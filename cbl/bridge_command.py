@@ -85,6 +85,16 @@ def _totals(episodes: list) -> dict:
             "refinement_seconds_per_batch": round(float(np.mean(per_batch)), 2) if per_batch else None}
 
 
+def _write_report(run_dir: Path, results: list, task, method, robot, camera, policy, refine_episodes,
+                  **extra) -> dict:
+    """The run's report (its episodes and their totals), written to RUN_DIR/report.json."""
+    report = {"task": task, "method": method, "robot": robot, "camera": camera,
+              "checkpoint": None if policy is None else str(policy), "refine_episodes": refine_episodes,
+              **extra, "episodes": results, "total": _totals(results), "run_log": str(run_dir / "run.jsonl")}
+    atomic_write_text(run_dir / "report.json", json.dumps(report, indent=2))
+    return report
+
+
 def run_bridge(task: str, robot: str, camera: str, method: str = "sac-gmm-hap", checkpoint=None,
                episodes: int = 10, refine_episodes: int = 5, discrepancy: str = "table2", seed: int = IC_STREAM,
                intrinsics=None, markers=None, run_dir=None, progress: bool = True) -> dict:
@@ -135,12 +145,9 @@ def run_bridge(task: str, robot: str, camera: str, method: str = "sac-gmm-hap", 
             monitor.close()
             mirror.close()
             world.close()
-    report = {"task": task, "method": method, "robot": robot, "camera": camera,
-              "checkpoint": None if policy is None else str(policy), "refine_episodes": refine_episodes,
-              "discrepancy": world.discrepancy.to_dict(), "ic_seeds": [r["ic_seed"] for r in results],
-              "episodes": results, "total": _totals(results), "run_log": str(run_dir / "run.jsonl")}
-    atomic_write_text(run_dir / "report.json", json.dumps(report, indent=2))
-    return report
+    return _write_report(run_dir, results, task=task, method=method, robot=robot, camera=camera, policy=policy,
+                         refine_episodes=refine_episodes, discrepancy=world.discrepancy.to_dict(),
+                         ic_seeds=[r["ic_seed"] for r in results])
 
 
 def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes, intrinsics, markers,
@@ -186,11 +193,8 @@ def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes
     finally:
         cam.close()
         mirror.close()
-    report = {"task": task, "method": method, "robot": robot, "camera": camera,
-              "checkpoint": None if policy is None else str(policy), "refine_episodes": refine_episodes,
-              "episodes": results, "total": _totals(results), "run_log": str(run_dir / "run.jsonl")}
-    atomic_write_text(run_dir / "report.json", json.dumps(report, indent=2))
-    return report
+    return _write_report(run_dir, results, task=task, method=method, robot=robot, camera=camera, policy=policy,
+                         refine_episodes=refine_episodes)
 
 
 def cmd_bridge(args) -> int:

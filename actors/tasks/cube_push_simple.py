@@ -28,6 +28,7 @@ from .common import CBLTaskEnv
 CUBE_HALF = 0.02
 WALL_HALF = (0.25, 0.01, 0.09)
 WALL_FACE_Y = -0.08
+WALL_CENTRE = (0.5, WALL_FACE_Y - WALL_HALF[1], WALL_HALF[2])  # the wall's face at WALL_FACE_Y
 PUSH_DISTANCE = 0.15
 GOAL_TOLERANCE = 0.025
 
@@ -40,9 +41,8 @@ class CubePushSimpleEnv(CBLTaskEnv):
     # ----------------------------------------------------------------- scene
     def _load_scene(self, options: dict):
         self._load_table()
-        wall_centre = [0.5, WALL_FACE_Y - WALL_HALF[1], WALL_HALF[2]]
         self.wall = self._build_box("wall", WALL_HALF, (0.55, 0.58, 0.62, 1),
-                                    sapien.Pose(p=wall_centre))
+                                    sapien.Pose(p=list(WALL_CENTRE)))
         self.cube = self._build_box("cube", [CUBE_HALF] * 3, (0.1, 0.25, 0.8, 1),
                                     sapien.Pose(p=[0.45, 0.0, CUBE_HALF]), body_type="dynamic")
         builder = self.scene.create_actor_builder()
