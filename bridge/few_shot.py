@@ -41,16 +41,22 @@ class FewShotRefiner:
     `run` starts again from the same policy."""
 
     def __init__(self, task: str, checkpoint=None, method: str = "sac-gmm-hap",
-                 config: FewShotConfig | None = None, seed: int = 0, episode_overrides: dict | None = None):
+                 config: FewShotConfig | None = None, seed: int = 0, episode_overrides: dict | None = None,
+                 agent: dict | None = None):
+        """The starting policy: `checkpoint`'s, or `agent`'s (a live run's, from
+        bridge.learner_link: its method, skill model, episode and SAC settings, and networks),
+        or, with neither, the untrained policy of `method`."""
         self.task, self.config, self.seed = task, config or FewShotConfig(), seed
         if checkpoint is not None:
             data = load_checkpoint(checkpoint, task=task)
-            method = data["method"]
-            if method not in LEARNING or "sac" not in data:
+            if data["method"] not in LEARNING or "sac" not in data:
                 raise CBLError(f"{checkpoint} holds no policy to refine")
-            model = SkillModel.from_dict(data["skill_model"])
-            ep_cfg = EpisodeConfig(**data["episode_config"])
-            self.sac_config, self.start = SACConfig(**data["sac_config"]), data["sac"]
+            agent = {k: data[k] for k in ("method", "skill_model", "episode_config", "sac_config", "sac")}
+        if agent is not None:
+            method = agent["method"]
+            model = SkillModel.from_dict(agent["skill_model"])
+            ep_cfg = EpisodeConfig(**agent["episode_config"])
+            self.sac_config, self.start = SACConfig(**agent["sac_config"]), agent["sac"]
         else:
             check_method(method)
             model, ep_cfg = base_skill_model(task), default_config(task, training=True)
@@ -61,15 +67,29 @@ class FewShotRefiner:
         self.episode_config = replace(ep_cfg, obs_noise_std=0.0, **(episode_overrides or {}))
         self.env = make_method_env(task, method, model, self.episode_config,
                                    constraint_for(task, method))
-        dims = (self.env.observation_space.shape[0], self.env.action_space.shape[0])
-        if self.start is not None and dims != (int(self.start["obs_dim"]), int(self.start["act_dim"])):
-            raise CBLError(f"{checkpoint}'s policy does not fit the {method} env of {task}")
-        self.dims = dims
+        self.dims = (self.env.observation_space.shape[0], self.env.action_space.shape[0])
+        self.set_start(self.start, checkpoint or "the run's agent")
+        self.on_rollout = None  # called with each exploration rollout (run_episode's result)
+
+    def set_start(self, state: dict | None, source: str = "the run's agent") -> None:
+        """Start later refinements from `state` (a SAC state_dict, or its networks alone:
+        the newest weights of a live run)."""
+        if state is not None:
+            try:
+                dims = (int(state["actor"]["trunk.0.weight"].shape[1]), int(state["actor"]["mean.bias"].shape[0]))
+            except (KeyError, IndexError, TypeError, AttributeError):
+                dims = None
+            if dims != self.dims:
+                raise CBLError(f"{source}'s policy does not fit the {self.method} env of {self.task}")
+        self.start = state
 
     def _starting_agent(self) -> SAC:
         sac = SAC(*self.dims, self.sac_config, device="cpu", seed=self.seed)
         if self.start is not None:
-            sac.load_state_dict(self.start)
+            if "actor_opt" in self.start:
+                sac.load_state_dict(self.start)
+            else:
+                sac.load_networks(self.start)
             sac.set_progress(0.0)  # refinement is a run of its own: the actor's full learning rate
         return sac
 
@@ -100,8 +120,11 @@ class FewShotRefiner:
             if not ok:
                 for _ in range(cfg.explore):
                     visit, rollouts = options[rollouts % len(options)], rollouts + 1
-                    for tr in run_episode(env, ic_seed, sac.act, options=visit)["transitions"]:
+                    rollout = run_episode(env, ic_seed, sac.act, options=visit)
+                    for tr in rollout["transitions"]:
                         replay.add(*tr)
+                    if self.on_rollout is not None:
+                        self.on_rollout(rollout)
                 for _ in range(cfg.updates_per_episode):
                     sac.update(replay.sample(cfg.batch_size))
                 ok = execute()

@@ -51,15 +51,21 @@ class BaseShiftedConstraint:
 
 class SimMirror:
     """The mirrored scene and the refinement that runs in it. `checkpoint` None with method
-    "gmm": the GMM alone (no policy, nothing to refine)."""
+    "gmm": the GMM alone (no policy, nothing to refine). With `link` (a
+    bridge.learner_link.LearnerLink) the refinement starts from the live run's newest agent,
+    asked for again before every refinement, and publishes its rollouts to that run."""
 
     def __init__(self, task: str, checkpoint=None, method: str = "sac-gmm-hap",
-                 config: FewShotConfig | None = None, junction_steps: int = 15, seed: int = 0):
+                 config: FewShotConfig | None = None, junction_steps: int = 15, seed: int = 0, link=None):
         from actors.tasks import cube_push_simple as push
 
         self.task, self.push_distance, self.wall_centre = task, push.PUSH_DISTANCE, np.array(push.WALL_CENTRE)
+        self.link = link
         self.refiner = FewShotRefiner(task, checkpoint, "sac-gmm" if method == "gmm" else method, config, seed,
-                                      episode_overrides={"junction_steps": junction_steps})
+                                      episode_overrides={"junction_steps": junction_steps},
+                                      agent=None if link is None else link.newest_agent())
+        if link is not None:
+            self.refiner.on_rollout = link.publish_rollout
         self.method = "gmm" if method == "gmm" else self.refiner.method
         self.env = self.refiner.env
         self._constraint = self.env.constraint
@@ -98,6 +104,8 @@ class SimMirror:
         is kept when it succeeds on the IC and with the cube PERCEPTION_MARGIN off it."""
         if self.method == "gmm" or episodes <= 0:
             return None
+        if self.link is not None:
+            self.refiner.set_start(self.link.newest_agent()["sac"])
         x, y = ic["cube_xy"]
         variants = [dict(ic, cube_xy=[x + dx * PERCEPTION_MARGIN, y + dy * PERCEPTION_MARGIN])
                     for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))]

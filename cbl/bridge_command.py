@@ -36,7 +36,9 @@ def add_bridge_parser(sub, t) -> None:
     src = br.add_mutually_exclusive_group()
     src.add_argument("--checkpoint", default=None,
                      help="policy.pt to start from (default: the task's committed policy of --method)")
-    src.add_argument("--connect", default=None, help="a learner's Zenoh endpoint, to start from its newest weights")
+    src.add_argument("--connect", default=None, help="a live run's Zenoh endpoint (e.g. tcp/learner-host:7447): refine from its learner's "
+                     "newest agent, asked for before every refinement, and publish the refinement's "
+                     "transitions to that run, as an actor")
     br.add_argument("--method", default="sac-gmm-hap", choices=METHODS,
                     help="gmm: the skill alone; else the refining method (default sac-gmm-hap)")
     br.add_argument("--episodes", type=t._positive_int, default=10, help="episodes (default 10)")
@@ -51,8 +53,8 @@ def add_bridge_parser(sub, t) -> None:
     br.set_defaults(func=cmd_bridge)
 
 
-def _policy_file(task: str, method: str, checkpoint) -> Path | None:
-    if method == "gmm":
+def _policy_file(task: str, method: str, checkpoint, connect=None) -> Path | None:
+    if method == "gmm" or connect:
         return None
     if checkpoint is not None:
         return Path(checkpoint)
@@ -97,15 +99,12 @@ def _write_report(run_dir: Path, results: list, task, method, robot, camera, pol
 
 def run_bridge(task: str, robot: str, camera: str, method: str = "sac-gmm-hap", checkpoint=None,
                episodes: int = 10, refine_episodes: int = 5, discrepancy: str = "table2", seed: int = IC_STREAM,
-               intrinsics=None, markers=None, run_dir=None, progress: bool = True) -> dict:
-    """The bridge's run: its report (per episode and in total), also written to RUN_DIR/report.json."""
-    from actors.envs import check_task, eval_ic_seed
-    from bridge.few_shot import FewShotConfig
-    from bridge.mirror import SimMirror
-    from bridge.perception import ScenePerception
-    from bridge.safety import SafetyLimits, SafetyMonitor
-    from bridge.session import BridgeConfig, BridgeSession
-    from bridge.twin import PUSH_TASKS, TABLE_II, TwinDiscrepancy
+               intrinsics=None, markers=None, run_dir=None, progress: bool = True, connect=None) -> dict:
+    """The bridge's run: its report (per episode and in total), also written to RUN_DIR/report.json.
+    `connect`: a live run's Zenoh endpoint; the refinement starts from its learner's newest
+    agent and publishes its rollouts there (bridge/learner_link.py)."""
+    from actors.envs import check_task
+    from bridge.twin import PUSH_TASKS
 
     check_task(task)
     if task not in PUSH_TASKS:
@@ -113,14 +112,43 @@ def run_bridge(task: str, robot: str, camera: str, method: str = "sac-gmm-hap", 
     twin_robot, twin_camera = robot == "twin", camera == "twin"
     if twin_robot != twin_camera:
         raise CBLError("--robot twin and --camera twin go together: the twin's camera sees the twin's scene")
-    policy = _policy_file(task, method, checkpoint)
+    if connect and method == "gmm":
+        raise CBLError("--connect gives a policy to refine; the gmm method has none")
+    policy = _policy_file(task, method, checkpoint, connect)
     run_dir = Path(run_dir or f"runs/bridge-{time.strftime('%Y%m%d-%H%M%S')}")
     run_dir.mkdir(parents=True, exist_ok=True)
-    if not twin_robot:
-        return _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes, intrinsics, markers,
-                             run_dir)
+    link = None
+    if connect:
+        from bridge.learner_link import LearnerLink
+        link = LearnerLink(connect, task, method)
+    try:
+        if not twin_robot:
+            return _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes, intrinsics,
+                                 markers, run_dir, link)
+        return _run_twin(task, method, policy, episodes, refine_episodes, discrepancy, seed, intrinsics, markers,
+                         run_dir, progress, link)
+    finally:
+        if link is not None:
+            link.close()
+
+
+def _source(policy, link) -> dict:
+    if link is None:
+        return {}
+    return {"connect": {"run": link.run, "bridge_id": link.bridge_id, "agent_version": link.version,
+                        "agents_received": link.agents_received, "transitions_published": link.sent}}
+
+
+def _run_twin(task, method, policy, episodes, refine_episodes, discrepancy, seed, intrinsics, markers, run_dir,
+              progress, link) -> dict:
+    from actors.envs import eval_ic_seed
+    from bridge.few_shot import FewShotConfig
+    from bridge.mirror import SimMirror
+    from bridge.perception import ScenePerception
+    from bridge.safety import SafetyLimits, SafetyMonitor
+    from bridge.session import BridgeConfig, BridgeSession
     from bridge.aruco_files import load_intrinsics, load_markers
-    from bridge.twin import TwinRobot, TwinWorld
+    from bridge.twin import TABLE_II, TwinDiscrepancy, TwinRobot, TwinWorld
     from tqdm import tqdm
 
     world = TwinWorld(task, TABLE_II if discrepancy == "table2" else TwinDiscrepancy(), seed=seed)
@@ -132,7 +160,7 @@ def run_bridge(task: str, robot: str, camera: str, method: str = "sac-gmm-hap", 
     marker_set = load_markers(markers_file)
     K, dist = (load_intrinsics(intrinsics) if intrinsics else (cam.K, cam.dist))
     perception = ScenePerception(marker_set, K, dist, world.mounts)
-    mirror = SimMirror(task, policy, method, FewShotConfig())
+    mirror = SimMirror(task, policy, method, FewShotConfig(), link=link)
     results = []
     with TwinRobot(world) as bot:
         monitor = SafetyMonitor(SafetyLimits(), bot, run_dir / "run.jsonl", clock=lambda: world.time)
@@ -145,13 +173,13 @@ def run_bridge(task: str, robot: str, camera: str, method: str = "sac-gmm-hap", 
             monitor.close()
             mirror.close()
             world.close()
-    return _write_report(run_dir, results, task=task, method=method, robot=robot, camera=camera, policy=policy,
+    return _write_report(run_dir, results, task=task, method=method, robot="twin", camera="twin", policy=policy,
                          refine_episodes=refine_episodes, discrepancy=world.discrepancy.to_dict(),
-                         ic_seeds=[r["ic_seed"] for r in results])
+                         ic_seeds=[r["ic_seed"] for r in results], **_source(policy, link))
 
 
 def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes, intrinsics, markers,
-                  run_dir) -> dict:
+                  run_dir, link=None) -> dict:
     """The UR5 over ur-rtde and a real camera; the operator puts the scene back between
     episodes (Enter). Success is not known to the bridge here (None): the report says what
     it executed, refused and perceived."""
@@ -176,7 +204,7 @@ def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes
     K, dist = load_intrinsics(intrinsics)
     perception = ScenePerception(load_markers(markers), K, dist, push_marker_mounts(push.CUBE_HALF, push.WALL_HALF))
     cam = OpenCVCamera(index, K, dist, time.monotonic)
-    mirror = SimMirror(task, policy, method, FewShotConfig())
+    mirror = SimMirror(task, policy, method, FewShotConfig(), link=link)
     results = []
     try:
         with RTDEBackend(robot[len("ur-rtde://"):]) as bot:
@@ -194,15 +222,13 @@ def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes
         cam.close()
         mirror.close()
     return _write_report(run_dir, results, task=task, method=method, robot=robot, camera=camera, policy=policy,
-                         refine_episodes=refine_episodes)
+                         refine_episodes=refine_episodes, **_source(policy, link))
 
 
 def cmd_bridge(args) -> int:
-    if args.connect:
-        raise CBLError("--connect (the learner's newest weights) is not built yet; give --checkpoint")
     report = run_bridge(args.task, args.robot, args.camera, args.method, args.checkpoint, args.episodes,
                         args.refine_episodes, args.discrepancy, args.seed, args.intrinsics, args.markers,
-                        args.run_dir, progress=not args.json and sys.stderr.isatty())
+                        args.run_dir, progress=not args.json and sys.stderr.isatty(), connect=args.connect)
     tot = report["total"]
     lines = [f"bridge {report['method']} on {report['task']} ({report['robot']}): "
              f"{tot['success_rate']:.0%} success over {tot['episodes']} episodes, "

@@ -77,6 +77,8 @@ SCHEMAS = {
                     "obs": "array", "actions": "array", "rewards": "array", "next_obs": "array",
                     "dones": "array"},
     "weights": {"run": str, "version": int, "sent_at": float, "tensors": dict},
+    # the whole agent (actor, critics, temperature) for the bridge's few-shot refinement
+    "agent": {"run": str, "version": int, "updates": int, "sac_config": dict, "tensors": dict},
     "actor_stats": {"run": str, "actor_id": str, "episodes": int, "successes": int,
                     "collisions": int, "violations": int, "steps": int, "steps_per_s": float,
                     "weights_version": int, "weights_received": int, "weights_latency_s": float},
@@ -149,9 +151,9 @@ def decode(payload: bytes, expect_kind: str | None = None, dims: dict | None = N
         fields[name] = v
     if kind == "transitions":
         _check_transitions(fields, dims or {})
-    elif kind == "weights":
+    elif kind in ("weights", "agent"):
         if fields["version"] < 0:
-            raise WireError("negative weights version")
+            raise WireError(f"negative {kind} version")
         fields["tensors"] = {str(k): unpack_array(v, f"tensors.{k}") for k, v in fields["tensors"].items()}
     elif kind == "control" and fields["command"] not in CONTROL_COMMANDS:
         raise WireError(f"unknown control command {fields['command']!r}")

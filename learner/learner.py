@@ -11,7 +11,8 @@ I/O (every key expression and message: docs/wire-protocol.md):
   callbacks only decode (bad messages are counted by `RejectCounter`, never raised) and
   queue or record; `ingest` moves the queue into the replay buffer;
 - it broadcasts `weights` on `cbl/<run>/weights`, with an increasing version, and answers
-  `cbl/<run>/weights/latest` with the newest;
+  `cbl/<run>/weights/latest` with the newest, and `cbl/<run>/agent/latest` with the whole
+  agent of that version (actor, critics, temperature: the bridge refines from it);
 - it answers `cbl/<run>/run_config` (what a joining actor needs) and `cbl/<run>/status`
   (what `cbl status` prints);
 - it holds the liveliness token `cbl/<run>/alive/learner`.
@@ -89,8 +90,9 @@ class Learner:
         self._put_weights = t.publisher(wire.key(run, "weights"))
         self._put_control = t.publisher(wire.key(run, "control"))
         self._run_config_msg = wire.encode("run_config", "learner", run=run, **run_config)
-        self._latest_weights = self._encode_weights()
+        self._latest_weights, self._latest_agent = self._encode_weights(), self._encode_agent()
         t.serve(wire.key(run, "weights", "latest"), lambda: self._latest_weights)
+        t.serve(wire.key(run, "agent", "latest"), lambda: self._latest_agent)
         t.serve(wire.key(run, "run_config"), lambda: self._run_config_msg)
         t.serve(wire.key(run, "status"), self.status_message)
         t.token(wire.key(run, "alive", "learner"))
@@ -146,9 +148,15 @@ class Learner:
         return wire.encode("weights", "learner", run=self.run, version=self.version, sent_at=time.time(),
                            tensors=tensors)
 
+    def _encode_agent(self) -> bytes:
+        # Encoded here, on the learner's own thread, never inside an update: the queryable's
+        # thread only hands out these bytes.
+        return wire.encode("agent", "learner", run=self.run, version=self.version, updates=self.sac.updates,
+                           sac_config=self.config.to_dict(), tensors=self.sac.networks())
+
     def broadcast(self) -> None:
         self.version += 1
-        self._latest_weights = self._encode_weights()
+        self._latest_weights, self._latest_agent = self._encode_weights(), self._encode_agent()
         self._put_weights(self._latest_weights)
 
     def ingest(self) -> int:

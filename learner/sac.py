@@ -45,6 +45,10 @@ class SACConfig:
     # on mean and log-std). Where tanh saturates, Q's gradient vanishes and nothing else
     # pulls a saturated refinement back.
     mean_reg: float = 0.0
+    # The same L2 pull on the actor's mean action, tanh(mean): near zero it adds to
+    # mean_reg, but its gradient fades where tanh saturates, as Q's does, so it does not
+    # outweigh Q where an IC needs a large delta theta.
+    action_mean_reg: float = 0.0
     # LayerNorm after each hidden layer of the critics (RLPD, Ball et al. 2023): it bounds
     # Q's extrapolation to actions the replay never saw. Off by default, on for SAC-GMM.
     critic_layer_norm: bool = False
@@ -132,6 +136,7 @@ class SAC:
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
         self.updates = 0
+        self.normalizer_fitted = False  # loaded networks bring their own normaliser
 
     def set_progress(self, fraction: float) -> None:
         """The share of the run's budget spent, in [0, 1]: sets the actor's learning rate."""
@@ -152,7 +157,7 @@ class SAC:
         c = self.config
         t = {k: torch.as_tensor(v, device=self.device) for k, v in batch.items()}
         obs, act, rew, nxt, done = t["obs"], t["actions"], t["rewards"], t["next_obs"], t["dones"]
-        if c.normalize_obs and self.updates == 0:
+        if c.normalize_obs and not self.normalizer_fitted:
             self.fit_obs_normalizer(obs)
         alpha = self.log_alpha.exp().detach()
 
@@ -190,6 +195,8 @@ class SAC:
         actor_loss = (alpha * logp - q_pi).mean()
         if c.mean_reg:
             actor_loss = actor_loss + 0.5 * c.mean_reg * pre_tanh_mean.pow(2).sum(-1).mean()
+        if c.action_mean_reg:
+            actor_loss = actor_loss + 0.5 * c.action_mean_reg * torch.tanh(pre_tanh_mean).pow(2).sum(-1).mean()
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
@@ -212,6 +219,7 @@ class SAC:
         for net in (self.actor, self.critic, self.critic_target):
             net.obs_mean.copy_(mean)
             net.obs_scale.copy_(scale)
+        self.normalizer_fitted = True
 
     @torch.no_grad()
     def _soft_update(self) -> None:
@@ -225,12 +233,41 @@ class SAC:
                 "updates": self.updates, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
                 "config": self.config.to_dict()}
 
-    def load_state_dict(self, d: dict) -> None:
-        for k in ("actor", "critic", "critic_target"):
+    NETWORKS = ("actor", "critic", "critic_target")
+
+    def networks(self) -> dict:
+        """The actor, critics and temperature as one flat map of float32 arrays
+        ("actor.<name>", ..., "log_alpha"): the `agent` message of the wire protocol."""
+        out = {f"{net}.{k}": v.detach().cpu().numpy().astype(np.float32)
+               for net in self.NETWORKS for k, v in getattr(self, net).state_dict().items()}
+        out["log_alpha"] = self.log_alpha.detach().cpu().numpy().astype(np.float32).reshape(1)
+        return out
+
+    @staticmethod
+    def state_from_networks(flat: dict) -> dict:
+        """`networks()`'s map as the network part of a `state_dict` (for `load_networks`)."""
+        d = {net: {} for net in SAC.NETWORKS}
+        for name, v in flat.items():
+            net, _, k = name.partition(".")
+            if net in d and k:
+                d[net][k] = torch.as_tensor(np.array(v))
+        d["log_alpha"] = torch.as_tensor(np.array(flat["log_alpha"], np.float32).reshape(()))
+        return d
+
+    def load_networks(self, d: dict) -> None:
+        """The actor, critics and temperature of a `state_dict`; the optimisers start afresh.
+        The observation normaliser counts as fitted where the networks have trained
+        (`d["updates"]` > 0, or no count given)."""
+        for k in self.NETWORKS:
             getattr(self, k).load_state_dict(d[k])
         with torch.no_grad():
-            self.log_alpha.copy_(d["log_alpha"].to(self.device))
+            self.log_alpha.copy_(torch.as_tensor(d["log_alpha"]).reshape(()).to(self.device))
+        self.normalizer_fitted = int(d.get("updates", 1)) > 0
+
+    def load_state_dict(self, d: dict) -> None:
+        self.load_networks(d)
         self.actor_opt.load_state_dict(d["actor_opt"])
         self.q_opt.load_state_dict(d["q_opt"])
         self.alpha_opt.load_state_dict(d["alpha_opt"])
         self.updates = int(d["updates"])
+        self.normalizer_fitted = self.updates > 0

@@ -44,6 +44,12 @@ def test_round_trips():
     assert decode(encode("learner_status", "learner", **status), "learner_status").fields == status
     val = dict(run="r1", actor_id="a0", weights_version=3, episodes=20, successes=11)
     assert decode(encode("validation", "a0", **val), "validation").fields == val
+    agent = dict(run="r1", version=4, updates=200, sac_config={"lr": 3e-4},
+                 tensors={"critic.net.0.weight": np.ones((2, 41, 8), np.float32), "log_alpha": np.zeros(1, np.float32)})
+    m = decode(encode("agent", "learner", **agent), "agent")
+    assert m["updates"] == 200 and m["tensors"]["critic.net.0.weight"].shape == (2, 41, 8)
+    with pytest.raises(WireError, match="negative agent version"):
+        decode(encode("agent", "learner", **dict(agent, version=-1)), "agent")
 
 
 def test_key_expressions():

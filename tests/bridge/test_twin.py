@@ -183,4 +183,5 @@ def test_cbl_bridge_refuses_bad_combinations(tmp_path):
             a = dict(zip(argv[::2], argv[1::2]))
             run_bridge(TASK, a["--robot"], a["--camera"], checkpoint=a.get("--checkpoint"), episodes=1,
                        run_dir=tmp_path, progress=False)
-    assert main(["bridge", "--task", TASK, "--robot", "twin", "--camera", "twin", "--connect", "tcp/127.0.0.1:1"]) != 0
+    assert main(["bridge", "--task", TASK, "--robot", "twin", "--camera", "twin", "--method", "gmm",
+                 "--connect", "tcp/127.0.0.1:1"]) != 0  # the GMM has no policy to take from a run

@@ -1,0 +1,100 @@
+"""The bridge on a live run's Zenoh network: an actor like the others (`cbl bridge --connect`).
+
+- It finds the run by its learner's liveliness token and takes the run's configuration, as
+  `cbl actors` does (actors.supervisor.fetch_run_config), and refuses a run of another
+  task or method.
+- Before each refinement it asks `cbl/<run>/agent/latest` for the learner's newest agent:
+  actor, critics and temperature (the few-shot routine needs all three; the actors'
+  `weights` broadcast carries the actor alone).
+- It publishes the refinement's exploration rollouts in the mirror as `transitions` on
+  `cbl/<run>/transitions/<bridge id>`, and its counts as `actor_stats`, and holds the
+  liveliness token `cbl/<run>/alive/actor/<bridge id>`: the learner treats it as an actor.
+Everything it receives is decoded by cbl_core.wire (msgpack and raw arrays, never pickle);
+a bad reply is counted and dropped. docs/wire-protocol.md lists the keys and messages.
+"""
+from __future__ import annotations
+
+import os
+import socket
+import time
+
+import numpy as np
+
+from cbl_core import wire
+from cbl_core.errors import CBLError
+
+
+class LearnerLink:
+    def __init__(self, endpoint: str, task: str, method: str, bridge_id: str | None = None, wait: float = 60.0):
+        from actors.supervisor import fetch_run_config
+        from cbl_core.transport import ZenohTransport
+
+        self.transport = ZenohTransport(connect=[endpoint])
+        try:
+            self.run, self.run_config = fetch_run_config(self.transport.session, None, wait)
+        except BaseException:
+            self.transport.close()
+            raise
+        if (self.run_config["task"], self.run_config["method"]) != (task, method):
+            self.transport.close()
+            raise CBLError(f"the run at {endpoint} trains {self.run_config['method']} on {self.run_config['task']}, "
+                           f"not {method} on {task}")
+        self.bridge_id = bridge_id or f"{socket.gethostname()}-{os.getpid()}-bridge"
+        self.rejects = wire.RejectCounter()
+        t = self.transport
+        t.token(wire.key(self.run, "alive", "actor", self.bridge_id))
+        self._put_transitions = t.publisher(wire.key(self.run, "transitions", self.bridge_id))
+        self._put_stats = t.publisher(wire.key(self.run, "stats", "actor", self.bridge_id), reliable=False)
+        self.version = -1  # of the agent the refinement starts from
+        self.agents_received = 0
+        self.episodes = 0
+        self.counts = {"episodes": 0, "successes": 0, "collisions": 0, "violations": 0, "steps": 0}
+        self.sent = 0
+        self._t0 = time.perf_counter()
+
+    def newest_agent(self, timeout: float = 10.0) -> dict:
+        """The learner's newest agent as FewShotRefiner takes it: method, skill model,
+        episode and SAC settings, and the networks (a state_dict without optimisers)."""
+        from learner.sac import SAC
+
+        for payload in self.transport.query(wire.key(self.run, "agent", "latest"), timeout=timeout):
+            m = self.rejects.decode(payload, "agent", "learner")
+            if m is None or m["run"] != self.run:
+                continue
+            try:
+                state = {**SAC.state_from_networks(m["tensors"]), "updates": m["updates"]}
+            except (KeyError, ValueError, TypeError):
+                self.rejects.reject("learner", "agent", "tensors are not an agent's networks")
+                continue
+            self.version = m["version"]
+            self.agents_received += 1
+            rc = self.run_config
+            return {"method": rc["method"], "skill_model": rc["skill_model"], "episode_config": rc["episode_config"],
+                    "sac_config": m["sac_config"], "sac": state, "version": m["version"], "updates": m["updates"]}
+        raise CBLError(f"the learner of run {self.run} sent no agent within {timeout:.0f} s")
+
+    def publish_rollout(self, rollout: dict) -> None:
+        """One exploration rollout of the refinement (actors.episode_rollout.run_episode's
+        result): its transitions, then the bridge's counts."""
+        transitions = rollout["transitions"]
+        if not transitions:
+            return
+        obs, act, rew, nxt, done = (np.asarray(col, np.float32) for col in zip(*transitions))
+        self._put_transitions(wire.encode(
+            "transitions", self.bridge_id, run=self.run, actor_id=self.bridge_id,
+            episode_ids=np.full(len(rew), self.episodes, np.int64), weights_version=self.version,
+            obs=obs, actions=act, rewards=rew, next_obs=nxt, dones=done))
+        self.sent += len(rew)
+        self.episodes += 1
+        self.counts["episodes"] += 1
+        for k, n in (("successes", "success"), ("collisions", "collision"), ("violations", "violation")):
+            self.counts[k] += int(rollout[n])
+        self.counts["steps"] += len(rew) * int(self.run_config["episode_config"].get("batch_steps", 1))
+        self._put_stats(wire.encode(
+            "actor_stats", self.bridge_id, run=self.run, actor_id=self.bridge_id,
+            steps_per_s=self.counts["steps"] / max(1e-9, time.perf_counter() - self._t0),
+            weights_version=self.version, weights_received=self.agents_received,
+            weights_latency_s=0.0, **self.counts))
+
+    def close(self) -> None:
+        self.transport.close()

@@ -1,0 +1,99 @@
+"""`cbl bridge --connect`: the bridge joins a live run over real Zenoh on loopback, refines
+from the learner's newest agent (actor, critics, temperature) and feeds its rollouts to
+that learner, which counts it as an actor."""
+import time
+
+import numpy as np
+import pytest
+import torch
+
+import actors  # noqa: F401
+from actors.envs import eval_ic_seed
+from actors.episode_rollout import run_episode
+from actors.methods import make_method_env
+from actors.skill_episode import default_config
+from actors.skills import base_skill_model
+from bridge.few_shot import FewShotConfig, FewShotRefiner
+from bridge.learner_link import LearnerLink
+from cbl.bridge_command import run_bridge
+from cbl.launcher import make_run_config
+from cbl_core.errors import CBLError
+from cbl_core.transport import ZenohTransport
+from helpers import free_port
+from learner.learner import Learner
+
+pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
+
+TASK = "CBL-CubePushSimple-v0"
+
+
+@pytest.fixture(autouse=True)
+def small_world(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("CBL_CACHE", str(tmp_path_factory.getbasetemp() / "cbl-cache"))
+    monkeypatch.setattr("actors.skills.DEMOS", 6)
+
+
+def _an_ic_the_gmm_fails() -> int:
+    env = make_method_env(TASK, "sac-gmm", base_skill_model(TASK), default_config(TASK))
+    zero = np.zeros(env.action_space.shape, np.float32)
+    try:
+        return next(s for s in (eval_ic_seed(0, i) for i in range(20))
+                    if not run_episode(env, s, lambda o: zero)["success"])
+    finally:
+        env.close()
+
+
+def _wait_for(cond, timeout=20.0):
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return cond()
+
+
+def test_the_bridge_refines_from_the_runs_agent_and_feeds_its_learner(tmp_path):
+    failing = _an_ic_the_gmm_fails()
+    run_config, sac_cfg = make_run_config(TASK, "sac-gmm", 0, progress=False)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    learner = Learner("bridge-test", run_config, sac_cfg, ZenohTransport(listen=[endpoint]))
+    link = refiner = None
+    try:
+        with torch.no_grad():  # an agent unlike a fresh one, so that taking it is visible
+            for p in learner.sac.critic.parameters():
+                p.add_(0.01)
+            learner.sac.log_alpha.add_(0.5)
+        learner.broadcast()
+        link = LearnerLink(endpoint, TASK, "sac-gmm", bridge_id="bridge-0", wait=20)
+        agent = link.newest_agent()
+        assert agent["version"] == learner.version == 1 and link.run == "bridge-test"
+        refiner = FewShotRefiner(TASK, None, "sac-gmm", FewShotConfig(updates_per_episode=8), agent=agent)
+        start = refiner._starting_agent()
+        for mine, theirs in ((start.critic, learner.sac.critic), (start.actor, learner.sac.actor)):
+            assert all(torch.equal(a, b) for a, b in zip(mine.state_dict().values(), theirs.state_dict().values()))
+        assert start.alpha == pytest.approx(learner.sac.alpha)
+
+        refiner.on_rollout = link.publish_rollout
+        res = refiner.run(failing, 2)
+        assert res["zero_shot"] is False and link.sent > 0  # it explored, and published what it explored
+        assert _wait_for(lambda: learner.received["transitions"] == link.sent)
+        learner.ingest()
+        assert len(learner.replay) == link.sent and learner.rejects.total == 0
+        assert _wait_for(lambda: learner.actor_stats_copy().get("bridge-0", {}).get("episodes") == link.episodes)
+
+        with pytest.raises(CBLError, match="trains sac-gmm on CBL-CubePushSimple-v0, not sac-gmm-hap"):
+            LearnerLink(endpoint, TASK, "sac-gmm-hap", wait=10)
+
+        # The whole bridge on the twin, its mirror refining from the run's agent.
+        report = run_bridge(TASK, "twin", "twin", "sac-gmm", episodes=1, refine_episodes=1, run_dir=tmp_path,
+                            progress=False, connect=endpoint)
+        c = report["connect"]
+        assert c["run"] == "bridge-test" and c["agent_version"] == 1 and c["agents_received"] == 2
+        assert report["checkpoint"] is None and len(report["episodes"]) == 1
+    finally:
+        for x in (refiner, link, learner):
+            if x is not None:
+                x.close()
+
+
+def test_the_bridge_says_when_no_learner_answers():
+    with pytest.raises(CBLError, match="no learner answered"):
+        LearnerLink(f"tcp/127.0.0.1:{free_port()}", TASK, "sac-gmm", wait=1)
