@@ -1,7 +1,7 @@
 """The bridge's safety limits and its run log.
 
-`SafetyLimits`: the workspace box, speed and acceleration limits, joint limits, marker age
-and protective stops per window, validated from a dict; a value that loosens a default
+`SafetyLimits`: the workspace box, speed and acceleration limits, joint limits, marker age,
+the hand-eye agreement and protective stops per window, validated from a dict; a value that loosens a default
 must be named as an explicit override (`bridge.safety.SafetyMonitor` logs each one).
 `RunLog`: every command and every refusal as one JSON line, flushed per line.
 """
@@ -37,6 +37,10 @@ MAX_ANGULAR_SPEED = 0.6
 # At 0.25 m/s the tool moves 5 cm in 0.2 s, about the pusher paddle's width: older marker
 # poses are no longer the scene. A 30 fps camera delivers six frames in that time.
 MARKER_MAX_AGE = 0.2
+# Perception against the robot's own reading: the tool marker, at rest, must put the flange
+# within this of where the joints put it (the twin's perception errs by about 5 mm there;
+# docs/results.md). More is a camera-to-base calibration, or a marker, that has moved.
+MAX_HAND_EYE_ERROR = 0.03
 # SenseAct's rule: more stops than this within the window is the setup failing, not bad luck.
 MAX_PROTECTIVE_STOPS = 3
 PROTECTIVE_STOP_WINDOW = 60.0  # s
@@ -51,7 +55,7 @@ class BridgeAbort(CBLError):
 # joint limits and joint speed may never pass the UR5's own, whatever the overrides.
 _LOOSER = {"workspace_min": "<", "workspace_max": ">", "max_speed": ">", "max_angular_speed": ">",
            "max_acceleration": ">", "max_joint_speed": ">", "joint_lower": "<", "joint_upper": ">",
-           "marker_max_age": ">", "max_protective_stops": ">", "protective_stop_window": "<"}
+           "marker_max_age": ">", "max_hand_eye_error": ">", "max_protective_stops": ">", "protective_stop_window": "<"}
 _HARDWARE = {"joint_lower": tuple(kin.JOINT_LOWER), "joint_upper": tuple(kin.JOINT_UPPER),
              "max_joint_speed": float(np.min(kin.JOINT_VELOCITY_LIMIT))}
 _VECTORS = {"workspace_min": 3, "workspace_max": 3, "joint_lower": 6, "joint_upper": 6}
@@ -73,6 +77,7 @@ class SafetyLimits:
     joint_lower: tuple = _HARDWARE["joint_lower"]  # rad
     joint_upper: tuple = _HARDWARE["joint_upper"]
     marker_max_age: float = MARKER_MAX_AGE         # s
+    max_hand_eye_error: float = MAX_HAND_EYE_ERROR  # m, tool marker against the joints, at rest
     max_protective_stops: int = MAX_PROTECTIVE_STOPS
     protective_stop_window: float = PROTECTIVE_STOP_WINDOW  # s
     overrides: tuple = ()                          # the names allowed to loosen a default

@@ -13,6 +13,7 @@ An episode:
    where it would pass the speed limits (`_within_speed`), the batch checked
    by the safety monitor and executed pose by pose, a picture every `picture_every`
    control periods, the watchdog ticking every period.
+Every picture that shows the tool marker is checked against the joints (`_hand_eye`).
 A refused pose ends the episode as the constraint's violation does in simulation; a hold
 (stale markers, a protective stop) waits up to `hold_periods` for the markers to be fresh
 and the robot free again, then ends the episode. The refinement runs on the bridge's own
@@ -34,6 +35,9 @@ from .perception import REQUIRED_ROLES
 
 # The bridge slows a batch down to stay under this share of the monitor's speed limits.
 SPEED_MARGIN = 0.9
+# Pictures in a row whose tool marker disagrees with the joints before the bridge stops:
+# one bad detection is noise, three (0.3 s at a picture every 0.1 s) are a moved camera.
+HAND_EYE_PICTURES = 3
 
 
 @dataclasses.dataclass
@@ -54,6 +58,7 @@ class BridgeSession:
         self.monitor, self.world, self.config = monitor, world, config
         self.period = robot.period
         self.max_age = monitor.limits.marker_max_age
+        self._hand_eye_errors, self._hand_eye_over, self._hand_eye_fault = [], 0, None
 
     # ------------------------------------------------------------------ time and pictures
     def _now(self) -> float:
@@ -67,7 +72,7 @@ class BridgeSession:
 
     def _picture(self, errors: dict) -> None:
         image, stamp = self.camera.read()
-        self.perception.update(image, stamp)
+        self._hand_eye(self.perception.update(image, stamp))
         now = self._now()
         self.monitor.feed_markers(now, self.perception.ages(now))
         if self.world is not None:  # perception against the twin's ground truth
@@ -84,6 +89,28 @@ class BridgeSession:
                 errors[role]["xy_mm"].append(1000.0 * float(np.linalg.norm(T[:2, 3] - truth[role][:2, 3])))
                 errors[role]["deg"].append(float(np.degrees(rotation_angle(T[:3, :3], truth[role][:3, :3]))))
 
+    def _hand_eye(self, seen) -> None:
+        """The tool marker against the robot's own reading, in every picture that shows it:
+        the flange it puts in the base frame against the flange of the joints read as the
+        picture was taken. A camera-to-base transform or a marker that moved would put every
+        perceived body off by as much; HAND_EYE_PICTURES pictures in a row over the limit
+        end the episode (`_command` returns the reason), and the run log records it."""
+        if "end_effector" not in seen:
+            return
+        ee = self.perception.bodies(self._now(), self.max_age).get("end_effector")
+        if ee is None:
+            return
+        err = float(np.linalg.norm(ee[:3, 3] - kin.fk_matrix(self.robot.joint_positions())[:3, 3]))
+        self._hand_eye_errors.append(err)
+        limit = self.monitor.limits.max_hand_eye_error
+        self._hand_eye_over = self._hand_eye_over + 1 if err > limit else 0
+        if self._hand_eye_over >= HAND_EYE_PICTURES and self._hand_eye_fault is None:
+            self._hand_eye_fault = (
+                f"hand-eye: the tool marker put the flange {1000 * err:.0f} mm from where the joints put it "
+                f"(> {1000 * limit:.0f} mm) in {HAND_EYE_PICTURES} pictures in a row: recalibrate the camera "
+                "or remount the marker")
+            self.monitor.log.write("refused", reason=self._hand_eye_fault)
+
     def _scene(self, errors: dict, goal_xy=None):
         """The mirror's IC from the freshest perception, waiting (holding) for it if need be."""
         for _ in range(self.config.hold_periods + 1):
@@ -96,6 +123,8 @@ class BridgeSession:
 
     def _command(self, pose, errors: dict, stats: dict) -> str | None:
         """Send one pose, waiting out a hold; the reason it could not go, else None."""
+        if self._hand_eye_fault is not None:
+            return self._hand_eye_fault
         for _ in range(self.config.hold_periods + 1):
             self.monitor.tick(self._now())
             if self.monitor.command(pose, self.period):
@@ -164,16 +193,16 @@ class BridgeSession:
             self.world.reset(ic_seed)
             self.robot.sync()
         self.perception.filter = MarkerFilter(self.perception.filter.time_constant)
+        self._hand_eye_errors, self._hand_eye_over, self._hand_eye_fault = [], 0, None
         errors, stats = {}, {"held_periods": 0, "steps": 0}
         for _ in range(cfg.settle_pictures):
             self._wait_one_period()
             self._picture(errors)
         env = self.mirror.env
         end, ic, refine, refine_s, batches = None, None, None, 0.0, 0
-        if self.monitor.holding is None:
+        end = None if self.monitor.holding is None else f"held: {self.monitor.holding}"
+        if end is None:
             end = self._move_to(env.batch_poses(0, env.refinement.base)[0], errors, stats)
-        else:
-            end = f"held: {self.monitor.holding}"
         if end is None:
             ic = self._scene(errors)
             end = "scene not seen" if ic is None else None
@@ -227,6 +256,8 @@ class BridgeSession:
             "refinement": None if refine is None else {
                 "episodes": len(refine["success_by_episode"]), "zero_shot": refine["zero_shot"],
                 "success_by_episode": refine["success_by_episode"]},
+            "hand_eye_mm": _median([1000.0 * e for e in self._hand_eye_errors]),
+            "hand_eye_max_mm": (round(1000.0 * max(self._hand_eye_errors), 2) if self._hand_eye_errors else None),
             "refinement_seconds": round(refine_s, 2),
             "refinement_seconds_per_batch": round(refine_s / batches, 2) if batches else None,
             "perception_error": {role: {"median_mm": _median(e["mm"]), "median_xy_mm": _median(e["xy_mm"]),

@@ -167,6 +167,8 @@ def test_cbl_bridge_on_the_twin_reports_every_episode(tmp_path, capsys):
                                     "perception_error", "refinement_seconds_per_batch"}
     assert ep["batches"] >= 1 and ep["steps"] > 0
     assert ep["perception_error"]["object"]["median_xy_mm"] < 20.0
+    assert ep["hand_eye_mm"] is not None and ep["hand_eye_mm"] < 15.0  # the tool marker agrees with the joints
+    assert not (ep["ended_by"] or "").startswith("hand-eye")
     log = [json.loads(line) for line in (tmp_path / "run.jsonl").read_text().splitlines()]
     assert sum(line["kind"] == "command" for line in log) == ep["steps"]
     assert json.loads((tmp_path / "report.json").read_text())["episodes"] == report["episodes"]
@@ -185,3 +187,27 @@ def test_cbl_bridge_refuses_bad_combinations(tmp_path):
                        run_dir=tmp_path, progress=False)
     assert main(["bridge", "--task", TASK, "--robot", "twin", "--camera", "twin", "--method", "gmm",
                  "--connect", "tcp/127.0.0.1:1"]) != 0  # the GMM has no policy to take from a run
+
+
+def test_a_tool_marker_that_disagrees_with_the_joints_stops_the_bridge(world, tmp_path):
+    """The hand-eye check: with the tool marker 5 cm off where M.yaml's mount says, the
+    perceived flange is 5 cm off the joints' flange; the episode ends, and the log says why."""
+    from bridge.session import BridgeSession
+
+    cam = world.camera()
+    moved = dict(world.mounts)
+    local, length, *rest = moved["end_effector"]
+    local = np.array(local, float, copy=True)
+    local[:3, 3] += [0.05, 0.0, 0.0]
+    moved["end_effector"] = (local, length, *rest)
+    perception = ScenePerception(_marker_set(world, tmp_path), cam.K, cam.dist, moved)
+    mirror = SimMirror(TASK, None, "gmm")
+    with TwinRobot(world) as robot:
+        monitor = SafetyMonitor(SafetyLimits(), robot, tmp_path / "run.jsonl", clock=lambda: world.time)
+        ep = BridgeSession(robot, cam, perception, mirror, monitor, world=world).episode(5)
+        monitor.close()
+    mirror.close()
+    assert ep["ended_by"].startswith("hand-eye") and ep["hand_eye_max_mm"] > 40.0, ep
+    assert not ep["success"] and ep["refusals"] == 1
+    log = [json.loads(line) for line in (tmp_path / "run.jsonl").read_text().splitlines()]
+    assert [line for line in log if line["kind"] == "refused"][0]["reason"].startswith("hand-eye")
