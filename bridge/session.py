@@ -38,6 +38,9 @@ SPEED_MARGIN = 0.9
 # Pictures in a row whose tool marker disagrees with the joints before the bridge stops:
 # one bad detection is noise, three (0.3 s at a picture every 0.1 s) are a moved camera.
 HAND_EYE_PICTURES = 3
+# s: how far behind a moving tool the filtered marker track may be: the filter's time
+# constant (bridge.perception, 0.05 s) and up to one control period of latency (0.05 s).
+HAND_EYE_LAG = 0.1
 
 
 @dataclasses.dataclass
@@ -58,7 +61,7 @@ class BridgeSession:
         self.monitor, self.world, self.config = monitor, world, config
         self.period = robot.period
         self.max_age = monitor.limits.marker_max_age
-        self._hand_eye_errors, self._hand_eye_over, self._hand_eye_fault = [], 0, None
+        self._hand_eye_errors, self._hand_eye_over, self._hand_eye_fault, self._last_flange = [], 0, None, None
 
     # ------------------------------------------------------------------ time and pictures
     def _now(self) -> float:
@@ -93,16 +96,19 @@ class BridgeSession:
         """The tool marker against the robot's own reading, in every picture that shows it:
         the flange it puts in the base frame against the flange of the joints read as the
         picture was taken. A camera-to-base transform or a marker that moved would put every
-        perceived body off by as much; HAND_EYE_PICTURES pictures in a row over the limit
-        end the episode (`_command` returns the reason), and the run log records it."""
-        if "end_effector" not in seen:
-            return
-        ee = self.perception.bodies(self._now(), self.max_age).get("end_effector")
+        perceived body off by as much. The filtered track lags a moving tool, so the limit
+        grows by the tool's speed times HAND_EYE_LAG. HAND_EYE_PICTURES pictures in a row
+        over it end the episode (`_command` returns the reason); the run log records it."""
+        now = self._now()
+        flange = kin.fk_matrix(self.robot.joint_positions())[:3, 3]
+        last, self._last_flange = self._last_flange, (now, flange)
+        speed = 0.0 if last is None or now <= last[0] else float(np.linalg.norm(flange - last[1])) / (now - last[0])
+        ee = self.perception.bodies(now, self.max_age).get("end_effector") if "end_effector" in seen else None
         if ee is None:
             return
-        err = float(np.linalg.norm(ee[:3, 3] - kin.fk_matrix(self.robot.joint_positions())[:3, 3]))
+        err = float(np.linalg.norm(ee[:3, 3] - flange))
         self._hand_eye_errors.append(err)
-        limit = self.monitor.limits.max_hand_eye_error
+        limit = self.monitor.limits.max_hand_eye_error + speed * HAND_EYE_LAG
         self._hand_eye_over = self._hand_eye_over + 1 if err > limit else 0
         if self._hand_eye_over >= HAND_EYE_PICTURES and self._hand_eye_fault is None:
             self._hand_eye_fault = (
@@ -193,7 +199,7 @@ class BridgeSession:
             self.world.reset(ic_seed)
             self.robot.sync()
         self.perception.filter = MarkerFilter(self.perception.filter.time_constant)
-        self._hand_eye_errors, self._hand_eye_over, self._hand_eye_fault = [], 0, None
+        self._hand_eye_errors, self._hand_eye_over, self._hand_eye_fault, self._last_flange = [], 0, None, None
         errors, stats = {}, {"held_periods": 0, "steps": 0}
         for _ in range(cfg.settle_pictures):
             self._wait_one_period()
