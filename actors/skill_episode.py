@@ -143,9 +143,13 @@ class SkillRefinementEnv(gym.Env):
         if self.config.obs_noise_std > 0:
             s = s + self._noise.normal(0.0, self.config.obs_noise_std, size=6)
         if self.config.progress_obs:
-            s = np.concatenate([s, [0.1 * self.batch / self.config.batches],
-                                0.1 * self.refinement.progress()])
+            s = np.concatenate([s, self.progress_features(self.batch, self.refinement.progress())])
         return s.astype(np.float32)
+
+    def progress_features(self, batch: int, theta_progress: np.ndarray) -> np.ndarray:
+        """The `progress_obs` part of s: the batch index over nu and theta's accumulated
+        change (ThetaRefinement.progress), both times 0.1."""
+        return np.concatenate([[0.1 * batch / self.config.batches], 0.1 * np.asarray(theta_progress, float)])
 
     def _qpos(self) -> np.ndarray:
         return self.env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy().astype(np.float64)

@@ -92,9 +92,15 @@ class SimMirror:
         return {"robot_base": base.tolist(), "cube_xy": cube.tolist(), "goal_xy": goal.tolist(),
                 "robot_qpos": np.asarray(q, float).tolist()}
 
-    def observe(self, ic: dict) -> np.ndarray:
-        """s of the mirrored scene in the state `ic`."""
+    def observe(self, ic: dict, batch: int = 0, theta_progress=None) -> np.ndarray:
+        """s of the mirrored scene in the state `ic`, at `batch` of the skill with theta's
+        change so far (ThetaRefinement.progress; where the policy's s holds the episode's
+        progress, EpisodeConfig.progress_obs)."""
         obs, _ = self.env.reset(seed=0, options={"initial_condition": ic})
+        if self.env.config.progress_obs:
+            if theta_progress is None:
+                theta_progress = np.zeros(self.env.action_space.shape)
+            obs = np.concatenate([obs[:6], self.env.progress_features(batch, theta_progress)]).astype(np.float32)
         return obs
 
     # ------------------------------------------------------------------ the refinement

@@ -228,7 +228,7 @@ class BridgeSession:
                 if ic_now is None:
                     end = "scene lost"
                     break
-                obs = self.mirror.observe(ic_now)
+                obs = self.mirror.observe(ic_now, b, theta.progress())
                 self.monitor.envelope = self.mirror.constraint
                 before_theta = theta.theta.copy()
                 theta.apply(self.mirror.act(obs))
