@@ -1,6 +1,8 @@
 """`cbl bridge --connect`: the bridge joins a live run over real Zenoh on loopback, refines
 from the learner's newest agent (actor, critics, temperature) and feeds its rollouts to
-that learner, which counts it as an actor."""
+that learner, which counts it as an actor; then the whole `cbl bridge` on the twin, and
+its report."""
+import json
 import time
 
 import numpy as np
@@ -15,7 +17,7 @@ from actors.skill_episode import default_config
 from actors.skills import base_skill_model
 from bridge.few_shot import FewShotConfig, FewShotRefiner
 from bridge.learner_link import LearnerLink
-from cbl.bridge_command import run_bridge
+from cbl.cli import main
 from cbl.launcher import make_run_config
 from cbl_core.errors import CBLError
 from cbl_core.transport import ZenohTransport
@@ -50,7 +52,7 @@ def _wait_for(cond, timeout=20.0):
     return cond()
 
 
-def test_the_bridge_refines_from_the_runs_agent_and_feeds_its_learner(tmp_path):
+def test_the_bridge_refines_from_the_runs_agent_and_feeds_its_learner(tmp_path, capsys):
     failing = _an_ic_the_gmm_fails()
     run_config, sac_cfg = make_run_config(TASK, "sac-gmm", 0, progress=False)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -82,12 +84,28 @@ def test_the_bridge_refines_from_the_runs_agent_and_feeds_its_learner(tmp_path):
         with pytest.raises(CBLError, match="trains sac-gmm on CBL-CubePushSimple-v0, not sac-gmm-hap"):
             LearnerLink(endpoint, TASK, "sac-gmm-hap", wait=10)
 
-        # The whole bridge on the twin, its mirror refining from the run's agent.
-        report = run_bridge(TASK, "twin", "twin", "sac-gmm", episodes=1, refine_episodes=1, run_dir=tmp_path,
-                            progress=False, connect=endpoint)
+        # The whole `cbl bridge` on the twin, its mirror refining from the run's agent.
+        capsys.readouterr()
+        assert main(["bridge", "--task", TASK, "--robot", "twin", "--camera", "twin", "--method", "sac-gmm",
+                     "--connect", endpoint, "--episodes", "1", "--refine-episodes", "1", "--run-dir", str(tmp_path),
+                     "--json"]) == 0
+        report = json.loads(capsys.readouterr().out)
         c = report["connect"]
         assert c["run"] == "bridge-test" and c["agent_version"] == 1 and c["agents_received"] == 2
-        assert report["checkpoint"] is None and len(report["episodes"]) == 1
+        assert report["checkpoint"] is None
+        ep, = report["episodes"]
+        for key in ("success", "collision", "refusals", "watchdog_stops", "perception_error",
+                    "refinement_seconds_per_batch", "ended_by", "hand_eye_mm", "hand_eye_max_mm"):
+            assert key in ep
+        assert set(report["total"]) >= {"success_rate", "collision_rate", "refusals", "watchdog_stops",
+                                        "perception_error", "refinement_seconds_per_batch"}
+        assert ep["batches"] >= 1 and ep["steps"] > 0
+        assert ep["perception_error"]["object"]["median_xy_mm"] < 20.0
+        assert ep["hand_eye_mm"] is not None and ep["hand_eye_mm"] < 15.0  # the tool marker agrees with the joints
+        assert not (ep["ended_by"] or "").startswith("hand-eye")
+        log = [json.loads(line) for line in (tmp_path / "run.jsonl").read_text().splitlines()]
+        assert sum(line["kind"] == "command" for line in log) == ep["steps"]
+        assert json.loads((tmp_path / "report.json").read_text())["episodes"] == report["episodes"]
     finally:
         for x in (refiner, link, learner):
             if x is not None:

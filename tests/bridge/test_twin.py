@@ -153,25 +153,14 @@ def test_easing_a_batch_starts_where_the_skill_was_heading():
         env.close()
 
 
-def test_cbl_bridge_on_the_twin_reports_every_episode(tmp_path, capsys):
-    from cbl.cli import main
+def test_without_a_checkpoint_the_bridge_takes_the_tasks_committed_policy():
+    """(The whole `cbl bridge` on the twin runs in tests/bridge/test_learner_link.py, with --connect.)"""
+    from cbl.bridge_command import _policy_file
+    from learner.checkpoint import load_checkpoint
 
-    assert main(["bridge", "--task", TASK, "--robot", "twin", "--camera", "twin", "--episodes", "1",
-                 "--refine-episodes", "1", "--run-dir", str(tmp_path), "--json"]) == 0
-    report = json.loads(capsys.readouterr().out)
-    ep = report["episodes"][0]
-    for key in ("success", "collision", "refusals", "watchdog_stops", "perception_error",
-                "refinement_seconds_per_batch", "ended_by"):
-        assert key in ep
-    assert set(report["total"]) >= {"success_rate", "collision_rate", "refusals", "watchdog_stops",
-                                    "perception_error", "refinement_seconds_per_batch"}
-    assert ep["batches"] >= 1 and ep["steps"] > 0
-    assert ep["perception_error"]["object"]["median_xy_mm"] < 20.0
-    assert ep["hand_eye_mm"] is not None and ep["hand_eye_mm"] < 15.0  # the tool marker agrees with the joints
-    assert not (ep["ended_by"] or "").startswith("hand-eye")
-    log = [json.loads(line) for line in (tmp_path / "run.jsonl").read_text().splitlines()]
-    assert sum(line["kind"] == "command" for line in log) == ep["steps"]
-    assert json.loads((tmp_path / "report.json").read_text())["episodes"] == report["episodes"]
+    path = _policy_file(TASK, "sac-gmm-hap", None)
+    assert path.name == f"{TASK}-sac-gmm-hap.pt" and load_checkpoint(path, task=TASK)["method"] == "sac-gmm-hap"
+    assert _policy_file(TASK, "gmm", None) is None
 
 
 def test_cbl_bridge_refuses_bad_combinations(tmp_path):
