@@ -41,6 +41,11 @@ class SACConfig:
     # policy came to ignore s: one delta theta for every IC.
     normalize_obs: bool = False
     obs_std_floor: float = 0.01
+    # Standardise only the first this many observation entries (None: all); the rest keep
+    # the fixed input_scale. For entries whose range is known beforehand: the episode's
+    # progress in s (EpisodeConfig.progress_obs) is tiny in the first batch, when the
+    # normaliser is fitted, and grows as the policy learns.
+    standardize_dims: int | None = None
     # L2 penalty on the actor's pre-tanh mean, as the original SAC implementation had (1e-3
     # on mean and log-std). Where tanh saturates, Q's gradient vanishes and nothing else
     # pulls a saturated refinement back.
@@ -216,6 +221,10 @@ class SAC:
         """Set every network's input normaliser to the mean and std of `obs` (N, obs_dim)."""
         mean = obs.mean(0)
         scale = 1.0 / obs.std(0).clamp_min(self.config.obs_std_floor)
+        k = self.config.standardize_dims
+        if k is not None:
+            mean[k:] = 0.0
+            scale[k:] = self.config.input_scale
         for net in (self.actor, self.critic, self.critic_target):
             net.obs_mean.copy_(mean)
             net.obs_scale.copy_(scale)

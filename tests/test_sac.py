@@ -84,6 +84,11 @@ def test_observation_normaliser_is_fitted_once_from_the_first_batch():
     again = SAC(6, 5, SACConfig(hidden=16, batch_size=32, normalize_obs=True), device="cpu")
     again.load_state_dict(sac.state_dict())  # the normaliser travels with the weights
     assert torch.equal(again.actor.obs_scale, scale)
+    assert again.normalizer_fitted
+    part = SAC(6, 5, SACConfig(hidden=16, batch_size=32, normalize_obs=True, standardize_dims=4), device="cpu")
+    part.update(first)  # entries 4 and 5 keep the fixed input scale
+    np.testing.assert_allclose(part.actor.obs_mean[:4].numpy(), first["obs"][:, :4].mean(0), rtol=1e-5)
+    assert torch.all(part.actor.obs_mean[4:] == 0) and torch.all(part.actor.obs_scale[4:] == part.config.input_scale)
 
 
 @pytest.mark.slow  # 1,500 updates
