@@ -55,16 +55,19 @@ class LearnerLink:
     def newest_agent(self, timeout: float = 10.0) -> dict:
         """The learner's newest agent as FewShotRefiner takes it: method, skill model,
         episode and SAC settings, and the networks (a state_dict without optimisers)."""
-        from learner.sac import SAC
+        from learner.sac import SAC, SACConfig
 
         for payload in self.transport.query(wire.key(self.run, "agent", "latest"), timeout=timeout):
             m = self.rejects.decode(payload, "agent", "learner")
             if m is None or m["run"] != self.run:
                 continue
-            try:
+            try:  # an agent that does not load into this run's networks is dropped, not raised
                 state = {**SAC.state_from_networks(m["tensors"]), "updates": m["updates"]}
-            except (KeyError, ValueError, TypeError):
-                self.rejects.reject("learner", "agent", "tensors are not an agent's networks")
+                spec = self.run_config["policy_spec"]
+                SAC(int(spec["obs_dim"]), int(spec["act_dim"]), SACConfig(**m["sac_config"]),
+                    device="cpu").load_networks(state)
+            except (KeyError, ValueError, TypeError, RuntimeError):
+                self.rejects.reject("learner", "agent", "not the networks of this run's agent")
                 continue
             self.version = m["version"]
             self.agents_received += 1

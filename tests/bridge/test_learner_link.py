@@ -115,3 +115,29 @@ def test_the_bridge_refines_from_the_runs_agent_and_feeds_its_learner(tmp_path, 
 def test_the_bridge_says_when_no_learner_answers():
     with pytest.raises(CBLError, match="no learner answered"):
         LearnerLink(f"tcp/127.0.0.1:{free_port()}", TASK, "sac-gmm", wait=1)
+
+
+def test_an_agent_that_does_not_fit_the_run_is_counted_and_dropped():
+    """A 'learner' that serves the run's configuration but a bad agent: the bridge says so
+    in one line and counts the reply; it never loads it."""
+    from cbl_core import wire
+
+    run_config, sac_cfg = make_run_config(TASK, "sac-gmm", 0, progress=False)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    fake = ZenohTransport(listen=[endpoint])
+    link = None
+    try:
+        fake.token(wire.key("bad-run", "alive", "learner"))
+        fake.serve(wire.key("bad-run", "run_config"), lambda: wire.encode("run_config", "learner", run="bad-run",
+                                                                           **run_config))
+        fake.serve(wire.key("bad-run", "agent", "latest"), lambda: wire.encode(
+            "agent", "learner", run="bad-run", version=3, updates=10, sac_config=sac_cfg.to_dict(),
+            tensors={"actor.trunk.0.weight": np.zeros((4, 4), np.float32), "log_alpha": np.zeros(1, np.float32)}))
+        link = LearnerLink(endpoint, TASK, "sac-gmm", wait=20)
+        with pytest.raises(CBLError, match="sent no agent"):
+            link.newest_agent(timeout=3)
+        assert link.rejects.total == 1 and link.version == -1
+    finally:
+        if link is not None:
+            link.close()
+        fake.close()
