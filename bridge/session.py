@@ -61,6 +61,9 @@ class BridgeSession:
         self.monitor, self.world, self.config = monitor, world, config
         self.period = robot.period
         self.max_age = monitor.limits.marker_max_age
+        self._reset_hand_eye()
+
+    def _reset_hand_eye(self) -> None:
         self._hand_eye_errors, self._hand_eye_over, self._hand_eye_fault, self._last_flange = [], 0, None, None
 
     # ------------------------------------------------------------------ time and pictures
@@ -199,13 +202,13 @@ class BridgeSession:
             self.world.reset(ic_seed)
             self.robot.sync()
         self.perception.filter = MarkerFilter(self.perception.filter.time_constant)
-        self._hand_eye_errors, self._hand_eye_over, self._hand_eye_fault, self._last_flange = [], 0, None, None
+        self._reset_hand_eye()
         errors, stats = {}, {"held_periods": 0, "steps": 0}
         for _ in range(cfg.settle_pictures):
             self._wait_one_period()
             self._picture(errors)
         env = self.mirror.env
-        end, ic, refine, refine_s, batches = None, None, None, 0.0, 0
+        ic, refine, refine_s, batches = None, None, 0.0, 0
         end = None if self.monitor.holding is None else f"held: {self.monitor.holding}"
         if end is None:
             end = self._move_to(env.batch_poses(0, env.refinement.base)[0], errors, stats)
