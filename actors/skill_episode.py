@@ -4,9 +4,9 @@
       ->  poses of the next N control steps  ->  constraint check  ->  IK tracking
       ->  new s and the reward, for nu batches or until success, collision or violation.
 
-`gym`'s view: observation s (6,) = [x_o, x_g] (TCP to obstacle, TCP to target, with
-Gaussian noise of `obs_noise_std` in training; `progress_obs` appends the batch index and
-the accumulated delta theta); action delta theta in [-1, 1]^(7K)
+`gym`'s view: observation s = [x_o, x_g] (TCP to obstacle, TCP to target, with
+Gaussian noise of `obs_noise_std` in training), then, with `progress_obs` (every task's
+default), the batch index and the accumulated delta theta: (6 + 1 + 7K,); action delta theta in [-1, 1]^(7K)
 (cbl_core.refinement). One step of this env is one batch of N control steps of the
 underlying ManiSkill task (tracking below). theta resets to the
 base model at every reset. The constraint hook, if any, is asked about the batch's
@@ -41,7 +41,7 @@ import gymnasium as gym
 import numpy as np
 
 from cbl_core import ur5_kinematics as kin
-from cbl_core.refinement import DeltaThetaConfig, ThetaRefinement
+from cbl_core.refinement import SCENE_OBS_DIM, DeltaThetaConfig, ThetaRefinement
 from cbl_core.skill_model import SkillModel
 
 from .envs import make_env
@@ -62,7 +62,8 @@ class EpisodeConfig:
     action_penalty: float = 0.5
     # s also holds the episode's progress: the batch index over nu and the accumulated delta
     # theta (each entry over its bound), both times 0.1 to sit on the metre scale of x_o and
-    # x_g. Without them the value of s depends on what s does not show.
+    # x_g. Without them the value of s depends on what s does not show. Every task's
+    # default (TASK_DEFAULTS); False here so that checkpoints from before it load as trained.
     progress_obs: bool = False
     # Control steps over which a batch eases from the skill before this decision's delta
     # theta to the skill after it (smoothstep in position and rotation); 0: the new skill
@@ -90,12 +91,13 @@ class EpisodeConfig:
 
 
 # Per task: N x nu covers the demonstrations' length (push 108 steps, drawer 126). Three
-# decisions per episode: with more, the accumulated theta that the observation does not
-# show makes SAC's value targets noisier (in our runs nu = 6 and nu = 2 were less stable).
+# decisions per episode (before progress_obs, nu = 6 and nu = 2 were less stable). The
+# progress in s: without it the difficult push's final weights fell to 74% and 90% in two
+# seeds that held 100% with it (docs/results.md measures it on every task).
 TASK_DEFAULTS = {
-    "CBL-DrawerPull-v0": EpisodeConfig(batch_steps=50, batches=3),
-    "CBL-CubePushSimple-v0": EpisodeConfig(batch_steps=40, batches=3),
-    "CBL-CubePushDifficult-v0": EpisodeConfig(batch_steps=40, batches=3),
+    "CBL-DrawerPull-v0": EpisodeConfig(batch_steps=50, batches=3, progress_obs=True),
+    "CBL-CubePushSimple-v0": EpisodeConfig(batch_steps=40, batches=3, progress_obs=True),
+    "CBL-CubePushDifficult-v0": EpisodeConfig(batch_steps=40, batches=3, progress_obs=True),
 }
 TRAIN_NOISE = 0.005  # m: observation noise while training (paper section IV-A)
 
@@ -109,7 +111,7 @@ def default_config(task: str, training: bool = False) -> EpisodeConfig:
 
 def observation_dim(config: EpisodeConfig, theta_dim: int) -> int:
     """|s|: x_o and x_g, plus the batch index and theta's change with `progress_obs`."""
-    return 6 + (1 + theta_dim if config.progress_obs else 0)
+    return SCENE_OBS_DIM + (1 + theta_dim if config.progress_obs else 0)
 
 
 Constraint = Callable[[np.ndarray], bool]
@@ -141,7 +143,7 @@ class SkillRefinementEnv(gym.Env):
     def _obs(self, info) -> np.ndarray:
         s = np.concatenate([info["x_o"][0].cpu().numpy(), info["x_g"][0].cpu().numpy()]).astype(np.float64)
         if self.config.obs_noise_std > 0:
-            s = s + self._noise.normal(0.0, self.config.obs_noise_std, size=6)
+            s = s + self._noise.normal(0.0, self.config.obs_noise_std, size=SCENE_OBS_DIM)
         if self.config.progress_obs:
             s = np.concatenate([s, self.progress_features(self.batch, self.refinement.progress())])
         return s.astype(np.float32)

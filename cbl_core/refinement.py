@@ -24,6 +24,9 @@ import numpy as np
 from .errors import CBLError
 from .skill_model import SkillModel
 
+# s begins with [x_o, x_g] (tool to obstacle, tool to target, 3 + 3): the scene part of the
+# refinement policy's observation, whatever the episode appends after it.
+SCENE_OBS_DIM = 6
 
 @dataclass
 class DeltaThetaConfig:

@@ -5,6 +5,8 @@ public settings) is listed with its reason; docs/results.md holds the measuremen
 """
 from __future__ import annotations
 
+from cbl_core.refinement import SCENE_OBS_DIM
+
 from .sac import SACConfig
 
 # Plain SAC acts every control step: about 40x the transitions of a SAC-GMM episode, so
@@ -36,6 +38,10 @@ SAC_GMM = SACConfig(
     # Standardised observations (SACConfig.normalize_obs): without, the policy collapsed
     # to one delta theta for every IC.
     normalize_obs=True,
+    # ... x_o and x_g only: the episode's progress that follows them in s is near zero in
+    # the first batch the normaliser is fitted on, and standardised it grew to several
+    # standard deviations later (the simple push's seed 1: 82% final, 98% at a fixed scale).
+    standardize_dims=SCENE_OBS_DIM,
 )
 
 

@@ -96,12 +96,14 @@ def test_cbl_eval_on_a_committed_policy_reproduces_its_table_row():
 
     results = Path(__file__).resolve().parent.parent / "results"
     table = json.loads((results / "table1.json").read_text())
-    task = "CBL-CubePushDifficult-v0"
-    row = table["tasks"][task]["methods"]["sac-gmm-hap"]
+    # The SAC-GMM row: the sac-gmm-hap files of results/policies are now the bootstrapped
+    # pi-hat of the current settings, trained after this table (docs/results.md).
+    task, method = "CBL-CubePushDifficult-v0", "sac-gmm"
+    row = table["tasks"][task]["methods"][method]
     record = next(r for r in row["runs"] if r["seed"] == row["policy_seed"])
     k = 10
-    rc, stdout, err = run_cli("eval", "--task", task, "--method", "sac-gmm-hap", "--checkpoint",
-                              str(results / "policies" / f"{task}-sac-gmm-hap.pt"), "--episodes", str(k),
+    rc, stdout, err = run_cli("eval", "--task", task, "--method", method, "--checkpoint",
+                              str(results / "policies" / f"{task}-{method}.pt"), "--episodes", str(k),
                               "--seed", str(table["eval_seed"]), "--json", timeout=600)
     assert rc == 0, err
     ours = json.loads(stdout)["success_rate"]

@@ -149,11 +149,12 @@ def skill_env(model):
 
 def test_episode_gym_api_and_theta_reset(skill_env):
     obs, info = skill_env.reset(seed=1)
-    assert obs.shape == (6,) and skill_env.observation_space.contains(obs)
+    # every task's default s holds the episode's progress after x_o and x_g
+    assert obs.shape == (6 + 1 + skill_env.model.theta_dim(),) and skill_env.observation_space.contains(obs)
     np.testing.assert_array_equal(info["theta"], skill_env.refinement.base)
     assert skill_env.action_space.shape == (skill_env.model.theta_dim(),)
     obs2, r, term, trunc, info = skill_env.step(skill_env.action_space.sample())
-    assert np.isfinite(r) and obs2.shape == (6,)
+    assert np.isfinite(r) and obs2.shape == obs.shape
     assert info["steps"] == skill_env.config.batch_steps or term
     assert not np.allclose(skill_env.refinement.theta, skill_env.refinement.base)
     obs, info = skill_env.reset(seed=1)
@@ -278,7 +279,7 @@ def test_wrapper_over_gym_make(model):
     env = SkillRefinementEnv(TASK, model, env=base)
     obs, _ = env.reset(seed=0)
     obs, r, term, trunc, info = env.step(np.zeros(env.action_space.shape, np.float32))
-    assert obs.shape == (6,) and np.isfinite(r) and info["steps"] == env.config.batch_steps
+    assert obs.shape == env.observation_space.shape and np.isfinite(r) and info["steps"] == env.config.batch_steps
     env.close()
 
 
