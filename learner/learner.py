@@ -134,7 +134,12 @@ class Learner:
             self.received["validations"] += 1
             self.last_validation = (m["weights_version"], success)
             snap = self._snapshots.get(m["weights_version"])
-            if snap is not None and success > self.best["success"]:
+            # A tie goes to the newer weights: once validation sits at its ceiling, the
+            # earliest snapshot to reach it has the least training behind it (the drawer's
+            # seed 1 kept its episode-500 weights, 90% on held-out ICs, final ones 100%).
+            better = success > self.best["success"] or (
+                success == self.best["success"] and m["weights_version"] > self.best["version"])
+            if snap is not None and better:
                 self.best = {"success": success, "version": m["weights_version"], "episodes": m["episodes"],
                              "at_episode": episodes, "actor": snap}
 

@@ -120,6 +120,15 @@ def test_validation_keeps_the_best_broadcast_weights(pair):
     assert learner.best["version"] == v_good and learner.best["success"] == 0.6
     for k, v in good.items():
         np.testing.assert_array_equal(learner.best["actor"][k], v)
+    # a tie goes to the newer weights, however late its report comes; an older tie does not
+    v_tie = learner.version
+    learner.broadcast()
+    for version in (learner.version, v_tie):
+        pub.put(wire.encode("validation", "a0", run="t1", actor_id="a0", weights_version=version,
+                            episodes=20, successes=12))
+    assert _wait(lambda: learner.best["version"] == learner.version)
+    time.sleep(0.3)
+    assert learner.best["version"] == learner.version and learner.best["success"] == 0.6
 
 
 def test_episode_window():
