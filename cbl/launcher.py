@@ -119,7 +119,8 @@ def resume_checkpoint(run_dir) -> dict:
 def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progress: bool = True,
                 log_every: int = 10, sac_config=None, episode_config=None,
                 validate_every: int = LOCAL_VALIDATION["every"],
-                validate_episodes: int = LOCAL_VALIDATION["episodes"], transport: str = "inprocess") -> dict:
+                validate_episodes: int = LOCAL_VALIDATION["episodes"], transport: str = "inprocess",
+                threads: int = 1) -> dict:
     """The one training core (learner/training_loop.py) with one actor in step (Sample
     Factory's serial mode): one actor episode, then every update the rate limiter allows,
     then a broadcast, so each episode acts with the newest weights. The actor's ICs are the
@@ -127,7 +128,14 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
 
     `transport`: "inprocess" (`cbl train --local`: one process, no sockets) or "zenoh" (the
     same loop with the learner and the actor on two Zenoh sessions over loopback; with the
-    same seed both give the same run, which tests/test_one_core.py checks)."""
+    same seed both give the same run, which tests/test_one_core.py checks).
+
+    `threads`: torch's intra-op threads, one as in an actor process. Torch's default (one
+    per core) costs little alone, but two processes that each spin one per core fight over
+    them: the SAC update ran 3x slower with 2 threads than with 1 beside two other runs
+    on this 2-core host (docs/results.md)."""
+    import torch
+
     from actors.actor_process import Actor
     from cbl_core.transport import InProcessTransport, ZenohTransport
     from cbl_core.zenoh_session import free_local_endpoint
@@ -136,8 +144,11 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
 
     if episodes < 1:
         raise CBLError(f"--episodes must be at least 1, got {episodes}")
+    if threads < 1:
+        raise CBLError(f"threads must be at least 1, got {threads}")
     if transport not in ("inprocess", "zenoh"):
         raise CBLError(f"transport must be 'inprocess' or 'zenoh', got {transport!r}")
+    torch.set_num_threads(threads)
     run_config, sac_cfg = make_run_config(task, method, seed, progress, sac_config_override=sac_config,
                                           episode_config_override=episode_config,
                                           validation={"every": validate_every, "episodes": validate_episodes})
