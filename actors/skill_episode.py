@@ -6,9 +6,9 @@
 
 `gym`'s view: observation s = [x_o, x_g] (TCP to obstacle, TCP to target, with
 Gaussian noise of `obs_noise_std` in training), then, with `progress_obs` (every task's
-default), the batch index and the accumulated delta theta: (6 + 1 + 7K,); action delta theta in [-1, 1]^(7K)
-(cbl_core.refinement). One step of this env is one batch of N control steps of the
-underlying ManiSkill task (tracking below). theta resets to the
+default), the batch index and the accumulated delta theta: (6 + 1 + 7K,); action delta
+theta in [-1, 1]^(7K) (cbl_core.refinement). One step of this env is one batch of N
+control steps of the underlying ManiSkill task (tracking below). theta resets to the
 base model at every reset. The constraint hook, if any, is asked about the batch's
 predicted tool0 poses before they run: the batch runs up to the first pose it refuses,
 and the episode ends there with a violation (counted apart from collisions); that pose

@@ -28,6 +28,7 @@ from .skill_model import SkillModel
 # refinement policy's observation, whatever the episode appends after it.
 SCENE_OBS_DIM = 6
 
+
 @dataclass
 class DeltaThetaConfig:
     prior_step: float = 0.1
