@@ -7,7 +7,8 @@ under two explorations:
 - `initial`: the learner's own policy before any update (zero mean, SAC-GMM's initial
   std), i.e. the exploration training starts with.
 Before each batch runs it asks every constraint what it would have said about each of
-the batch's predicted poses. After the batch it records the outcome: `collision` (the
+the batch's predicted poses, and the poses the arm will reach tracking them, as the skill
+episode asks it (`SkillRefinementEnv.track`). After the batch it records the outcome: `collision` (the
 episode's collision latched during this batch), `success` (the batch belongs to an
 episode that succeeded) or `neither`. A constraint `flagged` the batch when it refused a
 pose the batch went on to execute: the skill episode runs a batch up to the first refused
@@ -44,7 +45,6 @@ from cbl_core.ur5_collision import UR5CollisionModel, tool_clearance
 from cbl_core.ur5_model import CAPSULES
 
 from .envs import check_seed, check_task
-from .pose_controller import track_poses
 from .skill_episode import SkillRefinementEnv, default_config
 from .skills import base_skill_model, demos_dir
 
@@ -67,6 +67,7 @@ class BatchRecord:
     flagged_whole: dict  # constraint name -> it refused some predicted pose
     steps: int  # control steps the batch executed
     tool_clearance: float | None  # m: the tool's smallest clearance over the executed poses (None: > 10 cm)
+    reached_clearance: float | None  # the same at the poses the arm was predicted to reach
     tracked_collides: bool  # the controller's joint targets collide in the analytic model
     tracked_arm_collides: bool  # the same for the arm without the tool (or with itself)
     tracked_jump: float  # rad: the largest joint step between consecutive targets
@@ -183,10 +184,10 @@ def run_audit(task: str, episodes: int, seed: int, constraints: dict | None = No
                 q_now = env._qpos()
                 a = act(obs)
                 theta_before = env.refinement.theta.copy()
-                poses = env.batch_poses(env.batch, env.refinement.apply(a))
+                poses = env.junction_poses(env.batch, env.refinement.apply(a), theta_before)
                 env.refinement.theta = theta_before  # env.step applies the action itself
-                refused = {name: np.flatnonzero(~c.passes(poses)) for name, c in constraints.items()}
-                targets, _ = track_poses(poses, q_now)
+                targets, _, reached = env.track(poses)  # what env.step will ask its constraint
+                refused = {name: np.flatnonzero(~c.passes(poses, reached)) for name, c in constraints.items()}
                 obs, _, term, trunc, info = env.step(a)
                 done = term or trunc
                 n = info["steps"]
@@ -196,7 +197,8 @@ def run_audit(task: str, episodes: int, seed: int, constraints: dict | None = No
                     exploration, ep, len(rows), "collision" if info["collision"] else "neither",
                     {k: bool(len(i) and i[0] < n) for k, i in refused.items()},
                     {k: bool(len(i)) for k, i in refused.items()}, n,
-                    _finite_or_none(tool_clearance(poses[:n], static + boxes).min(initial=np.inf)), bool(robot.any()),
+                    _finite_or_none(tool_clearance(poses[:n], static + boxes).min(initial=np.inf)),
+                    _finite_or_none(tool_clearance(reached[:n], static + boxes).min(initial=np.inf)), bool(robot.any()),
                     bool(arm.any()),
                     float(np.abs(np.diff(np.vstack([q_now, targets[:n]]), axis=0)).max())))
             if info.get("success"):

@@ -18,6 +18,12 @@ from gymnasium import spaces
 from cbl_core import ur5_kinematics as kin
 from mani_skill.agents.controllers.pd_joint_pos import PDJointPosController, PDJointPosControllerConfig
 
+# The joint position drive of the arm (N m/rad, N m s/rad; forces capped at the UR5's
+# rated torques in ur5_agent) and the control rate it is commanded at (tasks/common.py).
+DRIVE_STIFFNESS = 4e3
+DRIVE_DAMPING = 4e2
+CONTROL_FREQ = 20
+
 # Bounds of the action space: the UR5's reach (0.85 m) around the base, any rotation.
 POSE_LOW = np.array([-1.0, -1.0, -0.5, -np.pi, -np.pi, -np.pi], dtype=np.float32)
 POSE_HIGH = np.array([1.0, 1.0, 1.2, np.pi, np.pi, np.pi], dtype=np.float32)
@@ -75,3 +81,27 @@ def track_poses(poses: np.ndarray, q_start: np.ndarray) -> tuple[np.ndarray, np.
                 q, ok[i] = q_new, True
         out[i] = q
     return out, ok
+
+
+
+def tracking_lag(dt: float = 1.0 / CONTROL_FREQ) -> float:
+    """The fraction of its error a joint closes in one control step of `dt` seconds. The
+    joint drive (stiffness 4e3, damping 4e2) is so overdamped that the links' inertia
+    hardly matters: it is a first-order lag of time constant damping / stiffness = 0.1 s,
+    which closes 1 - exp(-0.05 / 0.1) = 39% of the error per 50 ms step."""
+    return float(1.0 - np.exp(-dt * DRIVE_STIFFNESS / DRIVE_DAMPING))
+
+
+def predict_tracking(targets: np.ndarray, q_start: np.ndarray, lag: float | None = None) -> np.ndarray:
+    """(T, 6) the joint configurations the arm reaches at the end of each control step
+    while the drive tracks `targets` (T, 6) from `q_start`, in free motion (a contact,
+    with the cube or an obstacle, changes what follows). The constraint checks the tool
+    there: the arm lags the commanded poses and cuts their corners by millimetres, as
+    far as the tools work from the obstacles (docs/hap.md, the audit)."""
+    a = tracking_lag() if lag is None else lag
+    q = np.asarray(q_start, float).copy()
+    out = np.empty((len(targets), 6))
+    for i, target in enumerate(np.asarray(targets, float)):
+        q = q + a * (target - q)
+        out[i] = q
+    return out

@@ -10,9 +10,10 @@ default), the batch index and the accumulated delta theta: (6 + 1 + 7K,); action
 theta in [-1, 1]^(7K) (cbl_core.refinement). One step of this env is one batch of N
 control steps of the underlying ManiSkill task (tracking below). theta resets to the
 base model at every reset. The constraint hook, if any, is asked about the batch's
-predicted tool0 poses before they run: the batch runs up to the first pose it refuses,
-and the episode ends there with a violation (counted apart from collisions); that pose
-and the rest are never executed. A hook with
+predicted tool0 poses before they run (`passes(poses, reached)`, with the poses the arm
+will reach tracking them, `pose_controller.predict_tracking`): the batch runs up to the
+first pose it refuses, and the episode ends there with a violation (counted apart from
+collisions); that pose and the rest are never executed. A hook with
 `set_ic_obstacles` (hap.roadmap.PoseConstraint) is told at every reset where the IC put the
 obstacles that move (the task's `ic_obstacles`).
 
@@ -45,7 +46,7 @@ from cbl_core.refinement import SCENE_OBS_DIM, DeltaThetaConfig, ThetaRefinement
 from cbl_core.skill_model import SkillModel
 
 from .envs import make_env
-from .pose_controller import track_poses
+from .pose_controller import predict_tracking, track_poses
 
 
 @dataclass
@@ -156,6 +157,14 @@ class SkillRefinementEnv(gym.Env):
     def _qpos(self) -> np.ndarray:
         return self.env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy().astype(np.float64)
 
+    def track(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(joint targets, reachable, reached tool0 poses) of a batch's poses from the arm's
+        state now: the targets the controller will be given and where the arm will be at
+        the end of each control step (free motion, `pose_controller.predict_tracking`)."""
+        q = self._qpos()
+        targets, reachable = track_poses(poses, q)
+        return targets, reachable, kin.fk(predict_tracking(targets, q))
+
     def batch_poses(self, batch: int, theta: np.ndarray | None = None) -> np.ndarray:
         """tool0 poses (N, 6) the skill predicts for `batch` under theta."""
         n = self.config.batch_steps
@@ -187,14 +196,14 @@ class SkillRefinementEnv(gym.Env):
         self._last = self._obs(info)
         return self._last.copy(), {"theta": self.refinement.theta.copy()}
 
-    def _pose_verdicts(self, poses: np.ndarray) -> np.ndarray | None:
+    def _pose_verdicts(self, poses: np.ndarray, reached: np.ndarray) -> np.ndarray | None:
         """(N,) does each predicted pose pass the constraint (None without one)? A hook with
-        `passes` answers per pose; a plain callable answers for the whole batch."""
+        `passes(poses, reached)` answers per pose; a plain callable for the whole batch."""
         if self.constraint is None:
             return None
         passes = getattr(self.constraint, "passes", None)
         if passes is not None:
-            return np.asarray(passes(poses), bool).reshape(len(poses))
+            return np.asarray(passes(poses, reached), bool).reshape(len(poses))
         return np.full(len(poses), bool(self.constraint(poses)))
 
     def step(self, action):
@@ -209,13 +218,13 @@ class SkillRefinementEnv(gym.Env):
         # to the first pose that fails, which never becomes a target: the episode ends
         # there as a violation. What it says of poses after a success or a collision
         # does not matter: they never run.
-        ok = self._pose_verdicts(poses)
+        targets, reachable, reached = self.track(poses)
+        ok = self._pose_verdicts(poses, reached)
         allowed = len(poses) if ok is None or ok.all() else int(np.argmin(ok))
         dense = []
         if allowed:
-            targets, reachable = track_poses(poses[:allowed], self._qpos())
-            info["unreachable"] = int((~reachable).sum())
-            for q in targets:
+            info["unreachable"] = int((~reachable[:allowed]).sum())
+            for q in targets[:allowed]:
                 _, r, _, _, ms_info = self.env.step(q.astype(np.float32))
                 info["steps"] += 1
                 dense.append(float(r))

@@ -20,7 +20,7 @@ from mani_skill.agents.controllers import PDJointPosControllerConfig
 from mani_skill.agents.registration import register_agent
 from mani_skill.utils import sapien_utils
 
-from .pose_controller import PDTool0PoseIKControllerConfig
+from .pose_controller import DRIVE_DAMPING, DRIVE_STIFFNESS, PDTool0PoseIKControllerConfig
 
 URDF_PATH = Path(cbl_core.__file__).parent / "assets" / "ur5_pusher.urdf"
 
@@ -41,8 +41,8 @@ class UR5Pusher(BaseAgent):
 
     # Stiff position drives (gravity is compensated by ManiSkill); forces capped at the
     # UR5's rated joint torques.
-    arm_stiffness = 4e3
-    arm_damping = 4e2
+    arm_stiffness = DRIVE_STIFFNESS
+    arm_damping = DRIVE_DAMPING
     arm_force_limit = tuple(kin.JOINT_EFFORT_LIMIT)
 
     @property

@@ -38,9 +38,11 @@ class BaseShiftedConstraint:
         P[..., :3] += self.base
         return P
 
-    def passes(self, poses) -> np.ndarray:
-        check = getattr(self.constraint, "passes", self.constraint)
-        return np.asarray(check(self._shift(poses)), bool)
+    def passes(self, poses, reached=None) -> np.ndarray:
+        check = getattr(self.constraint, "passes", None)
+        if check is None:
+            return np.asarray(self.constraint(self._shift(poses)), bool)
+        return np.asarray(check(self._shift(poses), None if reached is None else self._shift(reached)), bool)
 
     def __call__(self, poses) -> bool:
         return bool(np.all(self.passes(poses)))

@@ -16,8 +16,10 @@ The constraint query asks two things of each pose of a batch:
 - membership: the nearest allowed pose, in the metric of `metric.py` (a KD-tree), is at
   most the threshold away; this is the paper's check, and it keeps the skill inside the
   roadmap's reachable, smoothly connected poses;
-- tool clearance: the pusher rod and paddle at that very pose keep `tool_margin` from the
-  task's obstacles (`cbl_core.ur5_collision.tool_clear`). The tools of these tasks work
+- tool clearance: the pusher rod and paddle keep `tool_margin` from the task's obstacles
+  at that pose, or, where the caller knows it, at the pose the arm will reach while it
+  tracks that one (`passes(poses, reached)`: the arm lags the command and cuts its
+  corners, by millimetres, and the tools work millimetres from the obstacles) (`cbl_core.ur5_collision.tool_clear`). The tools of these tasks work
   millimetres above the table and beside the wall, and a grid of poses centimetres apart
   cannot draw that boundary: within the threshold of a grid pose 6 mm above the table lie
   poses 3 cm inside it. The tool is rigid on tool0, so this needs no IK. The obstacles are
@@ -43,10 +45,12 @@ from .metric import ORIENTATION_WEIGHT, pose_embedding
 FORMAT = "cbl-hap-roadmap"
 FORMAT_VERSION = 1
 REQUIRED = {"poses": 2, "q": 2, "subspace": 1, "edges": 2, "meta": 0}
-# Clearance the tool must keep from every obstacle at each predicted pose (m). 0: the
-# tool may not touch. It stays above the demonstrations' own clearance (the pusher passes
-# 6 mm over the table), which a larger margin would flag; docs/hap.md measures the choice.
-TOOL_MARGIN = 0.0
+# Clearance the tool must keep from every obstacle at each predicted pose (m). Half a
+# millimetre: the physics' contacts start just before the shapes touch, and the tracking
+# prediction is off by about that much near the table. It stays well below the
+# demonstrations' own clearance (the pusher passes 6 mm over the table) and the GMM's
+# (1.5 mm at its lowest); docs/hap.md measures the choice.
+TOOL_MARGIN = 0.0005
 
 
 @dataclass
@@ -212,10 +216,15 @@ class PoseConstraint:
             ok[ok] = tool_clear(poses[ok], self.obstacles, self.tool_margin)
         return ok
 
-    def passes(self, poses: np.ndarray) -> np.ndarray:
+    def passes(self, poses: np.ndarray, reached: np.ndarray | None = None) -> np.ndarray:
+        """(N,) each predicted pose is a member and the tool clears the obstacles there, or,
+        given `reached` (N, 6), at the pose the arm reaches while tracking it."""
         ok = self.member(poses)
         if self.tool_margin is not None and ok.any():
-            ok[ok] = self.tool_clear(np.asarray(poses, float).reshape(-1, 6)[ok])
+            tool_at = np.asarray(poses if reached is None else reached, float).reshape(-1, 6)
+            if len(tool_at) != len(ok):
+                raise CBLError(f"{len(tool_at)} reached poses for {len(ok)} predicted ones")
+            ok[ok] = self.tool_clear(tool_at[ok])
         return ok
 
     def __call__(self, poses: np.ndarray) -> bool:

@@ -231,7 +231,7 @@ def test_batch_runs_up_to_the_first_refused_pose(model):
         def __init__(self, k):
             self.k = k
 
-        def passes(self, poses):
+        def passes(self, poses, reached=None):
             return np.arange(len(poses)) < self.k
 
         def __call__(self, poses):

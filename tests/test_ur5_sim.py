@@ -142,3 +142,30 @@ def test_pose_ik_controller_tracks_and_holds_on_unreachable(ik_env):
     dp, dr = kin.pose_distance(link_matrix(agent.flange), T_goal)
     assert dp < 5e-3 and dr < 0.02, (dp, dr)
     assert not bool(info["collision"])
+
+
+
+def test_tracking_model_predicts_where_the_arm_goes(env):
+    # What the constraint checks the tool at (pose_controller.predict_tracking): a joint
+    # path in free space, targets moving up to 0.5 rad/s, then held.
+    from actors.pose_controller import predict_tracking, tracking_lag
+
+    env.reset(seed=0)
+    q0 = qpos(env)
+    t = np.arange(1, 41)[:, None] * 0.05
+    targets = q0 + 0.12 * np.sin(2.0 * t * np.array([1.0, 1.3, 0.8, 1.6, 2.0, 1.1]))
+    targets = np.vstack([targets, np.repeat(targets[-1:], 10, 0)])
+    q = []
+    for target in targets:
+        _, _, _, _, info = env.step(torch.as_tensor(target, dtype=torch.float32))
+        q.append(qpos(env))
+        assert not bool(info["collision"])
+    q = np.array(q)
+    err = np.linalg.norm(kin.fk(predict_tracking(targets, q0))[:, :3] - kin.fk(q)[:, :3], axis=1)
+    assert np.median(err) < 3e-4 and err.max() < 1e-3, err
+    # Taking the commanded poses for the reached ones is at least ten times worse.
+    lagless = np.linalg.norm(kin.fk(targets)[:, :3] - kin.fk(q)[:, :3], axis=1)
+    assert np.median(lagless) > 10 * np.median(err)
+    # Each joint closes the modelled fraction of its error per step (least squares).
+    e, dq = targets - np.vstack([q0, q[:-1]]), q - np.vstack([q0, q[:-1]])
+    assert np.allclose((e * dq).sum(0) / (e * e).sum(0), tracking_lag(), atol=0.01)

@@ -29,6 +29,7 @@ from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
 from mani_skill.utils.structs.types import SimConfig
 
+from ..pose_controller import CONTROL_FREQ
 from ..ur5_agent import UR5Pusher
 
 # Table top (z = 0) under the robot and the workspace in front of it (+x).
@@ -94,7 +95,7 @@ class CBLTaskEnv(BaseEnv):
     # ----------------------------------------------------------------- configuration
     @property
     def _default_sim_config(self):
-        return SimConfig(sim_freq=100, control_freq=20)
+        return SimConfig(sim_freq=100, control_freq=CONTROL_FREQ)
 
     @property
     def _default_sensor_configs(self):

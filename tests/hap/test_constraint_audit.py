@@ -8,6 +8,7 @@ import pytest
 from actors.constraint_audit import BatchRecord, score, tracked_bad
 from actors.demonstrator import R_DOWN
 from cbl_core import ur5_kinematics as kin
+from cbl_core.errors import CBLError
 from cbl_core.ur5_collision import TOOL_RADII, Box, tool_clear, tool_clearance
 from cbl_core.ur5_model import PADDLE_RADIUS, PUSHER_LENGTH
 from hap.roadmap import PoseConstraint
@@ -65,9 +66,27 @@ def test_constraint_flags_a_pose_into_the_table_that_membership_passes():
     assert c(over[None]) is True
 
 
+def test_the_tool_is_checked_where_the_arm_will_be():
+    # The arm lags the command and cuts its corners: the tool is checked at the reached
+    # pose, membership at the commanded one.
+    over = _down(0.4, 0.1, PUSHER_LENGTH + PADDLE_RADIUS + 0.006)
+    dipped = over - np.array([0, 0, 0.008, 0, 0, 0])  # 2 mm inside the table
+    c = PoseConstraint(over[None], 0.04, "test", obstacles=[TABLE])
+    assert not c.passes(over[None], reached=dipped[None])[0]  # commanded clear, reached inside
+    assert c.passes(dipped[None], reached=over[None])[0]  # commanded inside, the arm stays clear
+    far = over + np.array([0.2, 0, 0, 0, 0, 0])  # no member: refused wherever the arm is
+    assert not c.passes(far[None], reached=over[None])[0]
+    # Half a millimetre of margin by default, none when asked.
+    grazing = over - np.array([0, 0, 0.0058, 0, 0, 0])  # 0.2 mm clear
+    assert not c.passes(grazing[None])[0]
+    assert PoseConstraint(over[None], 0.04, "test", obstacles=[TABLE], tool_margin=0.0).passes(grazing[None])[0]
+    with pytest.raises(CBLError, match="reached poses"):
+        c.passes(np.stack([over, over]), reached=over[None])
+
+
 # ----------------------------------------------------------------------------- scores
 def _batch(outcome, flags, collides=False, jump=0.1, whole=None):
-    return BatchRecord("uniform", 0, 0, outcome, flags, whole or flags, 40, 0.01, collides, collides, jump)
+    return BatchRecord("uniform", 0, 0, outcome, flags, whole or flags, 40, 0.01, 0.01, collides, collides, jump)
 
 
 def test_scores_on_crafted_batches():
