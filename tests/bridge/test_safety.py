@@ -331,3 +331,21 @@ def test_an_emergency_stop_aborts(rig):
     assert_ends_with_stop_then_script(robot)
     with pytest.raises(BridgeAbort, match="bridge aborted: emergency stop"):
         monitor.tick(time.monotonic())
+
+
+def test_the_mirrors_base_shift_moves_the_reached_poses_too():
+    # The mirror asks the scene-frame constraint about base-frame poses; the poses the arm
+    # will reach are shifted with them (bridge.mirror.BaseShiftedConstraint).
+    from actors.demonstrator import R_DOWN
+    from bridge.mirror import BaseShiftedConstraint
+    from cbl_core.ur5_collision import Box
+    from cbl_core.ur5_model import PADDLE_RADIUS, PUSHER_LENGTH
+
+    table = Box("table", (0.0, 0.0, -0.05), (2.0, 2.0, 0.05))
+    over = np.concatenate([[0.4, 0.1, PUSHER_LENGTH + PADDLE_RADIUS + 0.006], kin.matrix_to_axis_angle(R_DOWN)])
+    shifted = BaseShiftedConstraint(PoseConstraint(over[None], 0.04, obstacles=[table]), base=(0, 0, 0.01))
+    lowered = over - np.array([0, 0, 0.01, 0, 0, 0])  # in the base frame: `over` in the scene's
+    assert shifted.passes(lowered[None])[0] and shifted(lowered[None])
+    inside = lowered - np.array([0, 0, 0.008, 0, 0, 0])  # 2 mm into the table once shifted
+    assert not shifted.passes(lowered[None], inside[None])[0]
+    assert shifted.passes(inside[None], lowered[None])[0]
