@@ -15,7 +15,7 @@ from cbl_core.errors import CBLError
 from cbl_core.policy import TanhGaussianPolicy
 from cbl_core.skill_model import SkillModel
 
-from .envs import check_seed, check_task, eval_ic_seed
+from .envs import check_seed, check_task, eval_ic_seed, validation_ic_seed
 from .episode_rollout import run_episode
 from .methods import LEARNING, check_method, constraint_for, make_method_env
 from .skill_episode import EpisodeConfig, default_config
@@ -30,8 +30,10 @@ def load_policy(data: dict, which: str = "best") -> TanhGaussianPolicy:
 
 
 def evaluate(task: str, method: str, checkpoint=None, episodes: int = 20, seed: int = 0,
-             progress: bool = False, which: str = "best") -> dict:
-    """`which`: the checkpoint's "best" validated actor (where it has one) or its "final" one."""
+             progress: bool = False, which: str = "best", ics: str = "eval") -> dict:
+    """`which`: the checkpoint's "best" validated actor (where it has one) or its "final" one.
+    `ics`: the held-out ICs of `seed` ("eval"), or the run's validation ICs ("validation",
+    for the launcher's last validation of a run's final weights)."""
     from learner.checkpoint import load_checkpoint
 
     check_task(task), check_method(method), check_seed(seed)
@@ -60,7 +62,8 @@ def evaluate(task: str, method: str, checkpoint=None, episodes: int = 20, seed: 
     def act(o):
         return policy.act(o, deterministic=True) if policy is not None else np.zeros(act_dim, np.float32)
 
-    return _evaluate_on(env, act, task, method, episodes, seed, progress)
+    ic_seed = {"eval": eval_ic_seed, "validation": validation_ic_seed}[ics]
+    return _evaluate_on(env, act, task, method, episodes, seed, progress, ic_seed)
 
 
 def evaluate_reference(task: str, episodes: int = 20, seed: int = 0, progress: bool = False) -> dict:
@@ -77,10 +80,11 @@ def evaluate_reference(task: str, episodes: int = 20, seed: int = 0, progress: b
     return _evaluate_on(env, reference.act, task, "hand-written", episodes, seed, progress)
 
 
-def _evaluate_on(env, act, task: str, method: str, episodes: int, seed: int, progress: bool) -> dict:
+def _evaluate_on(env, act, task: str, method: str, episodes: int, seed: int, progress: bool,
+                 ic_seed=eval_ic_seed) -> dict:
     from tqdm import tqdm
 
-    results = [run_episode(env, eval_ic_seed(seed, i), act)
+    results = [run_episode(env, ic_seed(seed, i), act)
                for i in tqdm(range(episodes), desc=f"eval {method}", disable=not progress)]
     env.close()
     return {"task": task, "method": method, "episodes": episodes,

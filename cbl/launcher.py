@@ -24,6 +24,7 @@ from actors.envs import check_seed, check_task
 from actors.methods import LEARNING, check_method, constraint_for
 from actors.skill_episode import EpisodeConfig, default_config, observation_dim
 from actors.skills import base_skill_model
+from cbl_core.atomic import atomic_write_text
 from cbl_core.errors import CBLError
 from learner.configs import sac_config
 from learner.learner import policy_spec
@@ -44,7 +45,6 @@ def announce_endpoint(run: str, run_dir, listen: str | None, progress: bool = Tr
     """The endpoint this run's learner listens on (cbl_core.zenoh_session.pick_listen_endpoint),
     written to RUN_DIR/endpoint.json so that `cbl status --run-dir` and `cbl actors
     --run-dir` find the run; said on stderr where the default was taken."""
-    from cbl_core.atomic import atomic_write_text
     from cbl_core.zenoh_session import pick_listen_endpoint
 
     chosen = pick_listen_endpoint(listen or DEFAULT_LISTEN, explicit=listen is not None)
@@ -258,7 +258,37 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
         raise CBLError(f"the learner failed: {why}")
     summary = json.loads((run_dir / "summary.json").read_text())
     summary["actors"] = actors
+    val = run_config["validation"]
+    if int(val["every"]) > 0 and int(val["episodes"]) > 0 and summary.get("episodes"):
+        summary["final_validation"] = validate_final(run_dir, task, method, int(run_config["seed"]),
+                                                     int(val["episodes"]), int(summary["episodes"]))
+        if summary["final_validation"]["selected"]:
+            summary["selection"] = summary["final_validation"]["selection"]
+        atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
     return summary
+
+
+def validate_final(run_dir: Path, task: str, method: str, seed: int, episodes: int, at_episode: int) -> dict:
+    """The run's final weights on its validation ICs, as the validating actor runs them.
+    A distributed run's last validation comes up to a validation interval (and its 20
+    episodes) before the learner stops, so without this the last stretch of learning could
+    never be selected. The final weights become the selected ones when they validate at
+    least as well as the best so far (a tie goes to the newer weights, as in the learner);
+    policy.pt is rewritten atomically."""
+    from actors.evaluation import evaluate
+    from learner.checkpoint import load_checkpoint, save_checkpoint
+
+    path = Path(run_dir) / "policy.pt"
+    success = evaluate(task, method, path, episodes, seed, which="final", ics="validation")["success_rate"]
+    data = load_checkpoint(path, task=task, method=method)
+    best = (data.get("selection") or {}).get("validation_success", -1.0) if "actor_best" in data else -1.0
+    out = {"success": success, "episodes": episodes, "selected": bool(success >= best), "selection": None}
+    if out["selected"]:
+        data["actor_best"] = {k: v.clone() for k, v in data["sac"]["actor"].items()}
+        data["selection"] = out["selection"] = {"validation_success": success, "weights_version": -1,
+                                                "episode": at_episode, "validate_episodes": episodes}
+        save_checkpoint(path, data)
+    return out
 
 
 def _learner_entry(threads: int, error_file: str, **kwargs) -> None:

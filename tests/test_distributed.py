@@ -16,6 +16,7 @@ from dataclasses import replace
 import msgpack
 import numpy as np
 import pytest
+import torch
 
 from cbl.launcher import run_id_for, train_distributed
 from cbl_core import wire
@@ -70,6 +71,16 @@ def test_checkpoint_holds_the_trained_and_the_selected_policy(run):
     # actor0 validated (every 10 of its episodes) and the learner kept that version's weights.
     assert res["selection"] is not None and "actor_best" in data
     assert set(data["actor_best"]) == set(data["sac"]["actor"])
+    # The final weights were validated on the same ICs after the learner stopped; where
+    # they did at least as well they are the selected ones.
+    final = res["final_validation"]
+    assert final["episodes"] == 5 and 0.0 <= final["success"] <= 1.0
+    same = all(torch.equal(data["actor_best"][k], data["sac"]["actor"][k]) for k in data["actor_best"])
+    if final["selected"]:
+        assert same and data["selection"]["episode"] == res["episodes"] == res["selection"]["episode"]
+        assert data["selection"]["validation_success"] == final["success"]
+    else:
+        assert data["selection"]["validation_success"] > final["success"]
 
 
 def test_resume_keeps_replay_and_version(run, tmp_path):
