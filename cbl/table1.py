@@ -72,7 +72,7 @@ def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, e
     done = run_dir / "eval.json"
     record = finished_run(run_dir, settings["episodes"], settings["eval_episodes"])
     if record is not None:
-        return record
+        return {**_training_counts(run_dir), **record}
     if run_dir.exists():
         shutil.rmtree(run_dir)  # an unfinished run of ours: start it again
     run_dir.mkdir(parents=True)
@@ -91,9 +91,17 @@ def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, e
               "episodes": summary.get("episodes", 0), "updates": summary.get("updates", 0),
               "budget_episodes": settings["episodes"], "eval_episodes": settings["eval_episodes"],
               "success_by_ic": best["success_by_ic"], "curve": _curve(run_dir) if ckpt else None,
+              "final_validation": summary.get("final_validation"), **_training_counts(run_dir),
               "git_commit": git_commit(), "run_dir": str(run_dir)}
     atomic_write_text(done, json.dumps(record, indent=1))
     return record
+
+
+def _training_counts(run_dir: Path) -> dict:
+    """Successes, collisions and violations over the run's training episodes (its
+    summary.json; none for the GMM): what the constraint changes while SAC explores."""
+    summary = _finished(Path(run_dir) / "summary.json") or {}
+    return {f"train_{k}": summary[k] for k in ("successes", "collisions", "violations") if k in summary}
 
 
 def _curve(run_dir: Path) -> dict:
@@ -183,11 +191,11 @@ def _finished_row(task: str, settings: dict, out_dir: Path) -> dict | None:
     """The row of a task whose every run (and the reference) finished earlier, else None."""
     rows = {}
     for method in METHODS:
-        runs = [_finished(out_dir / "runs" / task / method / f"seed-{s}" / "eval.json")
-                for s in _seeds(method, settings)]
+        dirs = [out_dir / "runs" / task / method / f"seed-{s}" for s in _seeds(method, settings)]
+        runs = [_finished(d / "eval.json") for d in dirs]
         if None in runs:
             return None
-        rows[method] = _summary(runs)
+        rows[method] = _summary([{**_training_counts(d), **r} for d, r in zip(dirs, runs)])
     ref = _finished(out_dir / "runs" / task / "hand-written.json")
     return None if ref is None else {"methods": rows, "hand_written": ref["success_rate"]}
 
@@ -233,6 +241,15 @@ def _commits(res: dict) -> str:
     return ", ".join(f"`{c}`" for c in found)
 
 
+def _validation_commits(res: dict) -> str:
+    """Commits that validated the final weights of runs trained before that step existed
+    (it runs after the learner stops, so it is the same step run later), if any."""
+    found = sorted({r["final_validation_commit"] for row in res["tasks"].values()
+                    for m in row["methods"].values() for r in m["runs"] if r.get("final_validation_commit")})
+    return (" Final weights of runs trained before `cbl.launcher.validate_final` validated at " +
+            ", ".join(f"`{c}`" for c in found) + ".") if found else ""
+
+
 def table_markdown(res: dict) -> str:
     s = res["settings"]
     seeds = f"{s['seeds']} training seed" + ("s" if s["seeds"] > 1 else "")
@@ -240,7 +257,7 @@ def table_markdown(res: dict) -> str:
              f"Ours: mean (min) over {seeds}, best validated weights (what `cbl eval` uses), on the "
              f"same {s['eval_episodes']} held-out ICs (eval seed {res['eval_seed']}); the paper's figure "
              f"after the slash (20 ICs). Runs at commit {_commits(res)}; table at "
-             f"`{res['git_commit'] or 'unknown'}`.", ""]
+             f"`{res['git_commit'] or 'unknown'}`.{_validation_commits(res)}", ""]
     cols = ["gmm", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap", "sac"]
     head = " | ".join(COLUMN_NAMES[c] for c in cols)
     lines.append(f"| Task | training episodes per run | {head} | hand-written refinement (not learned) |")
@@ -262,6 +279,16 @@ def table_markdown(res: dict) -> str:
         for c in LEARNING:
             final = [r["success_final"] for r in row["methods"][c]["runs"]]
             cells.append(f"{_pct(np.mean(final))} ({_pct(np.min(final))})")
+        lines.append(f"| {ROW_NAMES[t]} | " + " | ".join(cells) + " |")
+    lines += ["", "Training episodes that ended in a collision (a violation ends a constrained episode "
+              "before it): mean (max) over seeds.", "",
+              "| Task | " + " | ".join(COLUMN_NAMES[c] for c in LEARNING) + " |", "|---" * (len(LEARNING) + 1) + "|"]
+    for t, row in res["tasks"].items():
+        cells = []
+        for c in LEARNING:
+            rates = [r["train_collisions"] / max(1, r["episodes"]) for r in row["methods"][c]["runs"]
+                     if "train_collisions" in r]
+            cells.append(f"{_pct(np.mean(rates))} ({_pct(np.max(rates))})" if rates else "—")
         lines.append(f"| {ROW_NAMES[t]} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

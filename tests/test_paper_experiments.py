@@ -35,10 +35,15 @@ def test_table1_quick_end_to_end_and_resumable(tmp_path):
             assert (out / "runs" / TASK / method / "seed-0" / "policy.pt").is_file()
             assert (out / "policies" / f"{TASK}-{method}.pt").is_file()  # the median seed's
             assert row["methods"][method]["policy_seed"] == 0 and runs[0]["curve"]["episodes"]
+            # Its training counts, and the final weights' validation after the learner stopped.
+            assert 0 <= runs[0]["train_collisions"] <= runs[0]["episodes"]
+            assert runs[0]["train_successes"] + runs[0]["train_collisions"] <= runs[0]["episodes"]
+            assert runs[0]["final_validation"]["episodes"] == full["settings"]["validation"]["episodes"]
         assert len(runs[0]["success_by_ic"]) == full["settings"]["eval_episodes"]
     assert 0.0 <= row["hand_written"] <= 1.0
     md = (out / "table1.md").read_text()
     assert "SAC-GMM-HAP" in md and "plain SAC" in md and "not learned" in md
+    assert "ended in a collision" in md
     assert f"{100 * PAPER[TASK]['sac-gmm-hap']:.0f}%" in md  # the paper's figure beside ours
     assert (out / "fig4.png").read_bytes()[:8] == PNG_SIGNATURE
 
