@@ -99,9 +99,13 @@ def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, e
 
 def _training_counts(run_dir: Path) -> dict:
     """Successes, collisions and violations over the run's training episodes (its
-    summary.json; none for the GMM): what the constraint changes while SAC explores."""
+    summary.json; none for the GMM): what the constraint changes while SAC explores. Also
+    the final weights' validation, for records written before they held it."""
     summary = _finished(Path(run_dir) / "summary.json") or {}
-    return {f"train_{k}": summary[k] for k in ("successes", "collisions", "violations") if k in summary}
+    out = {f"train_{k}": summary[k] for k in ("successes", "collisions", "violations") if k in summary}
+    if summary.get("final_validation") is not None:
+        out["final_validation"] = summary["final_validation"]
+    return out
 
 
 def _curve(run_dir: Path) -> dict:
