@@ -307,11 +307,14 @@ def plot_fig4(res: dict, path: Path) -> None:
     for ax, t in zip(axes[0], tasks):
         for i, method in enumerate(LEARNING):
             curves, key = [], "validation_success"
-            runs = [r["curve"] for r in res["tasks"][t]["methods"][method]["runs"]]
-            if not any(v is not None for c in runs for v in c["validation_success"]):
+            records = res["tasks"][t]["methods"][method]["runs"]
+            if not any(v is not None for r in records for v in r["curve"]["validation_success"]):
                 key = "success_rate"  # a run too short to validate (--quick): training success
-            for c in runs:
+            for r in records:
+                c = r["curve"]
                 pts = [(e, v) for e, v in zip(c["episodes"], c[key]) if v is not None]
+                if key == "validation_success" and r.get("final_validation"):  # the final weights'
+                    pts.append((r["episodes"], r["final_validation"]["success"]))
                 if pts:
                     curves.append(tuple(map(list, zip(*pts))))
             if not curves:

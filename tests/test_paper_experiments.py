@@ -101,9 +101,8 @@ def test_cbl_eval_on_a_committed_policy_reproduces_its_table_row():
 
     results = Path(__file__).resolve().parent.parent / "results"
     table = json.loads((results / "table1.json").read_text())
-    # The SAC-GMM row: the sac-gmm-hap files of results/policies are now the bootstrapped
-    # pi-hat of the current settings, trained after this table (docs/results.md).
-    task, method = "CBL-CubePushDifficult-v0", "sac-gmm"
+    # The drawer's SAC-GMM-HAP row: its seeds differ (not all 100%), and its policy is pi-hat.
+    task, method = "CBL-DrawerPull-v0", "sac-gmm-hap"
     row = table["tasks"][task]["methods"][method]
     record = next(r for r in row["runs"] if r["seed"] == row["policy_seed"])
     k = 10
