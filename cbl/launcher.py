@@ -259,7 +259,8 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
     summary = json.loads((run_dir / "summary.json").read_text())
     summary["actors"] = actors
     val = run_config["validation"]
-    if int(val["every"]) > 0 and int(val["episodes"]) > 0 and summary.get("episodes"):
+    # Without a validated snapshot `cbl eval` takes the final weights already.
+    if int(val["every"]) > 0 and int(val["episodes"]) > 0 and summary.get("selection") is not None:
         summary["final_validation"] = validate_final(run_dir, task, method, int(run_config["seed"]),
                                                      int(val["episodes"]), int(summary["episodes"]))
         if summary["final_validation"]["selected"]:
