@@ -38,7 +38,12 @@ def test_table1_quick_end_to_end_and_resumable(tmp_path):
             # Its training counts, and the final weights' validation after the learner stopped.
             assert 0 <= runs[0]["train_collisions"] <= runs[0]["episodes"]
             assert runs[0]["train_successes"] + runs[0]["train_collisions"] <= runs[0]["episodes"]
-            assert runs[0]["final_validation"]["episodes"] == full["settings"]["validation"]["episodes"]
+            # (only where some snapshot was validated: without one cbl eval takes the final weights)
+            summary = json.loads((out / "runs" / TASK / method / "seed-0" / "summary.json").read_text())
+            if summary["selection"] is not None:
+                assert runs[0]["final_validation"]["episodes"] == full["settings"]["validation"]["episodes"]
+            else:
+                assert runs[0].get("final_validation") is None
         assert len(runs[0]["success_by_ic"]) == full["settings"]["eval_episodes"]
     assert 0.0 <= row["hand_written"] <= 1.0
     md = (out / "table1.md").read_text()
