@@ -83,7 +83,6 @@ def track_poses(poses: np.ndarray, q_start: np.ndarray) -> tuple[np.ndarray, np.
     return out, ok
 
 
-
 def tracking_lag(dt: float = 1.0 / CONTROL_FREQ) -> float:
     """The fraction of its error a joint closes in one control step of `dt` seconds. The
     joint drive (stiffness 4e3, damping 4e2) is so overdamped that the links' inertia

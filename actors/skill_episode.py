@@ -196,11 +196,9 @@ class SkillRefinementEnv(gym.Env):
         self._last = self._obs(info)
         return self._last.copy(), {"theta": self.refinement.theta.copy()}
 
-    def _pose_verdicts(self, poses: np.ndarray, reached: np.ndarray) -> np.ndarray | None:
-        """(N,) does each predicted pose pass the constraint (None without one)? A hook with
+    def _pose_verdicts(self, poses: np.ndarray, reached: np.ndarray) -> np.ndarray:
+        """(N,) does each predicted pose pass the constraint? A hook with
         `passes(poses, reached)` answers per pose; a plain callable for the whole batch."""
-        if self.constraint is None:
-            return None
         passes = getattr(self.constraint, "passes", None)
         if passes is not None:
             return np.asarray(passes(poses, reached), bool).reshape(len(poses))
@@ -218,8 +216,12 @@ class SkillRefinementEnv(gym.Env):
         # to the first pose that fails, which never becomes a target: the episode ends
         # there as a violation. What it says of poses after a success or a collision
         # does not matter: they never run.
-        targets, reachable, reached = self.track(poses)
-        ok = self._pose_verdicts(poses, reached)
+        if self.constraint is None:  # the reached poses only matter to a constraint
+            targets, reachable = track_poses(poses, self._qpos())
+            ok = None
+        else:
+            targets, reachable, reached = self.track(poses)
+            ok = self._pose_verdicts(poses, reached)
         allowed = len(poses) if ok is None or ok.all() else int(np.argmin(ok))
         dense = []
         if allowed:

@@ -1,10 +1,11 @@
 """The sim mirror: the bridge's own SAPIEN scene, set from what perception sees.
 
 Before each refinement the perceived bodies (in the robot's base frame) become the mirror's
-initial condition: the wall, which the mirror's scene holds at its nominal place, fixes
-where the robot's base stands (`robot_base`, a translation: the mirror models a base that
-is off its place, not one that is turned); the cube goes where it was seen, the goal lies
-the task's push distance beyond the cube's start; the robot's joints are the robot's own
+initial condition, as the task's scene layout says (bridge.scenes): on the pushing tasks
+the wall, which the mirror's scene holds at its nominal place, fixes where the robot's base
+stands (`robot_base`, a translation: the mirror models a base that is off its place, not
+one that is turned) and the cube goes where it was seen; on the drawer the cabinet goes
+where it was seen, with the drawer's opening. The robot's joints are the robot's own
 readings. The few-shot refinement (bridge.few_shot) then runs on that IC, and the
 observation s of every batch comes from the same scene set to the state of that moment.
 
@@ -20,9 +21,11 @@ from cbl_core.errors import CBLError
 from cbl_core.refinement import SCENE_OBS_DIM
 
 from .few_shot import FewShotConfig, FewShotRefiner
+from .scenes import scene_for
 
-# m: the kept skill must also succeed with the cube this far off its perceived place, along
-# x and y (the twin's cube is perceived 5 mm off, median; docs/results.md).
+# m: the kept skill must also succeed with the object (the cube, the cabinet) this far off
+# its perceived place, along x and y (the twin's cube is perceived 5 mm off, median;
+# docs/results.md).
 PERCEPTION_MARGIN = 0.005
 
 
@@ -60,10 +63,7 @@ class SimMirror:
 
     def __init__(self, task: str, checkpoint=None, method: str = "sac-gmm-hap",
                  config: FewShotConfig | None = None, junction_steps: int = 15, seed: int = 0, link=None):
-        from actors.tasks import cube_push_simple as push
-
-        self.task, self.push_distance, self.wall_centre = task, push.PUSH_DISTANCE, np.array(push.WALL_CENTRE)
-        self.link = link
+        self.task, self.layout, self.link = task, scene_for(task), link
         self.refiner = FewShotRefiner(task, checkpoint, "sac-gmm" if method == "gmm" else method, config, seed,
                                       episode_overrides={"junction_steps": junction_steps},
                                       agent=None if link is None else link.newest_agent())
@@ -81,19 +81,16 @@ class SimMirror:
         return None if self._constraint is None else BaseShiftedConstraint(self._constraint, self.base)
 
     # ------------------------------------------------------------------ the scene
-    def scene_ic(self, bodies: dict, q, goal_xy=None) -> dict:
-        """The mirror's IC from perceived bodies ({role: 4x4 in the base frame}) and joints."""
+    def scene_ic(self, bodies: dict, q, first: dict | None = None) -> dict:
+        """The mirror's IC from perceived bodies ({role: 4x4 in the base frame}) and joints;
+        `first`, the episode's first IC, keeps what stays fixed over an episode (the goal)."""
         missing = [r for r in ("obstacle", "object") if r not in bodies]
         if missing:
             raise CBLError(f"the mirror needs the {' and '.join(missing)} in view")
-        base = self.wall_centre - bodies["obstacle"][:3, 3]
-        base[2] = 0.0  # the base stands on the table, as the scene has it
-        cube = base[:2] + bodies["object"][:2, 3]
-        goal = cube + np.array([self.push_distance, 0.0]) if goal_xy is None else np.asarray(goal_xy, float)
-        self.base = base
+        ic = self.layout.scene_ic(bodies, q, first)
+        self.base = np.asarray(ic.get("robot_base", (0.0, 0.0, 0.0)), float)
         self.env.constraint = self.constraint
-        return {"robot_base": base.tolist(), "cube_xy": cube.tolist(), "goal_xy": goal.tolist(),
-                "robot_qpos": np.asarray(q, float).tolist()}
+        return ic
 
     def observe(self, ic: dict, batch: int = 0, theta_progress=None) -> np.ndarray:
         """s of the mirrored scene in the state `ic`, at `batch` of the skill with theta's
@@ -110,13 +107,14 @@ class SimMirror:
     def refine(self, ic: dict, episodes: int) -> dict | None:
         """Few-shot refinement on the mirrored IC, from the starting policy every time (a new
         scene is a new IC); the refined policy is the one the batches then come from. A skill
-        is kept when it succeeds on the IC and with the cube PERCEPTION_MARGIN off it."""
+        is kept when it succeeds on the IC and with the object PERCEPTION_MARGIN off it."""
         if self.method == "gmm" or episodes <= 0:
             return None
         if self.link is not None:
             self.refiner.set_start(self.link.newest_agent()["sac"])
-        x, y = ic["cube_xy"]
-        variants = [dict(ic, cube_xy=[x + dx * PERCEPTION_MARGIN, y + dy * PERCEPTION_MARGIN])
+        key = self.layout.object_key
+        x, y = ic[key]
+        variants = [{**ic, key: [x + dx * PERCEPTION_MARGIN, y + dy * PERCEPTION_MARGIN]}
                     for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))]
         result = self.refiner.run(0, episodes, initial_condition=ic, variants=variants)
         self.policy = self.refiner.agent

@@ -3,8 +3,8 @@
 `ScenePerception` folds every camera image into per-marker tracks (bridge.aruco's
 detection, planar-ambiguity choice and filter), recovers the camera-to-base transform from
 the base marker and gives each role's body pose in the base frame with the age of the
-image it comes from. Where the markers are glued (`push_marker_mounts`: each marker's pose
-on its body) is the setup's to know; the twin (bridge.twin) glues its markers the same way.
+image it comes from. Where the markers are glued (each marker's pose on its body) is the
+setup's to know: bridge.scenes holds each task's, and the twin glues its markers the same way.
 """
 from __future__ import annotations
 
@@ -18,40 +18,6 @@ MARKER_IDS = {"end_effector": 1, "base": 2, "obstacle": 3, "object": 4}
 # effector's marker checks the calibration (forward kinematics gives the pose) and may be
 # hidden by the arm without stopping it.
 REQUIRED_ROLES = ("base", "obstacle", "object")
-
-
-def _rotation(x, y, z) -> np.ndarray:
-    """4x4 with the marker's x, y, z axes (columns) given in the body's frame."""
-    T = np.eye(4)
-    T[:3, :3] = np.column_stack([x, y, z])
-    return T
-
-
-def _at(T: np.ndarray, p) -> np.ndarray:
-    T = T.copy()
-    T[:3, 3] = p
-    return T
-
-
-# Where the markers sit on the pushing tasks' bodies (the marker frame of bridge.aruco in
-# the body's frame), with the length of each one's black square and its white quiet zone
-# in cells. The mirror (bridge.mirror) reads the same table to go from marker to body.
-def push_marker_mounts(cube_half: float, wall_half) -> dict:
-    up = _rotation([1, 0, 0], [0, 1, 0], [0, 0, 1])
-    front = _rotation([0, 1, 0], [0, 0, 1], [1, 0, 0])  # facing +x, image up = +z
-    return {
-        # on the table beside the push, fixed to the robot's base (pose_in_base of M.yaml),
-        # where the camera sees it past the arm
-        "base": (_at(up, [0.55, 0.16, 0.0005]), 0.08, 1.0),
-        # on a plate across the wall's far end, facing the camera
-        "obstacle": (_at(front, [wall_half[0] + 0.0005, 0.0, 0.0]), 0.08, 1.0),
-        # on the cube's front face, which the camera sees and the tool (pushing the back
-        # face, and over the top) never hides; as large as the face allows
-        "object": (_at(front, [cube_half + 0.0005, 0.0, 0.0]), 0.032, 0.5),
-        # on a plate on the tool, 3 cm down the rod and 5 cm beside it (away from the wall),
-        # facing up the rod
-        "end_effector": (_at(_rotation([1, 0, 0], [0, -1, 0], [0, 0, -1]), [0.0, -0.05, 0.03]), 0.04, 1.0),
-    }
 
 
 class ScenePerception:

@@ -120,12 +120,13 @@ class BridgeSession:
                 "or remount the marker")
             self.monitor.log.write("refused", reason=self._hand_eye_fault)
 
-    def _scene(self, errors: dict, goal_xy=None):
-        """The mirror's IC from the freshest perception, waiting (holding) for it if need be."""
+    def _scene(self, errors: dict, first: dict | None = None):
+        """The mirror's IC from the freshest perception, waiting (holding) for it if need be;
+        `first`, the episode's first IC (SimMirror.scene_ic)."""
         for _ in range(self.config.hold_periods + 1):
             bodies = self.perception.bodies(self._now(), self.max_age)
             if all(r in bodies for r in REQUIRED_ROLES):
-                return self.mirror.scene_ic(bodies, self.robot.joint_positions(), goal_xy)
+                return self.mirror.scene_ic(bodies, self.robot.joint_positions(), first)
             self._wait_one_period()
             self._picture(errors)
         return None
@@ -216,7 +217,6 @@ class BridgeSession:
             ic = self._scene(errors)
             end = "scene not seen" if ic is None else None
         if ic is not None:
-            goal = ic["goal_xy"]
             self.monitor.envelope = self.mirror.constraint
             t = time.perf_counter()
             refine = self.mirror.refine(ic, cfg.refine_episodes)
@@ -227,7 +227,7 @@ class BridgeSession:
             theta = ThetaRefinement(env.model, env.config.delta)
             theta.reset()
             for b in range(env.config.batches):
-                ic_now = ic if b == 0 else self._scene(errors, goal)
+                ic_now = ic if b == 0 else self._scene(errors, ic)
                 if ic_now is None:
                     end = "scene lost"
                     break

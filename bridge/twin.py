@@ -2,11 +2,11 @@
 
 `TwinWorld` is the task's own ManiSkill scene, run apart from the bridge's mirror, with
 configurable discrepancies from what the mirror assumes (`TwinDiscrepancy`): the robot's
-base off its nominal place, the object off where the IC put it, noisy camera pixels, a
-different friction and mass of the object, and command latency. Its camera
-(bridge.twin_camera) renders the ArUco markers mounted on its bodies
-(bridge.perception.push_marker_mounts), so the
-bridge perceives the twin as it would the real scene, through pixels.
+base off its nominal place, the object (the cube; the drawer's cabinet) off where the IC
+put it, noisy camera pixels, a different friction and mass of the object (the cube; the
+drawer), and command latency. Its camera (bridge.twin_camera) renders the ArUco markers
+mounted on its bodies (bridge.scenes), so the bridge perceives the twin as it would the
+real scene, through pixels.
 
 `TwinRobot` is the robot backend (bridge.robot.RobotBackend) on the twin: the bridge's
 safety monitor drives it exactly as it drives the UR5. It runs in lock step: every
@@ -26,17 +26,16 @@ import sapien
 from cbl_core import ur5_kinematics as kin
 from cbl_core.errors import CBLError
 
-from .perception import MARKER_IDS, push_marker_mounts
+from .perception import MARKER_IDS
 from .robot import RobotBackend, _as_pose
-
-PUSH_TASKS = ("CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0")
+from .scenes import scene_for
 RESET_SECONDS = 30.0  # s of twin time to put the scene back between episodes, as a person would
 
 
 @dataclasses.dataclass(frozen=True)
 class TwinDiscrepancy:
     base_offset: tuple = (0.0, 0.0, 0.0)  # m: the robot base's place in the twin, off the nominal origin
-    object_offset: tuple = (0.0, 0.0)     # m: the object's start, off where the IC puts it (the goal stays)
+    object_offset: tuple = (0.0, 0.0)     # m: the object's start (cube, cabinet) off where the IC puts it
     marker_noise: float = 0.0             # grey levels: std of Gaussian noise on every camera pixel
     friction_scale: float = 1.0           # times the object's friction coefficients
     mass_scale: float = 1.0               # times the object's mass
@@ -80,14 +79,12 @@ class TwinWorld:
     def __init__(self, task: str, discrepancy: TwinDiscrepancy = TwinDiscrepancy(), seed: int = 0,
                  dictionary: str = "DICT_4X4_50"):
         from actors.envs import make_env
-        from actors.tasks import cube_push_simple as push
 
-        if task not in PUSH_TASKS:
-            raise CBLError(f"the twin stands in for the pushing tasks ({', '.join(PUSH_TASKS)}), not {task}")
+        self.layout = scene_for(task)
         self.task, self.discrepancy, self.seed, self.dictionary = task, discrepancy, seed, dictionary
         self.env = make_env(task, control_mode="pd_joint_pos", obs_mode="none")
         self.u = self.env.unwrapped
-        self.mounts = push_marker_mounts(push.CUBE_HALF, push.WALL_HALF)
+        self.mounts = self.layout.mounts
         self.time = 0.0
         self.period = 1.0 / self.u.control_freq
         self._camera = None
@@ -99,13 +96,10 @@ class TwinWorld:
         as the twin made it (the truth)."""
         d = self.discrepancy
         self.env.reset(seed=ic_seed)
-        cube = self.u.cube.pose.raw_pose[0, :2].cpu().numpy().astype(float)
-        goal = self.u._goal_xy[0].cpu().numpy().astype(float)
-        qpos = self.u.agent.robot.get_qpos()[0].cpu().numpy().astype(float)
-        ic = {"cube_xy": (cube + np.asarray(d.object_offset)).tolist(), "goal_xy": goal.tolist(),
-              "robot_qpos": qpos.tolist(), "robot_base": list(d.base_offset)}
+        ic = {**self.layout.twin_ic(self.u, d.object_offset), "robot_base": list(d.base_offset),
+              "robot_qpos": self.qpos().tolist()}
         _, info = self.env.reset(seed=ic_seed, options={"initial_condition": ic})
-        body = self.u.cube._objs[0].find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
+        body = self.layout.twin_object(self.u)
         if not hasattr(self, "_nominal_mass"):
             m = body.collision_shapes[0].physical_material
             self._nominal_mass = body.mass
@@ -142,9 +136,8 @@ class TwinWorld:
     def body_pose(self, role: str) -> np.ndarray:
         """4x4 world pose of the body a marker role is mounted on."""
         u = self.u
-        raw = {"base": u.agent.robot.pose.raw_pose, "obstacle": u.wall.pose.raw_pose,
-               "object": u.cube.pose.raw_pose, "end_effector": u.agent.flange.pose.raw_pose}[role]
-        return _matrix(raw[0].cpu().numpy())
+        body = {"base": u.agent.robot, "end_effector": u.agent.flange, **self.layout.twin_bodies(u)}[role]
+        return _matrix(body.pose.raw_pose[0].cpu().numpy())
 
     def truth(self) -> dict:
         """{role: 4x4 pose of its body in the robot's base frame}."""
@@ -166,7 +159,8 @@ class TwinWorld:
         if self._camera is None:
             mounts = {MARKER_IDS[role]: ((lambda r=role: self.body_pose(r)), local, length, quiet)
                       for role, (local, length, quiet) in self.mounts.items()}
-            self._camera = TwinCamera(self.u.scene.sub_scenes[0], mounts, self.dictionary,
+            self._camera = TwinCamera(self.u.scene.sub_scenes[0], mounts, self.layout.camera_eye,
+                                      self.layout.camera_target, self.dictionary,
                                       marker_noise=self.discrepancy.marker_noise,
                                       clock=lambda: self.time, seed=self.seed, **kwargs)
         return self._camera

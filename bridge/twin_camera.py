@@ -21,11 +21,6 @@ from .aruco import get_dictionary
 IMAGE_SIZE = (1280, 720)
 FOCAL_PX = 900.0  # about 70 degrees across, a common webcam's field of view
 PIXELS_PER_CELL = 16  # texture resolution of the marker image
-# The camera of the pushing tasks: low in front of the workspace (+x), looking back along
-# the push at the cube's front face and the wall's far end, which the tool (behind the cube
-# and over it) never hides; the base marker lies on the table beside the push.
-PUSH_CAMERA_EYE = (1.05, 0.05, 0.40)
-PUSH_CAMERA_TARGET = (0.50, -0.04, 0.05)
 
 
 def _look_at(eye, target, up=(0.0, 0.0, 1.0)) -> sapien.Pose:
@@ -63,11 +58,12 @@ def marker_quad(dictionary: str, marker_id: int, length: float, quiet_cells: flo
 
 
 class TwinCamera:
-    """A fixed camera in the twin's scene. `mounts`: {marker id: (pose_of() -> 4x4 of the
-    body in the scene, 4x4 of the marker on that body, length, quiet cells)}."""
+    """A fixed camera in the twin's scene at `eye` looking at `target` (each task's place is
+    in bridge.scenes). `mounts`: {marker id: (pose_of() -> 4x4 of the body in the scene,
+    4x4 of the marker on that body, length, quiet cells)}."""
 
-    def __init__(self, scene: sapien.Scene, mounts: dict, dictionary: str = "DICT_4X4_50",
-                 eye=PUSH_CAMERA_EYE, target=PUSH_CAMERA_TARGET, size=IMAGE_SIZE, focal=FOCAL_PX,
+    def __init__(self, scene: sapien.Scene, mounts: dict, eye, target, dictionary: str = "DICT_4X4_50",
+                 size=IMAGE_SIZE, focal=FOCAL_PX,
                  marker_noise: float = 0.0, clock=None, seed: int = 0):
         self.scene, self.size, self.marker_noise, self.clock = scene, tuple(size), float(marker_noise), clock
         self._rng = np.random.default_rng(seed)

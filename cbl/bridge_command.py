@@ -28,7 +28,8 @@ def add_bridge_parser(sub, t) -> None:
         "the discrepancies of --discrepancy, rendered through a camera with textured markers. "
         "Prints per episode and in total: success, collisions, refusals, watchdog stops, perception "
         "error against the twin's ground truth, refinement time per batch.")
-    br.add_argument("--task", type=t._task, required=True, help="CBL-CubePushSimple-v0 | CBL-CubePushDifficult-v0")
+    br.add_argument("--task", type=t._task, required=True, help="CBL-DrawerPull-v0 | CBL-CubePushSimple-v0 | CBL-CubePushDifficult-v0 (their marker "
+                    "layouts: docs/robot.md)")
     br.add_argument("--robot", required=True, help="ur-rtde://HOST (the UR5) or twin")
     br.add_argument("--camera", required=True, help="a camera index for OpenCV, or twin")
     br.add_argument("--intrinsics", default=None, help="K.yaml (default with --camera twin: the twin's own)")
@@ -46,7 +47,8 @@ def add_bridge_parser(sub, t) -> None:
                     help="few-shot refinement episodes in the mirror per episode (default 5; 0: zero-shot)")
     br.add_argument("--discrepancy", default="table2", choices=("table2", "none"),
                     help="the twin's discrepancies: table2 (base 1.1 cm and cube 1 cm off, pixel noise, "
-                    "friction 0.7x, mass 1.3x, one period of latency; the default) or none")
+                    "friction 0.7x, mass 1.3x, one period of latency; on the drawer the cabinet is 1 cm off and "
+                    "the drawer takes the cube's friction and mass; the default) or none")
     br.add_argument("--seed", type=t._seed, default=IC_STREAM, help=f"the twin's IC stream (default {IC_STREAM})")
     br.add_argument("--run-dir", default=None, help="where the run log and report go (default runs/bridge-<time>)")
     br.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -104,11 +106,10 @@ def run_bridge(task: str, robot: str, camera: str, method: str = "sac-gmm-hap", 
     `connect`: a live run's Zenoh endpoint; the refinement starts from its learner's newest
     agent and publishes its rollouts there (bridge/learner_link.py)."""
     from actors.envs import check_task
-    from bridge.twin import PUSH_TASKS
+    from bridge.scenes import scene_for
 
     check_task(task)
-    if task not in PUSH_TASKS:
-        raise CBLError(f"the bridge's scene mirror covers the pushing tasks ({', '.join(PUSH_TASKS)}), not {task}")
+    scene_for(task)
     twin_robot, twin_camera = robot == "twin", camera == "twin"
     if twin_robot != twin_camera:
         raise CBLError("--robot twin and --camera twin go together: the twin's camera sees the twin's scene")
@@ -183,11 +184,11 @@ def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes
     """The UR5 over ur-rtde and a real camera; the operator puts the scene back between
     episodes (Enter). Success is not known to the bridge here (None): the report says what
     it executed, refused and perceived."""
-    from actors.tasks import cube_push_simple as push
     from bridge.aruco_files import load_intrinsics, load_markers
     from bridge.few_shot import FewShotConfig
     from bridge.mirror import SimMirror
-    from bridge.perception import ScenePerception, push_marker_mounts
+    from bridge.perception import ScenePerception
+    from bridge.scenes import scene_for
     from bridge.robot import RTDEBackend
     from bridge.safety import SafetyLimits, SafetyMonitor
     from bridge.session import BridgeConfig, BridgeSession
@@ -202,7 +203,7 @@ def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes
     if intrinsics is None or markers is None:
         raise CBLError("a real camera needs --intrinsics K.yaml and --markers M.yaml")
     K, dist = load_intrinsics(intrinsics)
-    perception = ScenePerception(load_markers(markers), K, dist, push_marker_mounts(push.CUBE_HALF, push.WALL_HALF))
+    perception = ScenePerception(load_markers(markers), K, dist, scene_for(task).mounts)
     cam = OpenCVCamera(index, K, dist, time.monotonic)
     mirror = SimMirror(task, policy, method, FewShotConfig(), link=link)
     results = []

@@ -91,7 +91,7 @@ def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, e
               "episodes": summary.get("episodes", 0), "updates": summary.get("updates", 0),
               "budget_episodes": settings["episodes"], "eval_episodes": settings["eval_episodes"],
               "success_by_ic": best["success_by_ic"], "curve": _curve(run_dir) if ckpt else None,
-              "final_validation": summary.get("final_validation"), **_training_counts(run_dir),
+              "final_validation": None, **_training_counts(run_dir),  # the summary's, if any
               "git_commit": git_commit(), "run_dir": str(run_dir)}
     atomic_write_text(done, json.dumps(record, indent=1))
     return record

@@ -19,7 +19,8 @@ The constraint query asks two things of each pose of a batch:
 - tool clearance: the pusher rod and paddle keep `tool_margin` from the task's obstacles
   at that pose, or, where the caller knows it, at the pose the arm will reach while it
   tracks that one (`passes(poses, reached)`: the arm lags the command and cuts its
-  corners, by millimetres, and the tools work millimetres from the obstacles) (`cbl_core.ur5_collision.tool_clear`). The tools of these tasks work
+  corners, by millimetres, and the tools work millimetres from the obstacles)
+  (`cbl_core.ur5_collision.tool_clear`). The tools of these tasks work
   millimetres above the table and beside the wall, and a grid of poses centimetres apart
   cannot draw that boundary: within the threshold of a grid pose 6 mm above the table lie
   poses 3 cm inside it. The tool is rigid on tool0, so this needs no IK. The obstacles are

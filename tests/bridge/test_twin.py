@@ -39,8 +39,8 @@ def test_discrepancies_are_validated():
                 {"latency_steps": 1.5}, {"object_offset": (np.nan, 0.0)}):
         with pytest.raises(CBLError):
             TwinDiscrepancy(**bad)
-    with pytest.raises(CBLError, match="pushing tasks"):
-        TwinWorld("CBL-DrawerPull-v0")
+    with pytest.raises(CBLError, match="knows the scenes of"):
+        TwinWorld("CBL-NoSuchTask-v0")
 
 
 def test_the_twin_puts_its_discrepancies_on_the_ic(world):
@@ -108,6 +108,37 @@ def test_the_mirror_recovers_the_base_offset_and_the_cube_from_perception(world,
         assert obs.shape == mirror.env.observation_space.shape and np.all(np.isfinite(obs))
     finally:
         mirror.close()
+
+
+def test_the_drawer_mirror_recovers_the_cabinet_and_the_opening_from_perception(tmp_path):
+    """The drawer's layout (bridge.scenes.DrawerScene): the cabinet's place and yaw and the
+    drawer's opening, from the rendered markers, for a closed and an opened drawer."""
+    import torch
+
+    task = "CBL-DrawerPull-v0"
+    world = TwinWorld(task, TABLE_II)
+    mirror = SimMirror(task, None, "gmm")
+    try:
+        markers = _marker_set(world, tmp_path)
+        for ic_seed, opening in ((1, 0.0), (2, 0.12)):
+            ic = world.reset(ic_seed)
+            world.u.cabinet.set_qpos(torch.tensor([[opening]]))
+            cam = world.camera()
+            perception = ScenePerception(markers, cam.K, cam.dist, world.mounts, time_constant=0.0)
+            image, stamp = cam.read()
+            assert set(perception.update(image, stamp)) >= {"base", "obstacle", "object"}
+            got = mirror.scene_ic(perception.bodies(stamp, 0.2), world.qpos())
+            # the scene's frame is the base's: the twin's cabinet, less its base offset
+            want = np.asarray(ic["cabinet_xy"]) - TABLE_II.base_offset[:2]
+            assert np.linalg.norm(np.asarray(got["cabinet_xy"]) - want) < 0.012, (got, want)
+            assert abs(got["cabinet_yaw"] - ic["cabinet_yaw"]) < np.radians(1.5)
+            assert abs(got["drawer_qpos"] - opening) < 0.015, got
+            assert "robot_base" not in got
+            obs = mirror.observe(got)
+            assert obs.shape == mirror.env.observation_space.shape and np.all(np.isfinite(obs))
+    finally:
+        mirror.close()
+        world.close()
 
 
 def test_stale_markers_hold_the_twin_robot_within_one_control_period(world, tmp_path):
@@ -200,3 +231,18 @@ def test_a_tool_marker_that_disagrees_with_the_joints_stops_the_bridge(world, tm
     assert not ep["success"] and ep["refusals"] == 1
     log = [json.loads(line) for line in (tmp_path / "run.jsonl").read_text().splitlines()]
     assert [line for line in log if line["kind"] == "refused"][0]["reason"].startswith("hand-eye")
+
+
+@pytest.mark.experiment
+def test_cbl_bridge_pulls_the_drawer_on_the_twin(tmp_path):
+    """The whole bridge on the drawer's twin, with the Table II discrepancies: the committed
+    pi-hat, its few-shot refinement in the mirror set from the markers, every batch through
+    the safety monitor."""
+    from cbl.bridge_command import run_bridge
+
+    report = run_bridge("CBL-DrawerPull-v0", "twin", "twin", episodes=1, refine_episodes=1, run_dir=tmp_path,
+                        progress=False)
+    ep = report["episodes"][0]
+    assert ep["success"] and not ep["collision"] and ep["refusals"] == 0 and ep["watchdog_stops"] == 0, ep
+    assert ep["perception_error"]["object"]["median_xy_mm"] < 15.0
+    assert (tmp_path / "report.json").is_file() and (tmp_path / "run.jsonl").stat().st_size > 0
