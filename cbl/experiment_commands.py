@@ -56,7 +56,7 @@ def add_experiment_parsers(sub, t) -> None:
         "mass 1.3x, one control period of latency), and writes OUT/table2.md and OUT/table2.json. A "
         "method's finished report (OUT/table2/<task>/<method>/report.json) is kept and reused.")
     t2.add_argument("--out", required=True, help="output directory")
-    t2.add_argument("--task", type=_task, default="CBL-CubePushDifficult-v0", help="a pushing task")
+    t2.add_argument("--task", type=_task, default="CBL-CubePushDifficult-v0", help="the task (default CBL-CubePushDifficult-v0, the paper's)")
     t2.add_argument("--methods", default="gmm,sac-gmm,sac-gmm-hap", help="comma-separated (default gmm,sac-gmm,sac-gmm-hap)")
     t2.add_argument("--episodes", type=_positive_int, default=20, help="ICs (default 20)")
     t2.add_argument("--refine-episodes", type=t._nonneg_int, default=5, help="refinement episodes per IC (default 5)")
