@@ -34,7 +34,7 @@ demo: setup
 
 # Everything but the paper's experiments end to end (under 10 minutes on 2 cores).
 test: setup
-	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not experiment"
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not experiment" --durations=20
 
 # `cbl experiment table1 --quick` and the exploration sweep at tiny budgets (about 4
 # minutes): every method through the distributed system; CI runs them after make test.

@@ -9,6 +9,10 @@ An `Actor`, in named steps:
   swapping weights in only between batches, never mid-batch (`swap_in_newest`);
 - `run_episode` samples the next IC of its seed stream, publishes its `Transition`s in
   small batches and, after the episode, its counts (`actor_stats`);
+- every transitions message carries its sequence number and stays in the actor's spool
+  until the learner's `acks` say it is stored and checkpointed; what the learner lacks
+  is sent again, in order (cbl_core.delivery), so a learner crash or a cut link loses
+  nothing the actor finished (up to the spool's bound) and stores nothing twice;
 - a validating actor (one per supervisor) also runs, every `validation["every"]` of its
   episodes, the deterministic policy without observation noise on the validation ICs, and
   publishes the result for the weights version it used (the learner keeps the best);
@@ -26,6 +30,8 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
+
+from cbl_core.delivery import SPOOL_MESSAGES, TransitionSender
 
 
 @dataclass
@@ -52,8 +58,6 @@ class WeightFollower:
     def take(self, payload: bytes, sender: str = "learner", timed: bool = True) -> None:
         """Keep `payload` if it is newer; `timed`: count its latency (broadcasts, not replies
         to the start-up query, whose weights may have been encoded long before)."""
-        from cbl_core import wire
-
         m = self.rejects.decode(payload, "weights", sender)
         if m is None or m["run"] != self.run:
             return
@@ -75,7 +79,7 @@ class WeightFollower:
 
 class Actor:
     def __init__(self, run: str, actor_id: str, transport, seed: int, run_config: dict,
-                 validate: bool = False, publish_every: int = 8):
+                 validate: bool = False, publish_every: int = 8, spool_messages: int = SPOOL_MESSAGES):
         import actors  # noqa: F401  (registers the tasks with ManiSkill)
         from cbl_core import wire
         from cbl_core.policy import TanhGaussianPolicy
@@ -95,7 +99,7 @@ class Actor:
         t.subscribe(wire.key(run, "control"), self._on_control)
         for payload in t.query(wire.key(run, "weights", "latest"), timeout=5.0):
             self.weights.take(payload, timed=False)
-        self._put_transitions = t.publisher(wire.key(run, "transitions", actor_id))
+        self.transitions = TransitionSender(t, run, actor_id, self.rejects, spool_messages)
         self._put_stats = t.publisher(wire.key(run, "stats", "actor", actor_id), reliable=False)
         self._put_validation = t.publisher(wire.key(run, "validation", actor_id))
 
@@ -161,11 +165,12 @@ class Actor:
     def flush(self) -> None:
         from cbl_core import wire
 
+        self.transitions.redeliver()
         if not self._buffer:
             return
         b = self._buffer
-        self._put_transitions(wire.encode(
-            "transitions", self.actor_id, run=self.run, actor_id=self.actor_id,
+        self.transitions.send(lambda seq: wire.encode(
+            "transitions", self.actor_id, run=self.run, actor_id=self.actor_id, seq=seq,
             episode_ids=np.array([t.episode for t in b], np.int64),
             weights_version=int(min(t.weights_version for t in b)),
             obs=np.array([t.obs for t in b], np.float32), actions=np.array([t.action for t in b], np.float32),

@@ -9,6 +9,8 @@
 - It publishes the refinement's exploration rollouts in the mirror as `transitions` on
   `cbl/<run>/transitions/<bridge id>`, and its counts as `actor_stats`, and holds the
   liveliness token `cbl/<run>/alive/actor/<bridge id>`: the learner treats it as an actor.
+  Its transitions are numbered and spooled until acknowledged, as an actor's
+  (cbl_core.delivery).
 Everything it receives is decoded by cbl_core.wire (msgpack and raw arrays, never pickle);
 a bad reply is counted and dropped. docs/wire-protocol.md lists the keys and messages.
 """
@@ -21,6 +23,7 @@ import time
 import numpy as np
 
 from cbl_core import wire
+from cbl_core.delivery import TransitionSender
 from cbl_core.errors import CBLError
 
 
@@ -43,7 +46,7 @@ class LearnerLink:
         self.rejects = wire.RejectCounter()
         t = self.transport
         t.token(wire.key(self.run, "alive", "actor", self.bridge_id))
-        self._put_transitions = t.publisher(wire.key(self.run, "transitions", self.bridge_id))
+        self.transitions = TransitionSender(t, self.run, self.bridge_id, self.rejects)
         self._put_stats = t.publisher(wire.key(self.run, "stats", "actor", self.bridge_id), reliable=False)
         self.version = -1  # of the agent the refinement starts from
         self.agents_received = 0
@@ -83,8 +86,8 @@ class LearnerLink:
         if not transitions:
             return
         obs, act, rew, nxt, done = (np.asarray(col, np.float32) for col in zip(*transitions))
-        self._put_transitions(wire.encode(
-            "transitions", self.bridge_id, run=self.run, actor_id=self.bridge_id,
+        self.transitions.send(lambda seq: wire.encode(
+            "transitions", self.bridge_id, run=self.run, actor_id=self.bridge_id, seq=seq,
             episode_ids=np.full(len(rew), self.episodes, np.int64), weights_version=self.version,
             obs=obs, actions=act, rewards=rew, next_obs=nxt, dones=done))
         self.sent += len(rew)

@@ -157,7 +157,7 @@ def query_status(zenoh_args: dict, run: str | None = None, timeout: float = 3.0)
     return {**out, "learner_version": f["version"], "transitions": f["transitions"], "updates": f["updates"],
             "replay_size": f["replay_size"], "episodes": f["episodes"],
             "success_rate": f["successes"] / max(1, f["episodes"]), "rejected_messages": f["rejected_messages"],
-            "actor_restarts": f["actor_restarts"], "policy_lag": f["policy_lag"], "uptime_s": f["uptime_s"]}
+            "duplicates": f["duplicates"], "out_of_order": f["out_of_order"], "actor_restarts": f["actor_restarts"], "policy_lag": f["policy_lag"], "uptime_s": f["uptime_s"]}
 
 
 def cmd_status(args) -> int:
@@ -169,6 +169,7 @@ def cmd_status(args) -> int:
     lag = st["policy_lag"] or {}
     print(f"run {st['run']}: learner {'alive' if st['learner_alive'] else 'gone'}, "
           f"weights v{st['learner_version']}, {st['transitions']} transitions, "
-          f"{st['rejected_messages']} rejected messages, policy lag mean {lag.get('mean')}\n"
+          f"{st['rejected_messages']} rejected messages, {st.get('duplicates')} duplicates and "
+          f"{st.get('out_of_order')} out-of-order messages dropped, policy lag mean {lag.get('mean')}\n"
           f"{st['live_actors']} live actors: {' '.join(st['actors']) or '-'}")
     return 0

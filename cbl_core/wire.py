@@ -20,8 +20,9 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: transitions carry `seq`, and the learner acknowledges them (`acks`)
 DTYPES = {"<f4", "<f8", "<i4", "<i8", "|u1", "|b1"}
+MAX_ACK_ENTRIES = 4096  # actor ids in one `acks` message
 log = logging.getLogger("cbl.wire")
 
 
@@ -73,7 +74,7 @@ def unpack_array(d, name: str) -> np.ndarray:
 # ----------------------------------------------------------------------------- messages
 # kind -> {field: type}; "array" fields are numpy arrays.
 SCHEMAS = {
-    "transitions": {"run": str, "actor_id": str, "episode_ids": "array", "weights_version": int,
+    "transitions": {"run": str, "actor_id": str, "seq": int, "episode_ids": "array", "weights_version": int,
                     "obs": "array", "actions": "array", "rewards": "array", "next_obs": "array",
                     "dones": "array"},
     "weights": {"run": str, "version": int, "sent_at": float, "tensors": dict},
@@ -83,10 +84,13 @@ SCHEMAS = {
                     "collisions": int, "violations": int, "steps": int, "steps_per_s": float,
                     "weights_version": int, "weights_received": int, "weights_latency_s": float},
     "control": {"run": str, "command": str},
+    # per actor id: the highest contiguous seq stored, and stored and checkpointed (cbl_core.delivery)
+    "acks": {"run": str, "stored": dict, "acked": dict},
     "run_config": {"run": str, "task": str, "method": str, "seed": int, "skill_model": dict,
                    "episode_config": dict, "policy_spec": dict, "validation": dict},
     "learner_status": {"run": str, "version": int, "updates": int, "transitions": int,
                        "replay_size": int, "episodes": int, "successes": int, "rejected_messages": int,
+                       "duplicates": int, "out_of_order": int,
                        "actor_restarts": int, "policy_lag": dict, "uptime_s": float},
     "supervisor_stats": {"run": str, "supervisor_id": str, "actors": int, "restarts": int},
     "validation": {"run": str, "actor_id": str, "weights_version": int, "episodes": int,
@@ -150,7 +154,16 @@ def decode(payload: bytes, expect_kind: str | None = None, dims: dict | None = N
             raise WireError(f"{name}: not {typ.__name__}")
         fields[name] = v
     if kind == "transitions":
+        if fields["seq"] < 0:
+            raise WireError("negative seq")
         _check_transitions(fields, dims or {})
+    elif kind == "acks":
+        for name in ("stored", "acked"):
+            m = fields[name]
+            if len(m) > MAX_ACK_ENTRIES or not all(
+                    isinstance(k, str) and k and isinstance(v, int) and not isinstance(v, bool) and v >= -1
+                    for k, v in m.items()):
+                raise WireError(f"{name}: not a map of actor id to seq")
     elif kind in ("weights", "agent"):
         if fields["version"] < 0:
             raise WireError(f"negative {kind} version")

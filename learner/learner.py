@@ -15,7 +15,10 @@ I/O (every key expression and message: docs/wire-protocol.md):
   agent of that version (actor, critics, temperature: the bridge refines from it);
 - it answers `cbl/<run>/run_config` (what a joining actor needs) and `cbl/<run>/status`
   (what `cbl status` prints);
-- it holds the liveliness token `cbl/<run>/alive/learner`.
+- it holds the liveliness token `cbl/<run>/alive/learner`;
+- it stores a transitions message only if its `seq` is the next of its actor, and
+  broadcasts `acks` on `cbl/<run>/acks` (cbl_core.delivery: what is stored, and what is
+  also checkpointed, per actor); the actors' spools send again what did not arrive.
 
 Rate limiter (the samples-per-insert idea of Reverb): an update samples `batch_size`
 transitions, and the learner runs updates only while
@@ -41,6 +44,7 @@ from collections import OrderedDict, deque
 import numpy as np
 
 from cbl_core import wire
+from cbl_core.delivery import Ledger
 from cbl_core.transport import as_transport
 
 from .replay import ReplayBuffer
@@ -71,6 +75,7 @@ class Learner:
         self.rejects = wire.RejectCounter()
         self._queue: deque = deque()
         self._lock = threading.Lock()
+        self.ledger = Ledger()  # touched on the learner's thread only (ingest, checkpoints, acks)
         self.actor_stats: dict = {}
         self.supervisor_restarts: dict = {}
         self.best = {"success": -1.0, "version": -1, "episodes": 0, "at_episode": 0, "actor": None}
@@ -89,6 +94,7 @@ class Learner:
         self._subscribe("validation", ("validation", "*"), self._on_validation)
         self._put_weights = t.publisher(wire.key(run, "weights"))
         self._put_control = t.publisher(wire.key(run, "control"))
+        self._put_acks = t.publisher(wire.key(run, "acks"))
         self._run_config_msg = wire.encode("run_config", "learner", run=run, **run_config)
         self._latest_weights, self._latest_agent = self._encode_weights(), self._encode_agent()
         t.serve(wire.key(run, "weights", "latest"), lambda: self._latest_weights)
@@ -108,6 +114,9 @@ class Learner:
                 return
             if m["run"] != self.run:
                 self.rejects.reject(sender, kind, "another run")
+                return
+            if m.fields.get("actor_id", sender) != sender:  # one actor may not speak for another
+                self.rejects.reject(sender, kind, "actor id is not its key's")
                 return
             handle(m)
         self.transport.subscribe(wire.key(self.run, *parts), on_sample)
@@ -170,6 +179,8 @@ class Learner:
             self._queue.clear()
         n = 0
         for m in batch:
+            if not self.ledger.admit(m["actor_id"], m["seq"]):
+                continue  # a duplicate, or one past a lost message (its actor sends again)
             self.replay.add_batch(m["obs"], m["actions"], m["rewards"], m["next_obs"], m["dones"])
             self._lags.extend([self.version - m["weights_version"]] * len(m["rewards"]))
             n += len(m["rewards"])
@@ -226,8 +237,13 @@ class Learner:
         return wire.encode("learner_status", "learner", run=self.run, version=self.version,
                            updates=self.sac.updates, transitions=self.replay.inserted,
                            replay_size=len(self.replay), episodes=tot["episodes"], successes=tot["successes"],
-                           rejected_messages=self.rejects.total, actor_restarts=tot["actor_restarts"],
+                           rejected_messages=self.rejects.total, duplicates=self.ledger.duplicates,
+                           out_of_order=self.ledger.out_of_order, actor_restarts=tot["actor_restarts"],
                            policy_lag=dict(self.last_lag), uptime_s=time.perf_counter() - self._t0)
+
+    def publish_acks(self) -> None:
+        acked, stored = self.ledger.acks()
+        self._put_acks(wire.encode("acks", "learner", run=self.run, stored=stored, acked=acked))
 
     def send_control(self, command: str) -> None:
         self._put_control(wire.encode("control", "learner", run=self.run, command=command))

@@ -5,7 +5,8 @@ or seconds): it calls `drive()` (the distributed learner: one learner step; one-
 training: one actor episode, then every update it allows), writes a row to `metrics.csv`
 (and TensorBoard, learner/metrics.py) every `report_every` seconds and every `log_every`
 episodes, shows a progress bar, and writes the checkpoint `policy.pt` every
-`checkpoint_every` seconds and at the end. At the end it tells every actor to stop
+`checkpoint_every` seconds and at the end, and broadcasts the actors' acks every ACK_EVERY
+seconds and after every checkpoint (cbl_core.delivery). At the end it tells every actor to stop
 (`control` `stop`), and writes `summary.json` and `learning_curve.png`.
 
 `run_learner` is the distributed learner (`cbl learner`, and the learner child of
@@ -30,6 +31,8 @@ from .checkpoint import load_checkpoint, save_checkpoint
 from .learner import Learner
 from .metrics import WINDOW, EpisodeWindow, MetricsLog, RATES, plot_learning_curve
 from .sac import SACConfig
+
+ACK_EVERY = 1.0  # s between `acks` broadcasts (also one after every checkpoint): cbl_core.delivery
 
 
 def _replay_to_torch(d: dict) -> dict:
@@ -57,6 +60,7 @@ def restore(learner: Learner, data: dict) -> float:
     learner.sac.load_state_dict(data["sac"])
     learner.replay.load_state_dict(_replay_from_torch(data["replay"]))
     learner.version = int(data["counters"]["weights_version"])
+    learner.ledger.restore(data.get("deliveries", {}))  # what the replay holds of each actor
     learner.before = {k: int(data["counters"].get(k, 0)) for k in learner.before}
     if "actor_best" in data:
         sel = data.get("selection", {})
@@ -78,7 +82,7 @@ def checkpoint_payload(learner: Learner, seconds: float) -> dict:
     payload = {"task": rc["task"], "method": rc["method"], "seed": rc["seed"], "skill_model": rc["skill_model"],
                "episode_config": rc["episode_config"], "sac_config": learner.config.to_dict(),
                "sac": learner.sac.state_dict(), "replay": _replay_to_torch(learner.replay.state_dict()),
-               "counters": counters}
+               "deliveries": dict(learner.ledger.stored), "counters": counters}
     best = learner.best
     if best["actor"] is not None:
         payload["actor_best"] = {k: torch.from_numpy(v.copy()) for k, v in best["actor"].items()}
@@ -107,12 +111,14 @@ def run_training(learner: Learner, run_dir, drive: Callable[[], object], budget_
     def checkpoint() -> dict:
         payload = checkpoint_payload(learner, seconds_before + time.perf_counter() - t0)
         save_checkpoint(run_dir / "policy.pt", payload)
+        learner.ledger.checkpointed(payload["deliveries"])  # now the actors may let these go
+        learner.publish_acks()
         return payload["counters"]
 
     bar = tqdm(total=budget_episodes, desc=f"train {method} {task}", unit="ep", disable=not progress)
     log = MetricsLog(run_dir, resume=resume)
     window = EpisodeWindow(WINDOW)
-    last_report = last_checkpoint = 0.0
+    last_report = last_checkpoint = last_ack = 0.0
     logged_bucket, shown_validation = 0, None
     try:
         while True:
@@ -121,6 +127,9 @@ def run_training(learner: Learner, run_dir, drive: Callable[[], object], budget_
             if checkpoint_every and now - last_checkpoint >= checkpoint_every:
                 last_checkpoint = now
                 checkpoint()
+            if now - last_ack >= ACK_EVERY:
+                last_ack = now
+                learner.publish_acks()
             tot = learner.totals()
             spent = max(tot["episodes"] / budget_episodes if budget_episodes else 0.0,
                         learner.sac.updates / budget_updates if budget_updates else 0.0,

@@ -39,8 +39,8 @@ def _get(peer, *parts, kind):
     raise AssertionError(f"no reply on {parts}")
 
 
-def _transitions(n, version=0, **over):
-    f = dict(run="t1", actor_id="a0", episode_ids=np.zeros(n, np.int64), weights_version=version,
+def _transitions(n, version=0, seq=0, **over):
+    f = dict(run="t1", actor_id="a0", seq=seq, episode_ids=np.zeros(n, np.int64), weights_version=version,
              obs=np.random.rand(n, OBS).astype(np.float32), actions=np.random.rand(n, ACT).astype(np.float32),
              rewards=np.random.rand(n).astype(np.float32), next_obs=np.random.rand(n, OBS).astype(np.float32),
              dones=np.zeros(n, np.float32))
@@ -74,7 +74,7 @@ def test_rate_limiter_status_and_lag(pair):
     assert _wait(lambda: learner.ingest() or learner.replay.inserted == 8)
     assert learner.updates_allowed() == 0  # below learning_starts: collect only
     learner.version = 4
-    pub.put(_transitions(24, version=1))
+    pub.put(_transitions(24, version=1, seq=1))
     assert _wait(lambda: learner.ingest() or learner.replay.inserted == 32)
     # samples per insert = 2 updates per transition, counted from learning_starts (16):
     # (32 - 16) * 2 = 32 updates, never more.

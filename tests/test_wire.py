@@ -15,7 +15,7 @@ B, OBS, ACT = 4, 6, 35
 
 
 def transitions(**over):
-    f = dict(run="r1", actor_id="a0", episode_ids=np.arange(B, dtype=np.int64), weights_version=3,
+    f = dict(run="r1", actor_id="a0", seq=0, episode_ids=np.arange(B, dtype=np.int64), weights_version=3,
              obs=np.random.rand(B, OBS).astype(np.float32), actions=np.random.rand(B, ACT).astype(np.float32),
              rewards=np.random.rand(B).astype(np.float32), next_obs=np.random.rand(B, OBS).astype(np.float32),
              dones=np.zeros(B, np.float32))
@@ -39,7 +39,7 @@ def test_round_trips():
     assert decode(encode("actor_stats", "a0", **stats)).fields == stats
     assert decode(encode("control", "launcher", run="r1", command="stop"))["command"] == "stop"
     status = dict(run="r1", version=3, updates=150, transitions=90, replay_size=90, episodes=30, successes=12,
-                  rejected_messages=0, actor_restarts=1, policy_lag={"min": 0.0, "mean": 0.5, "max": 1.0},
+                  rejected_messages=0, duplicates=2, out_of_order=1, actor_restarts=1, policy_lag={"min": 0.0, "mean": 0.5, "max": 1.0},
                   uptime_s=12.5)
     assert decode(encode("learner_status", "learner", **status), "learner_status").fields == status
     val = dict(run="r1", actor_id="a0", weights_version=3, episodes=20, successes=11)
@@ -68,7 +68,7 @@ def _raw(**over):
 @pytest.mark.parametrize("payload, reason", [
     (b"\xc1\xff garbage", "undecodable"),
     (msgpack.packb([1, 2, 3]), "not a map"),
-    (_raw(v=2), "protocol version"),
+    (_raw(v=1), "protocol version"),  # the version before seq and acks
     (_raw(kind="nonsense"), "unknown kind"),
     (_raw(sender=""), "no sender"),
     (_raw(weights_version="3"), "weights_version"),
@@ -162,7 +162,7 @@ def test_through_zenoh_on_loopback():
     learner.close()
     assert len(good) == 4 and counter.total == 1000
     assert all(m["obs"].shape == (B, OBS) for m in good)
-    assert wire.PROTOCOL_VERSION == 1
+    assert wire.PROTOCOL_VERSION == 2
 
 
 def test_the_protocol_document_lists_what_the_code_accepts():

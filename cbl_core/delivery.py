@@ -1,0 +1,159 @@
+"""Delivery of transitions from actors to the learner: nothing an actor finished is lost
+across a learner crash or a cut link, and nothing is stored twice.
+
+The protocol (docs/wire-protocol.md, "Delivery"):
+- every `transitions` message an actor sends carries its sequence number `seq` (0, 1, 2,
+  ... per actor id; a restarted actor process takes a new id);
+- the learner stores a message only when its seq is the next one of its actor
+  (`Ledger.admit`): one at or below the last stored is a duplicate, one past the next is
+  out of order (one before it was lost); both are counted and dropped;
+- the learner broadcasts `acks` about once a second: per actor, `stored` (the highest
+  contiguous seq in its replay) and `acked` (the highest stored *and checkpointed*, which
+  survives a learner crash);
+- the actor keeps every message until it is acked (`Spool`, bounded: past the bound the
+  oldest message goes, and is counted), and sends again, in order, every message past
+  `stored` that should have arrived by the time the ack was sent (go-back-N). A learner
+  that restarts from its newest checkpoint reports that checkpoint's `stored`; the spools
+  redeliver the rest.
+
+`Spool` and `Ledger` are plain bookkeeping, with no transport and no clock of their own,
+so that they are tested alone. `TransitionSender` is a sender's side on a transport (the
+actors' and the bridge's); the learner wires the `Ledger` itself.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from typing import Callable
+
+from . import wire
+
+# Messages an actor keeps until acked: at 8 transitions a message, 16384 messages are
+# about 131,000 transitions, 14 minutes of plain SAC's 150 per second on these machines
+# (its 20-float observations make a message about 1.5 kB: 25 MB), and hours of SAC-GMM's.
+SPOOL_MESSAGES = 16384
+# s: a message sent this long before an ack that does not count it was lost. Acks come
+# about every second; loopback and a LAN deliver in milliseconds.
+RESEND_AFTER = 3.0
+
+
+class Spool:
+    """The sender's half: sequence numbers, the unacked messages, and what to send again."""
+
+    def __init__(self, limit: int = SPOOL_MESSAGES):
+        if limit < 1:
+            raise ValueError(f"the spool must hold at least 1 message, got {limit}")
+        self.limit = limit
+        self.next_seq = 0
+        self.dropped = 0  # messages pushed out past the bound before their ack
+        self.resent = 0
+        self.acks = 0  # acks received
+        self._items: OrderedDict = OrderedDict()  # seq -> [payload, monotonic time last sent]
+        self._ack = None  # (acked, stored, time the ack arrived)
+        self._lock = threading.Lock()  # acks arrive on the transport's thread
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._items)
+
+    def add(self, payload: bytes, now: float) -> None:
+        """Keep the message of seq `next_seq` (the payload must carry it), sent at `now`."""
+        with self._lock:
+            self._items[self.next_seq] = [payload, now]
+            self.next_seq += 1
+            while len(self._items) > self.limit:
+                self._items.popitem(last=False)
+                self.dropped += 1
+
+    def on_ack(self, acked: int, stored: int, now: float) -> None:
+        """The learner's ack for this sender: drop what is safe, note what it has."""
+        with self._lock:
+            for seq in [s for s in self._items if s <= acked]:
+                del self._items[seq]
+            self._ack = (acked, stored, now)
+            self.acks += 1
+
+    def due(self, now: float, resend_after: float = RESEND_AFTER) -> list:
+        """Payloads to send again, in order: all those past the newest ack's `stored` once
+        the first of them was sent `resend_after` before that ack arrived. Each call after
+        an ack answers once; their send times become `now`."""
+        with self._lock:
+            if self._ack is None:
+                return []
+            _, stored, at = self._ack
+            later = [s for s in self._items if s > stored]
+            if not later or self._items[later[0]][1] > at - resend_after:
+                return []
+            self._ack = None
+            out = []
+            for s in later:
+                self._items[s][1] = now
+                out.append(self._items[s][0])
+            self.resent += len(out)
+            return out
+
+
+class Ledger:
+    """The learner's half: per actor, the highest contiguous seq stored, and checkpointed."""
+
+    def __init__(self):
+        self.stored: dict = {}
+        self.acked: dict = {}
+        self.duplicates = 0
+        self.out_of_order = 0
+
+    def admit(self, actor_id: str, seq: int) -> bool:
+        """Store this message? Only the next seq of its actor is."""
+        last = self.stored.get(actor_id, -1)
+        if seq <= last:
+            self.duplicates += 1
+            return False
+        if seq > last + 1:
+            self.out_of_order += 1
+            return False
+        self.stored[actor_id] = seq
+        return True
+
+    def checkpointed(self, stored: dict) -> None:
+        """`stored` (a copy taken with the checkpoint's replay) is now on disk."""
+        self.acked.update(stored)
+
+    def restore(self, stored: dict) -> None:
+        """A learner resumed from a checkpoint holding `stored`: it has what it saved."""
+        self.stored = {str(k): int(v) for k, v in stored.items()}
+        self.acked = dict(self.stored)
+
+    def acks(self) -> tuple[dict, dict]:
+        return dict(self.acked), dict(self.stored)
+
+
+class TransitionSender:
+    """`cbl/<run>/transitions/<actor_id>` with its spool: `send(encode)` numbers and sends a
+    message (encode(seq) -> bytes) after what the newest ack says the learner lacks."""
+
+    def __init__(self, transport, run: str, actor_id: str, rejects: wire.RejectCounter,
+                 limit: int = SPOOL_MESSAGES, resend_after: float = RESEND_AFTER):
+        self.run, self.actor_id, self.rejects, self.resend_after = run, actor_id, rejects, resend_after
+        self.spool = Spool(limit)
+        self._put = transport.publisher(wire.key(run, "transitions", actor_id))
+        transport.subscribe(wire.key(run, "acks"), self._on_acks)
+
+    def _on_acks(self, key: str, payload: bytes) -> None:
+        m = self.rejects.decode(payload, "acks", "learner")
+        if m is not None and m["run"] == self.run:  # an actor it has not heard of: nothing stored
+            self.spool.on_ack(m["acked"].get(self.actor_id, -1), m["stored"].get(self.actor_id, -1),
+                              time.monotonic())
+
+    def redeliver(self) -> int:
+        """Send again, in order, what the newest ack says the learner lacks."""
+        due = self.spool.due(time.monotonic(), self.resend_after)
+        for payload in due:
+            self._put(payload)
+        return len(due)
+
+    def send(self, encode: Callable[[int], bytes]) -> None:
+        self.redeliver()
+        payload = encode(self.spool.next_seq)
+        self.spool.add(payload, time.monotonic())
+        self._put(payload)
