@@ -9,7 +9,7 @@ DEMOS   ?= demos
 NUM     ?= 30
 TRAIN_SECONDS ?= 240
 
-.PHONY: setup demo test test-fast test-experiments bench roadmaps clean
+.PHONY: setup demo test test-fast test-experiments test-chaos bench roadmaps clean
 
 setup: $(STAMP)
 
@@ -34,12 +34,17 @@ demo: setup
 
 # Everything but the paper's experiments end to end (under 10 minutes on 2 cores).
 test: setup
-	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not experiment" --durations=20
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not experiment and not chaos" --durations=20
 
 # `cbl experiment table1 --quick` and the exploration sweep at tiny budgets (about 4
 # minutes): every method through the distributed system; CI runs them after make test.
 test-experiments: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m experiment
+
+# The fault-injection cases at their quick setting (a few minutes); `cbl chaos` runs them at
+# full length. CI runs them after the experiments.
+test-chaos: setup
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m chaos
 
 # The quick loop while editing (under a minute): SAC, replay, checkpoints, wire protocol,
 # the learner over Zenoh, UR5 kinematics and collision model; no simulator, no training.

@@ -24,6 +24,7 @@ OpenMP, and also stops when its parent goes away.
 """
 from __future__ import annotations
 
+import json
 import os
 import threading
 import time
@@ -49,28 +50,40 @@ class Transition:
 class WeightFollower:
     """Holds the newest weights received; the actor swaps them in between batches."""
 
-    def __init__(self, run: str, rejects):
-        self.run, self.rejects = run, rejects
+    def __init__(self, run: str, rejects, shapes: dict | None = None):
+        """`shapes`: name -> shape of the policy's state_dict; weights that differ are
+        rejected here, so they never reach `load_state_dict` in the acting loop."""
+        self.run, self.rejects, self.shapes = run, rejects, shapes
         self.lock = threading.Lock()
         self.version, self.tensors = -1, None
+        self.stamp = (-1, -1)  # (learner epoch, version) of the weights held
+        self.taken = 0  # weights taken so far: what `newer_than` compares
         self.received, self.latency_sum = 0, 0.0
 
     def take(self, payload: bytes, sender: str = "learner", timed: bool = True) -> None:
         """Keep `payload` if it is newer; `timed`: count its latency (broadcasts, not replies
         to the start-up query, whose weights may have been encoded long before)."""
         m = self.rejects.decode(payload, "weights", sender)
-        if m is None or m["run"] != self.run:
+        if m is None:
+            return
+        if m["run"] != self.run:
+            self.rejects.reject(sender, "weights", "another run")
+            return
+        if self.shapes is not None and {k: tuple(v.shape) for k, v in m["tensors"].items()} != self.shapes:
+            self.rejects.reject(sender, "weights", "not this policy's tensors")
             return
         with self.lock:
-            if m["version"] > self.version:
-                self.version, self.tensors = m["version"], m["tensors"]
+            if (m["epoch"], m["version"]) > self.stamp:
+                self.stamp, self.version, self.tensors = (m["epoch"], m["version"]), m["version"], m["tensors"]
+                self.taken += 1
                 if timed:  # publish-to-decode time; meaningful where both share a clock
                     self.received += 1
                     self.latency_sum += max(0.0, time.time() - m["sent_at"])
 
-    def newer_than(self, version: int):
+    def newer_than(self, taken: int):
+        """(version, tensors, taken) of weights taken after the `taken`-th, else Nones."""
         with self.lock:
-            return (self.version, self.tensors) if self.version > version else (None, None)
+            return (self.version, self.tensors, self.taken) if self.taken > taken else (None, None, None)
 
     def mean_latency(self) -> float:
         with self.lock:
@@ -91,7 +104,9 @@ class Actor:
         self.run, self.actor_id, self.transport, self.seed = run, actor_id, transport, seed
         self.run_config, self.validate, self.publish_every = run_config, validate, publish_every
         self.rejects = wire.RejectCounter()
-        self.weights = WeightFollower(run, self.rejects)
+        spec = run_config["policy_spec"]
+        self.policy = TanhGaussianPolicy(spec["obs_dim"], spec["act_dim"], spec["hidden"], spec["input_scale"])
+        self.weights = WeightFollower(run, self.rejects, {k: tuple(v.shape) for k, v in self.policy.state_dict().items()})
         self.stop = threading.Event()
         t = transport
         t.token(wire.key(run, "alive", "actor", actor_id))
@@ -106,9 +121,7 @@ class Actor:
         task, method = run_config["task"], run_config["method"]
         self.env = make_method_env(task, method, SkillModel.from_dict(run_config["skill_model"]),
                                    EpisodeConfig(**run_config["episode_config"]), constraint_for(task, method))
-        spec = run_config["policy_spec"]
-        self.policy = TanhGaussianPolicy(spec["obs_dim"], spec["act_dim"], spec["hidden"], spec["input_scale"])
-        self.acting_version = -1
+        self.acting_version, self.acting_taken = -1, 0
         self.episode = 0
         self.counts = {"episodes": 0, "successes": 0, "collisions": 0, "violations": 0, "steps": 0}
         self._buffer: list = []
@@ -117,17 +130,19 @@ class Actor:
 
     def _on_control(self, key: str, payload: bytes) -> None:
         m = self.rejects.decode(payload, "control", "learner")
-        if m is not None and m["run"] == self.run and m["command"] == "stop":
+        if m is not None and m["run"] != self.run:
+            self.rejects.reject("learner", "control", "another run")
+        elif m is not None and m["command"] == "stop":
             self.stop.set()
 
     # ------------------------------------------------------------------ steps
     def swap_in_newest(self) -> None:
         import torch
 
-        version, tensors = self.weights.newer_than(self.acting_version)
+        version, tensors, taken = self.weights.newer_than(self.acting_taken)
         if version is not None:
             self.policy.load_state_dict({k: torch.as_tensor(np.array(v)) for k, v in tensors.items()})
-            self.acting_version = version
+            self.acting_version, self.acting_taken = version, taken
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         self.swap_in_newest()  # between batches only
@@ -169,8 +184,8 @@ class Actor:
         if not self._buffer:
             return
         b = self._buffer
-        self.transitions.send(lambda seq: wire.encode(
-            "transitions", self.actor_id, run=self.run, actor_id=self.actor_id, seq=seq,
+        self.transitions.send(lambda stream, seq: wire.encode(
+            "transitions", self.actor_id, run=self.run, actor_id=self.actor_id, stream=stream, seq=seq,
             episode_ids=np.array([t.episode for t in b], np.int64),
             weights_version=int(min(t.weights_version for t in b)),
             obs=np.array([t.obs for t in b], np.float32), actions=np.array([t.action for t in b], np.float32),
@@ -214,8 +229,11 @@ class Actor:
 
 
 def actor_main(run: str, actor_id: str, zenoh_args: dict, seed: int, run_config: dict,
-               validate: bool = False, publish_every: int = 8, max_episodes: int | None = None) -> None:
-    """A spawned actor process over Zenoh, until `stop`, `max_episodes` or an orphaning."""
+               validate: bool = False, publish_every: int = 8, max_episodes: int | None = None,
+               delivery_file: str | None = None) -> None:
+    """A spawned actor process over Zenoh, until `stop`, `max_episodes` or an orphaning.
+    On `stop` it waits (a few seconds at most) until the learner has stored all it sent,
+    and writes its delivery record (`TransitionSender.record`) to `delivery_file`."""
     os.environ["OMP_NUM_THREADS"] = "1"
     import torch
 
@@ -230,6 +248,13 @@ def actor_main(run: str, actor_id: str, zenoh_args: dict, seed: int, run_config:
             if os.getppid() != parent:
                 break  # the supervisor died: do not linger as an orphan
             actor.run_episode()
+        if actor.stop.is_set():
+            actor.flush()
+            actor.transitions.drain()
+            if delivery_file is not None:
+                from cbl_core.atomic import atomic_write_text
+
+                atomic_write_text(delivery_file, json.dumps({**actor.transitions.record(), "rows": actor.sent["transitions"]}))
     finally:
         actor.close()
         transport.close()

@@ -3,7 +3,9 @@
 It asks the learner for the run's `run_config` (waiting until a learner answers), starts
 `num` actor processes with the `spawn` start method and keeps them running:
 - an actor whose process exits, whose liveliness token `cbl/<run>/alive/actor/<id>` is
-  lost while its process still runs (a hung or cut-off actor), or whose token does not
+  lost while its process still runs (a hung actor; judged only while the supervisor sees
+  the learner's token, so a cut link or a learner restart leaves the actors acting into
+  their spools), or whose token does not
   appear within `startup_timeout` seconds, is killed if need be and restarted after a
   backoff (1, 2, 4 ... 30 s for failures in a row; back to 1 s after a minute's run)
   under a new id (`<id>r<n>`) and seed;
@@ -31,6 +33,7 @@ from .actor_process import actor_main  # light at import: the heavy imports happ
 
 STARTUP_TIMEOUT = 180.0  # s: building the env (and loading the HAP cache) takes ~10 s here
 STABLE_AFTER = 60.0  # s: an actor that ran this long before failing restarts after 1 s again
+LINK_GRACE = 5.0  # s after the learner's token (re)appears before missing actor tokens count
 
 
 def backoff_s(failures: int) -> float:
@@ -93,12 +96,15 @@ class ActorSupervisor:
         self.restarts = 0
         self._alive: set = set()
         self._lost: set = set()
+        self._learner_since = None  # monotonic time the learner's token (re)appeared; None: not seen
         self._lock = threading.Lock()
         self.stopped = threading.Event()
         self._rejects = wire.RejectCounter()
         self._subs = [
             self.session.liveliness().declare_subscriber(
                 wire.key(self.run, "alive", "actor", "*"), self._on_liveliness, history=True),
+            self.session.liveliness().declare_subscriber(
+                wire.key(self.run, "alive", "learner"), self._on_learner_liveliness, history=True),
             self.session.declare_subscriber(wire.key(self.run, "control"), self._on_control)]
         self._stats_pub = self.session.declare_publisher(wire.key(self.run, "stats", "supervisor",
                                                                   self.supervisor_id))
@@ -111,9 +117,24 @@ class ActorSupervisor:
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self._alive.add(aid)
+                self._lost.discard(aid)  # back after a cut link
             else:
                 self._alive.discard(aid)
                 self._lost.add(aid)
+
+    def _on_learner_liveliness(self, sample):
+        import zenoh
+
+        with self._lock:
+            self._learner_since = time.monotonic() if sample.kind == zenoh.SampleKind.PUT else None
+
+    def _judges_tokens(self) -> bool:
+        """Whether a missing actor token means a hung actor: only while this supervisor has
+        seen the learner's token for LINK_GRACE s. Without it the link (or the learner) is
+        down, every token goes at once, and the actors, acting into their spools, must be
+        left alone."""
+        with self._lock:
+            return self._learner_since is not None and time.monotonic() - self._learner_since >= LINK_GRACE
 
     def _on_control(self, sample):
         m = self._rejects.decode(sample.payload.to_bytes(), "control", "learner")
@@ -124,9 +145,12 @@ class ActorSupervisor:
         aid = f"{self.id_prefix}{slot}" + (f"r{generation}" if generation else "")
         with self._lock:
             self._lost.discard(aid)
+        record = None if self.run_dir is None else str(self.run_dir / "deliveries" / f"{aid}.json")
+        if record is not None:
+            Path(record).parent.mkdir(parents=True, exist_ok=True)
         p = self._ctx.Process(target=actor_main, daemon=True, name=aid, args=(
             self.run, aid, self.zenoh_args, self.base_seed * 1000 + slot * 100 + generation, self.run_config,
-            slot == 0))
+            slot == 0), kwargs={"delivery_file": record})
         p.start()
         return {"proc": p, "id": aid, "started": time.monotonic(), "generation": generation, "restart_at": None,
                 "failures": failures}
@@ -142,7 +166,7 @@ class ActorSupervisor:
             return "exited"
         with self._lock:
             lost, alive = aid in self._lost, aid in self._alive
-        if lost:
+        if lost and self._judges_tokens():
             return "lost its liveliness token"
         if not alive and time.monotonic() - s["started"] > self.startup_timeout:
             return f"no liveliness token after {self.startup_timeout:.0f} s"

@@ -62,7 +62,10 @@ class LearnerLink:
 
         for payload in self.transport.query(wire.key(self.run, "agent", "latest"), timeout=timeout):
             m = self.rejects.decode(payload, "agent", "learner")
-            if m is None or m["run"] != self.run:
+            if m is None:
+                continue
+            if m["run"] != self.run:
+                self.rejects.reject("learner", "agent", "another run")
                 continue
             try:  # an agent that does not load into this run's networks is dropped, not raised
                 state = {**SAC.state_from_networks(m["tensors"]), "updates": m["updates"]}
@@ -86,8 +89,8 @@ class LearnerLink:
         if not transitions:
             return
         obs, act, rew, nxt, done = (np.asarray(col, np.float32) for col in zip(*transitions))
-        self.transitions.send(lambda seq: wire.encode(
-            "transitions", self.bridge_id, run=self.run, actor_id=self.bridge_id, seq=seq,
+        self.transitions.send(lambda stream, seq: wire.encode(
+            "transitions", self.bridge_id, run=self.run, actor_id=self.bridge_id, stream=stream, seq=seq,
             episode_ids=np.full(len(rew), self.episodes, np.int64), weights_version=self.version,
             obs=obs, actions=act, rewards=rew, next_obs=nxt, dones=done))
         self.sent += len(rew)

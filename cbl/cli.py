@@ -15,6 +15,7 @@ from cbl_core.names import MAX_SEED, METHODS, TASK_IDS as TASKS
 
 from .aruco_commands import add_aruco_parsers
 from .bridge_command import add_bridge_parser
+from .chaos_command import add_chaos_parser
 from .experiment_commands import add_experiment_parsers
 from .roles import cmd_actors, cmd_learner, cmd_router, cmd_status
 from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_refine, cmd_hap_build,
@@ -247,6 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_experiment_parsers(sub, sys.modules[__name__])
     add_aruco_parsers(sub, sys.modules[__name__])
     add_bridge_parser(sub, sys.modules[__name__])
+    add_chaos_parser(sub, sys.modules[__name__])
 
     ln = sub.add_parser("learner", help="the learner role alone (actors join it from other hosts)",
                         description="Serve a run: SAC updates on what the actors publish, weights "
@@ -273,6 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
     ac.add_argument("--seed", type=_seed, default=None, help="seed of the IC streams (default from the pid)")
     ac.add_argument("--id-prefix", type=_key_part, default=None, help="actor id prefix (default HOST-PID-actor)")
     ac.add_argument("--wait", type=_positive_float, default=120.0, help="seconds to wait for the learner")
+    ac.add_argument("--out", default=None, help="write actors.json (actor id -> pid) and each actor's delivery "
+                    "record (deliveries/<id>.json: messages sent, and what the learner acked) here")
     ac.set_defaults(func=cmd_actors)
     ro = sub.add_parser("router", help="a Zenoh router (Python session in router mode) for many hosts",
                         description="Learner and actors on several hosts can all connect to one router "

@@ -17,6 +17,7 @@ import multiprocessing as mp
 import os
 import re
 import sys
+import time
 from pathlib import Path
 
 from actors.ee_delta_env import ACT_DIM as EE_ACT_DIM, OBS_DIM as EE_OBS_DIM
@@ -28,7 +29,9 @@ from cbl_core.atomic import atomic_write_text
 from cbl_core.errors import CBLError
 from learner.configs import sac_config
 from learner.learner import policy_spec
-from learner.training_loop import check_budgets
+from learner.training_loop import CHECKPOINT_EVERY, check_budgets
+
+from .learner_keeper import LearnerKeeper
 
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -185,7 +188,6 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
 
 def _wait(ready, what: str, timeout: float = 30.0) -> None:
     """Until `ready()` (at once in process; over Zenoh, once the messages have arrived)."""
-    import time
 
     deadline = time.monotonic() + timeout
     while not ready():
@@ -198,7 +200,7 @@ def _wait(ready, what: str, timeout: float = 30.0) -> None:
 def train_distributed(task: str, method: str, actors: int, run_dir, budget_episodes: int | None = None,
                       budget_updates: int | None = None, budget_seconds: float | None = None,
                       listen: str | None = None, seed: int = 0, run: str | None = None,
-                      progress: bool = True, report_every: float = 2.0, checkpoint_every: float = 180.0,
+                      progress: bool = True, report_every: float = 2.0, checkpoint_every: float = CHECKPOINT_EVERY,
                       resume: bool = False, broadcast_every: int = 50, checkpoint: dict | None = None,
                       sac_config=None, validation: dict | None = None) -> dict:
     """`listen`: the learner's endpoint (None: DEFAULT_LISTEN, or a free port on its address
@@ -223,41 +225,40 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
     run_dir.mkdir(parents=True, exist_ok=True)
     listen = announce_endpoint(run, run_dir, listen, progress)
     ctx = mp.get_context("spawn")
-    learner = ctx.Process(target=_learner_entry, name="learner", kwargs=dict(
+    log = (lambda m: print(m, file=sys.stderr)) if progress else (lambda m: None)
+    learner = LearnerKeeper(ctx, _learner_entry, dict(
         run=run, run_config=run_config, sac_config=sac_cfg, run_dir=str(run_dir),
         budget_episodes=budget_episodes, budget_updates=budget_updates, budget_seconds=budget_seconds,
         zenoh_args={"listen": [listen]}, resume=resume, progress=progress, report_every=report_every,
         checkpoint_every=checkpoint_every, broadcast_every=broadcast_every, threads=max(1, (os.cpu_count() or 2) - actors),
-        error_file=str(run_dir / ".learner-error")))
+        error_file=str(run_dir / ".learner-error")), run_dir, log)
     for stale in ("summary.json", ".learner-error"):
         (run_dir / stale).unlink(missing_ok=True)
     learner.start()
     try:
         sup = ActorSupervisor({"connect": [listen.replace("0.0.0.0", "127.0.0.1")]}, actors, run=run, id_prefix="actor",
                               base_seed=seed, run_dir=run_dir, supervisor_id="launcher",
-                              abort=lambda: not learner.is_alive())
+                              abort=lambda: learner.poll())
         try:
-            sup.run_until_stopped(should_stop=lambda: not learner.is_alive(),
-                                  log=(lambda m: print(m, file=sys.stderr)) if progress else (lambda m: None))
+            # The learner's `control` `stop` ends the supervisor too; polling restarts a dead learner.
+            sup.run_until_stopped(should_stop=learner.poll, log=log)
         finally:
             sup.close()
-        learner.join(timeout=120)
+        while not learner.poll():  # the stop came: the learner is writing its last checkpoint
+            time.sleep(0.1)
     except CBLError:
-        learner.join(timeout=10)
-        if learner.exitcode in (None, 0):
+        learner.stop(timeout=10)
+        learner.poll()
+        if learner.failure is None:
             raise
         # The learner failed first (the supervisor only saw it go): its reason is the one to give.
     finally:
-        if learner.is_alive():
-            learner.terminate()
-            learner.join(timeout=10)
-    if learner.exitcode != 0:
-        err = run_dir / ".learner-error"
-        why = err.read_text().strip() if err.exists() else f"exit code {learner.exitcode}"
-        err.unlink(missing_ok=True)
-        raise CBLError(f"the learner failed: {why}")
+        learner.stop()
+    if learner.failure is not None or not (run_dir / "summary.json").exists():
+        raise CBLError(f"the learner failed: {learner.failure or 'it wrote no summary'}")
     summary = json.loads((run_dir / "summary.json").read_text())
     summary["actors"] = actors
+    summary["learner_restarts"] = learner.restarts
     val = run_config["validation"]
     # Without a validated snapshot `cbl eval` takes the final weights already.
     if int(val["every"]) > 0 and int(val["episodes"]) > 0 and summary.get("selection") is not None:

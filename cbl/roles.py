@@ -86,7 +86,7 @@ def cmd_actors(args) -> int:
     seed = args.seed if args.seed is not None else (os.getpid() * 7919) % 100_000
     _stop_on_sigterm()
     sup = ActorSupervisor(_zenoh_args(args), args.num, run=args.run, id_prefix=prefix, base_seed=seed,
-                          supervisor_id=prefix + "-sup", wait_for_learner=args.wait)
+                          supervisor_id=prefix + "-sup", wait_for_learner=args.wait, run_dir=args.out)
     print(f"{args.num} actors ({prefix}0..) joining run {sup.run} "
           f"({sup.run_config['method']} on {sup.run_config['task']}) at {args.connect or args.zenoh_config}", file=sys.stderr)
     try:

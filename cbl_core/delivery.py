@@ -2,14 +2,14 @@
 across a learner crash or a cut link, and nothing is stored twice.
 
 The protocol (docs/wire-protocol.md, "Delivery"):
-- every `transitions` message an actor sends carries its sequence number `seq` (0, 1, 2,
-  ... per actor id; a restarted actor process takes a new id);
-- the learner stores a message only when its seq is the next one of its actor
-  (`Ledger.admit`): one at or below the last stored is a duplicate, one past the next is
+- every `transitions` message an actor sends carries its `stream` (the sender process's
+  start time in microseconds) and its sequence number `seq` (0, 1, 2, ... per stream);
+- the learner stores a message only when its seq is the next one of its actor's newest
+  stream (`Ledger.admit`): one at or below the last stored is a duplicate, one past the next is
   out of order (one before it was lost); both are counted and dropped;
 - the learner broadcasts `acks` about once a second: per actor, `stored` (the highest
   contiguous seq in its replay) and `acked` (the highest stored *and checkpointed*, which
-  survives a learner crash);
+  survives a learner crash), with the stream they belong to;
 - the actor keeps every message until it is acked (`Spool`, bounded: past the bound the
   oldest message goes, and is counted), and sends again, in order, every message past
   `stored` that should have arrived by the time the ack was sent (go-back-N). A learner
@@ -36,6 +36,9 @@ SPOOL_MESSAGES = 16384
 # s: a message sent this long before an ack that does not count it was lost. Acks come
 # about every second; loopback and a LAN deliver in milliseconds.
 RESEND_AFTER = 3.0
+# s an actor told to stop waits for the learner to store what it sent (the learner drains
+# its queue for up to learner.training_loop.DRAIN_S before its last checkpoint)
+DRAIN_TIMEOUT = 8.0
 
 
 class Spool:
@@ -51,6 +54,7 @@ class Spool:
         self.acks = 0  # acks received
         self._items: OrderedDict = OrderedDict()  # seq -> [payload, monotonic time last sent]
         self._ack = None  # (acked, stored, time the ack arrived)
+        self.stored = self.acked = -1  # as the newest ack said
         self._lock = threading.Lock()  # acks arrive on the transport's thread
 
     def __len__(self) -> int:
@@ -72,6 +76,7 @@ class Spool:
             for seq in [s for s in self._items if s <= acked]:
                 del self._items[seq]
             self._ack = (acked, stored, now)
+            self.stored, self.acked = stored, acked
             self.acks += 1
 
     def due(self, now: float, resend_after: float = RESEND_AFTER) -> list:
@@ -95,17 +100,28 @@ class Spool:
 
 
 class Ledger:
-    """The learner's half: per actor, the highest contiguous seq stored, and checkpointed."""
+    """The learner's half: per actor id, its sender's stream and the highest contiguous seq
+    stored, and checkpointed. A stream is one sender process (`TransitionSender.stream`):
+    a later process under the same id (an actor restarted by hand, a resumed run's
+    supervisor) starts a new sequence from 0, and the older stream's messages are stale."""
 
     def __init__(self):
         self.stored: dict = {}
         self.acked: dict = {}
-        self.duplicates = 0
+        self.streams: dict = {}
+        self.duplicates = 0  # at or below the stored seq, or of an older stream
         self.out_of_order = 0
 
-    def admit(self, actor_id: str, seq: int) -> bool:
-        """Store this message? Only the next seq of its actor is."""
-        last = self.stored.get(actor_id, -1)
+    def admit(self, actor_id: str, stream: int, seq: int) -> bool:
+        """Store this message? Only the next seq of its actor's newest stream is."""
+        known = self.streams.get(actor_id)
+        if known is None or stream > known:
+            self.streams[actor_id], self.stored[actor_id] = stream, -1
+            self.acked.pop(actor_id, None)
+        elif stream < known:
+            self.duplicates += 1
+            return False
+        last = self.stored[actor_id]
         if seq <= last:
             self.duplicates += 1
             return False
@@ -115,35 +131,54 @@ class Ledger:
         self.stored[actor_id] = seq
         return True
 
-    def checkpointed(self, stored: dict) -> None:
-        """`stored` (a copy taken with the checkpoint's replay) is now on disk."""
-        self.acked.update(stored)
+    def snapshot(self) -> dict:
+        """What a checkpoint saves with the replay: {"stored", "streams"}."""
+        return {"stored": dict(self.stored), "streams": dict(self.streams)}
 
-    def restore(self, stored: dict) -> None:
-        """A learner resumed from a checkpoint holding `stored`: it has what it saved."""
-        self.stored = {str(k): int(v) for k, v in stored.items()}
+    def checkpointed(self, snap: dict) -> None:
+        """`snap` (taken with the checkpoint's replay) is now on disk."""
+        for a, seq in snap["stored"].items():
+            if self.streams.get(a) == snap["streams"].get(a):
+                self.acked[a] = seq
+
+    def restore(self, snap: dict) -> None:
+        """A learner resumed from a checkpoint holding `snap`: it has what it saved."""
+        stored, streams = snap.get("stored", {}), snap.get("streams", {})
+        self.streams = {str(a): int(streams[a]) for a in stored if a in streams}
+        self.stored = {a: int(stored[a]) for a in self.streams}
         self.acked = dict(self.stored)
 
-    def acks(self) -> tuple[dict, dict]:
-        return dict(self.acked), dict(self.stored)
+    def acks(self) -> tuple[dict, dict, dict]:
+        return dict(self.acked), dict(self.stored), dict(self.streams)
 
 
 class TransitionSender:
     """`cbl/<run>/transitions/<actor_id>` with its spool: `send(encode)` numbers and sends a
-    message (encode(seq) -> bytes) after what the newest ack says the learner lacks."""
+    message (encode(stream, seq) -> bytes) after what the newest ack says the learner lacks."""
 
     def __init__(self, transport, run: str, actor_id: str, rejects: wire.RejectCounter,
                  limit: int = SPOOL_MESSAGES, resend_after: float = RESEND_AFTER):
         self.run, self.actor_id, self.rejects, self.resend_after = run, actor_id, rejects, resend_after
         self.spool = Spool(limit)
+        # this process's stream: later than any earlier process's under the same id
+        self.stream = time.time_ns() // 1000
         self._put = transport.publisher(wire.key(run, "transitions", actor_id))
         transport.subscribe(wire.key(run, "acks"), self._on_acks)
 
     def _on_acks(self, key: str, payload: bytes) -> None:
         m = self.rejects.decode(payload, "acks", "learner")
-        if m is not None and m["run"] == self.run:  # an actor it has not heard of: nothing stored
-            self.spool.on_ack(m["acked"].get(self.actor_id, -1), m["stored"].get(self.actor_id, -1),
-                              time.monotonic())
+        if m is None:
+            return
+        if m["run"] != self.run:
+            self.rejects.reject("learner", "acks", "another run")
+            return
+        # a sender it has not heard of (or an older process under this id): nothing stored
+        mine = m["streams"].get(self.actor_id) == self.stream
+        acked, stored = (m["acked"].get(self.actor_id, -1), m["stored"].get(self.actor_id, -1)) if mine else (-1, -1)
+        if not acked <= stored < self.spool.next_seq:  # a forged or foreign ack would empty the spool
+            self.rejects.reject("learner", "acks", "acks what was never sent")
+            return
+        self.spool.on_ack(acked, stored, time.monotonic())
 
     def redeliver(self) -> int:
         """Send again, in order, what the newest ack says the learner lacks."""
@@ -152,8 +187,26 @@ class TransitionSender:
             self._put(payload)
         return len(due)
 
-    def send(self, encode: Callable[[int], bytes]) -> None:
+    def send(self, encode: Callable[[int, int], bytes]) -> None:
         self.redeliver()
-        payload = encode(self.spool.next_seq)
+        payload = encode(self.stream, self.spool.next_seq)
         self.spool.add(payload, time.monotonic())
         self._put(payload)
+
+    def drain(self, timeout: float = DRAIN_TIMEOUT) -> bool:
+        """At the end of a run: until the learner has stored every message sent (its acks
+        say so), sending again what it lacks, or `timeout` s. True when it has all."""
+        deadline = time.monotonic() + timeout
+        while self.spool.stored < self.spool.next_seq - 1:
+            if time.monotonic() > deadline:
+                return False
+            self.redeliver()
+            time.sleep(0.05)
+        return True
+
+    def record(self) -> dict:
+        """What this sender delivered: `sent` messages (seqs 0 .. sent-1), the learner's
+        newest `stored` and `acked`, and the spool's counters."""
+        s = self.spool
+        return {"actor_id": self.actor_id, "stream": self.stream, "sent": s.next_seq, "stored": s.stored, "acked": s.acked,
+                "unacked": len(s), "dropped": s.dropped, "resent": s.resent, "acks": s.acks}

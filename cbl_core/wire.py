@@ -23,6 +23,13 @@ import numpy as np
 PROTOCOL_VERSION = 2  # 2: transitions carry `seq`, and the learner acknowledges them (`acks`)
 DTYPES = {"<f4", "<f8", "<i4", "<i8", "|u1", "|b1"}
 MAX_ACK_ENTRIES = 4096  # actor ids in one `acks` message
+# The largest message any receiver decodes: the biggest genuine one, an `agent` (actor and
+# two critics of 256x256, about 2.3 MB) or a transitions batch, is far below it.
+MAX_MESSAGE_BYTES = 16 * 2**20
+# Counts that may never be negative, and those bounded by a message's `episodes`
+COUNTS = {"actor_stats": ("episodes", "successes", "collisions", "violations", "steps", "weights_received"),
+          "supervisor_stats": ("actors", "restarts"), "validation": ("episodes", "successes")}
+PER_EPISODE = {"actor_stats": ("successes", "collisions", "violations"), "validation": ("successes",)}
 log = logging.getLogger("cbl.wire")
 
 
@@ -74,10 +81,12 @@ def unpack_array(d, name: str) -> np.ndarray:
 # ----------------------------------------------------------------------------- messages
 # kind -> {field: type}; "array" fields are numpy arrays.
 SCHEMAS = {
-    "transitions": {"run": str, "actor_id": str, "seq": int, "episode_ids": "array", "weights_version": int,
+    "transitions": {"run": str, "actor_id": str, "stream": int, "seq": int, "episode_ids": "array", "weights_version": int,
                     "obs": "array", "actions": "array", "rewards": "array", "next_obs": "array",
                     "dones": "array"},
-    "weights": {"run": str, "version": int, "sent_at": float, "tensors": dict},
+    # epoch: when the learner process started (ms since 1970): a restarted learner's weights
+    # are newer than any of its predecessor's, whatever their versions
+    "weights": {"run": str, "epoch": int, "version": int, "sent_at": float, "tensors": dict},
     # the whole agent (actor, critics, temperature) for the bridge's few-shot refinement
     "agent": {"run": str, "version": int, "updates": int, "sac_config": dict, "tensors": dict},
     "actor_stats": {"run": str, "actor_id": str, "episodes": int, "successes": int,
@@ -85,7 +94,7 @@ SCHEMAS = {
                     "weights_version": int, "weights_received": int, "weights_latency_s": float},
     "control": {"run": str, "command": str},
     # per actor id: the highest contiguous seq stored, and stored and checkpointed (cbl_core.delivery)
-    "acks": {"run": str, "stored": dict, "acked": dict},
+    "acks": {"run": str, "stored": dict, "acked": dict, "streams": dict},
     "run_config": {"run": str, "task": str, "method": str, "seed": int, "skill_model": dict,
                    "episode_config": dict, "policy_spec": dict, "validation": dict},
     "learner_status": {"run": str, "version": int, "updates": int, "transitions": int,
@@ -124,6 +133,8 @@ def encode(kind: str, sender: str, **fields) -> bytes:
 
 def decode(payload: bytes, expect_kind: str | None = None, dims: dict | None = None) -> Message:
     """Decode and validate. `dims` may fix widths, e.g. {"obs": 6, "actions": 35}."""
+    if len(payload) > MAX_MESSAGE_BYTES:
+        raise WireError(f"over {MAX_MESSAGE_BYTES} bytes")
     try:
         d = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
     except Exception:  # msgpack raises several types for garbage
@@ -158,18 +169,22 @@ def decode(payload: bytes, expect_kind: str | None = None, dims: dict | None = N
             raise WireError("negative seq")
         _check_transitions(fields, dims or {})
     elif kind == "acks":
-        for name in ("stored", "acked"):
+        for name in ("stored", "acked", "streams"):
             m = fields[name]
             if len(m) > MAX_ACK_ENTRIES or not all(
                     isinstance(k, str) and k and isinstance(v, int) and not isinstance(v, bool) and v >= -1
                     for k, v in m.items()):
-                raise WireError(f"{name}: not a map of actor id to seq")
+                raise WireError(f"{name}: not a map of actor id to int")
     elif kind in ("weights", "agent"):
         if fields["version"] < 0:
             raise WireError(f"negative {kind} version")
         fields["tensors"] = {str(k): unpack_array(v, f"tensors.{k}") for k, v in fields["tensors"].items()}
     elif kind == "control" and fields["command"] not in CONTROL_COMMANDS:
         raise WireError(f"unknown control command {fields['command']!r}")
+    if any(fields[c] < 0 for c in COUNTS.get(kind, ())):
+        raise WireError("a negative count")
+    if any(fields[c] > fields["episodes"] for c in PER_EPISODE.get(kind, ())):
+        raise WireError("more outcomes than episodes")
     return Message(kind, sender, fields)
 
 

@@ -72,6 +72,9 @@ class Learner:
         self.samples_per_insert = (samples_per_insert if samples_per_insert is not None
                                    else sac_config.updates_per_transition * sac_config.batch_size)
         self.version = 0
+        # A restarted learner resumes the version of its checkpoint, below what its
+        # predecessor may have broadcast since: the epoch tells followers its weights are newer.
+        self.epoch = time.time_ns() // 1_000_000
         self.rejects = wire.RejectCounter()
         self._queue: deque = deque()
         self._lock = threading.Lock()
@@ -115,8 +118,8 @@ class Learner:
             if m["run"] != self.run:
                 self.rejects.reject(sender, kind, "another run")
                 return
-            if m.fields.get("actor_id", sender) != sender:  # one actor may not speak for another
-                self.rejects.reject(sender, kind, "actor id is not its key's")
+            if m.fields.get("actor_id", m.fields.get("supervisor_id", sender)) != sender:
+                self.rejects.reject(sender, kind, "id is not its key's")  # none may speak for another
                 return
             handle(m)
         self.transport.subscribe(wire.key(self.run, *parts), on_sample)
@@ -128,6 +131,11 @@ class Learner:
 
     def _on_actor_stats(self, m):
         with self._lock:
+            old = self.actor_stats.get(m["actor_id"])
+            if old is not None and m["episodes"] < old["episodes"]:
+                # a new process under this id (a resumed run's actors): keep what the last one ran
+                for k in self.before:
+                    self.before[k] += int(old[k])
             self.actor_stats[m["actor_id"]] = m.fields
 
     def _on_supervisor_stats(self, m):
@@ -136,6 +144,7 @@ class Learner:
 
     def _on_validation(self, m):
         if m["episodes"] < 1:
+            self.rejects.reject(m["actor_id"], "validation", "no episodes")
             return
         success = m["successes"] / m["episodes"]
         episodes = self.totals()["episodes"]
@@ -159,7 +168,7 @@ class Learner:
             self._snapshots[self.version] = tensors
             while len(self._snapshots) > SNAPSHOTS:
                 self._snapshots.popitem(last=False)
-        return wire.encode("weights", "learner", run=self.run, version=self.version, sent_at=time.time(),
+        return wire.encode("weights", "learner", run=self.run, epoch=self.epoch, version=self.version, sent_at=time.time(),
                            tensors=tensors)
 
     def _encode_agent(self) -> bytes:
@@ -179,7 +188,7 @@ class Learner:
             self._queue.clear()
         n = 0
         for m in batch:
-            if not self.ledger.admit(m["actor_id"], m["seq"]):
+            if not self.ledger.admit(m["actor_id"], m["stream"], m["seq"]):
                 continue  # a duplicate, or one past a lost message (its actor sends again)
             self.replay.add_batch(m["obs"], m["actions"], m["rewards"], m["next_obs"], m["dones"])
             self._lags.extend([self.version - m["weights_version"]] * len(m["rewards"]))
@@ -221,13 +230,20 @@ class Learner:
         with self._lock:
             return {a: dict(f) for a, f in self.actor_stats.items()}
 
+    def restore_counts(self, actor_stats: dict, before: dict) -> None:
+        """A resumed run's counts: each actor's as checkpointed, and those of runs before."""
+        with self._lock:
+            self.actor_stats = dict(actor_stats)
+            self.before = dict(before)
+
     def totals(self) -> dict:
         with self._lock:
             stats = list(self.actor_stats.values())
             restarts = sum(self.supervisor_restarts.values())
+            before = dict(self.before)
         keys = ("episodes", "successes", "collisions", "violations", "steps")
         tot = {k: sum(s[k] for s in stats) for k in keys}
-        for k, v in self.before.items():
+        for k, v in before.items():
             tot[k] += v
         tot["actor_restarts"] = restarts
         return tot
@@ -242,8 +258,8 @@ class Learner:
                            policy_lag=dict(self.last_lag), uptime_s=time.perf_counter() - self._t0)
 
     def publish_acks(self) -> None:
-        acked, stored = self.ledger.acks()
-        self._put_acks(wire.encode("acks", "learner", run=self.run, stored=stored, acked=acked))
+        acked, stored, streams = self.ledger.acks()
+        self._put_acks(wire.encode("acks", "learner", run=self.run, stored=stored, acked=acked, streams=streams))
 
     def send_control(self, command: str) -> None:
         self._put_control(wire.encode("control", "learner", run=self.run, command=command))

@@ -32,7 +32,16 @@ from .learner import Learner
 from .metrics import WINDOW, EpisodeWindow, MetricsLog, RATES, plot_learning_curve
 from .sac import SACConfig
 
-ACK_EVERY = 1.0  # s between `acks` broadcasts (also one after every checkpoint): cbl_core.delivery
+COUNT_KEYS = ("episodes", "successes", "collisions", "violations", "steps")  # an actor_stats' counts
+# s between checkpoints: a learner crash loses at most this much learning (updates), and no
+# transitions (the actors' spools hold them until a checkpoint has them: cbl_core.delivery).
+# A checkpoint of a full 300k-transition replay takes about a second here (docs/reliability.md).
+CHECKPOINT_EVERY = 30.0
+ACK_EVERY = 1.0
+# At the end of a distributed run: after `stop`, the learner keeps storing what arrives
+# (the actors' last messages, and what their spools send again) until nothing came for
+# DRAIN_QUIET_S or DRAIN_S passed, and only then writes its last checkpoint.
+DRAIN_S, DRAIN_QUIET_S = 5.0, 1.0  # s between `acks` broadcasts (also one after every checkpoint): cbl_core.delivery
 
 
 def _replay_to_torch(d: dict) -> dict:
@@ -61,7 +70,13 @@ def restore(learner: Learner, data: dict) -> float:
     learner.replay.load_state_dict(_replay_from_torch(data["replay"]))
     learner.version = int(data["counters"]["weights_version"])
     learner.ledger.restore(data.get("deliveries", {}))  # what the replay holds of each actor
-    learner.before = {k: int(data["counters"].get(k, 0)) for k in learner.before}
+    learner.ledger.duplicates = int(data["counters"].get("duplicates", 0))
+    learner.ledger.out_of_order = int(data["counters"].get("out_of_order", 0))
+    # Each actor's counts as the checkpoint saw them, and the rest (actors gone before) in
+    # `before`: a live actor's next report replaces its entry, so nothing counts twice.
+    saved = {str(a): {k: int(c.get(k, 0)) for k in COUNT_KEYS} for a, c in data.get("actor_counts", {}).items()}
+    learner.restore_counts(saved, {k: int(data["counters"].get(k, 0)) - sum(c[k] for c in saved.values())
+                                   for k in learner.before})
     if "actor_best" in data:
         sel = data.get("selection", {})
         learner.best = {"success": float(sel.get("validation_success", -1.0)), "version": -1,
@@ -78,11 +93,13 @@ def checkpoint_payload(learner: Learner, seconds: float) -> dict:
     counters = {"episodes": tot["episodes"], "successes": tot["successes"], "collisions": tot["collisions"],
                 "violations": tot["violations"], "transitions": learner.replay.inserted,
                 "updates": learner.sac.updates, "seconds": seconds, "weights_version": learner.version,
-                "actor_restarts": tot["actor_restarts"]}
+                "actor_restarts": tot["actor_restarts"], "duplicates": learner.ledger.duplicates,
+                "out_of_order": learner.ledger.out_of_order}
     payload = {"task": rc["task"], "method": rc["method"], "seed": rc["seed"], "skill_model": rc["skill_model"],
                "episode_config": rc["episode_config"], "sac_config": learner.config.to_dict(),
                "sac": learner.sac.state_dict(), "replay": _replay_to_torch(learner.replay.state_dict()),
-               "deliveries": dict(learner.ledger.stored), "counters": counters}
+               "deliveries": learner.ledger.snapshot(), "counters": counters,
+               "actor_counts": {a: {k: int(f[k]) for k in COUNT_KEYS} for a, f in learner.actor_stats_copy().items()}}
     best = learner.best
     if best["actor"] is not None:
         payload["actor_best"] = {k: torch.from_numpy(v.copy()) for k, v in best["actor"].items()}
@@ -94,7 +111,8 @@ def checkpoint_payload(learner: Learner, seconds: float) -> dict:
 def run_training(learner: Learner, run_dir, drive: Callable[[], object], budget_episodes: int | None = None,
                  budget_updates: int | None = None, budget_seconds: float | None = None, resume: bool = False,
                  progress: bool = True, report_every: float | None = 2.0, log_every: int | None = None,
-                 checkpoint_every: float | None = 180.0, title: str | None = None) -> dict:
+                 checkpoint_every: float | None = CHECKPOINT_EVERY, title: str | None = None,
+                 drain: bool = False) -> dict:
     from tqdm import tqdm
 
     check_budgets(budget_episodes, budget_updates, budget_seconds)
@@ -138,6 +156,10 @@ def run_training(learner: Learner, run_dir, drive: Callable[[], object], budget_
             done = ((budget_episodes is not None and tot["episodes"] >= budget_episodes)
                     or (budget_updates is not None and learner.sac.updates >= budget_updates)
                     or (budget_seconds is not None and now >= budget_seconds))
+            if done and drain:  # the actors' last messages go in before the last row and checkpoint
+                learner.send_control("stop")
+                drain_transitions(learner)
+                tot = learner.totals()
             due = ((report_every and now - last_report >= report_every)
                    or (log_every and tot["episodes"] // log_every > logged_bucket))
             if due or done:
@@ -177,10 +199,26 @@ def run_training(learner: Learner, run_dir, drive: Callable[[], object], budget_
     return summary
 
 
+def drain_transitions(learner: Learner, seconds: float = DRAIN_S, quiet: float = DRAIN_QUIET_S) -> int:
+    """Store what still arrives after `stop` (acking it, so the actors' spools send what
+    is missing) until nothing came for `quiet` s, or `seconds` passed; returns the rows."""
+    t0 = last_new = last_ack = time.monotonic()
+    rows = 0
+    while (now := time.monotonic()) - t0 < seconds and now - last_new < quiet:
+        n = learner.ingest()
+        if n:
+            rows, last_new = rows + n, now
+        if now - last_ack >= 0.25:
+            last_ack = now
+            learner.publish_acks()
+        time.sleep(0.01)
+    return rows
+
+
 def run_learner(run: str, run_config: dict, sac_config: SACConfig, run_dir, budget_episodes: int | None = None,
                 budget_updates: int | None = None, budget_seconds: float | None = None,
                 zenoh_args: dict | None = None, resume: bool = False,
-                progress: bool = True, report_every: float = 2.0, checkpoint_every: float = 180.0,
+                progress: bool = True, report_every: float = 2.0, checkpoint_every: float = CHECKPOINT_EVERY,
                 broadcast_every: int = 50) -> dict:
     """The distributed learner: the core over Zenoh, stepping as transitions arrive."""
     check_budgets(budget_episodes, budget_updates, budget_seconds)
@@ -193,6 +231,7 @@ def run_learner(run: str, run_config: dict, sac_config: SACConfig, run_dir, budg
 
     try:
         return run_training(learner, run_dir, drive, budget_episodes, budget_updates, budget_seconds, resume=resume,
-                            progress=progress, report_every=report_every, checkpoint_every=checkpoint_every)
+                            progress=progress, report_every=report_every, checkpoint_every=checkpoint_every,
+                            drain=True)
     finally:
         learner.close()

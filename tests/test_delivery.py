@@ -42,22 +42,27 @@ def test_the_spool_sends_again_in_order_only_what_should_have_arrived():
 
 def test_the_ledger_stores_each_message_once_and_in_order():
     led = Ledger()
-    assert [led.admit("a", q) for q in (0, 1, 1, 3, 2, 0)] == [True, True, False, False, True, False]
+    assert [led.admit("a", 5, q) for q in (0, 1, 1, 3, 2, 0)] == [True, True, False, False, True, False]
     assert led.stored == {"a": 2} and led.duplicates == 2 and led.out_of_order == 1
-    assert led.acks() == ({}, {"a": 2})
-    led.checkpointed({"a": 1})
-    assert led.acks() == ({"a": 1}, {"a": 2})
-    led.restore({"a": 1, "b": 7})
-    assert led.stored == led.acked == {"a": 1, "b": 7} and led.admit("a", 2) and not led.admit("b", 7)
+    assert led.acks() == ({}, {"a": 2}, {"a": 5})
+    snap = led.snapshot()
+    assert led.admit("a", 5, 3)
+    led.checkpointed(snap)
+    assert led.acks() == ({"a": 2}, {"a": 3}, {"a": 5})
+    # an older process under the same id is stale; a newer one starts again from 0
+    assert not led.admit("a", 4, 4) and led.duplicates == 3
+    assert led.admit("a", 6, 0) and led.acks() == ({}, {"a": 0}, {"a": 6})
+    led.restore({"stored": {"a": 1, "b": 7}, "streams": {"a": 5, "b": 2}})
+    assert led.stored == led.acked == {"a": 1, "b": 7} and led.admit("a", 5, 2) and not led.admit("b", 2, 7)
 
 
 def test_acks_are_validated():
-    ok = wire.encode("acks", "learner", run="r", stored={"a0": 3}, acked={"a0": -1})
+    ok = wire.encode("acks", "learner", run="r", stored={"a0": 3}, acked={"a0": -1}, streams={"a0": 9})
     assert wire.decode(ok, "acks")["stored"] == {"a0": 3}
     for bad in ({"a0": -2}, {"a0": 1.5}, {"a0": True}, {"": 1}, {str(i): 0 for i in range(wire.MAX_ACK_ENTRIES + 1)}):
         with pytest.raises(wire.WireError):
-            wire.decode(wire.encode("acks", "learner", run="r", stored=bad, acked={}), "acks")
-    t = dict(run="r", actor_id="a0", seq=-1, episode_ids=np.zeros(1, np.int64), weights_version=0,
+            wire.decode(wire.encode("acks", "learner", run="r", stored=bad, acked={}, streams={}), "acks")
+    t = dict(run="r", actor_id="a0", stream=1, seq=-1, episode_ids=np.zeros(1, np.int64), weights_version=0,
              obs=np.zeros((1, OBS), np.float32), actions=np.zeros((1, ACT), np.float32),
              rewards=np.zeros(1, np.float32), next_obs=np.zeros((1, OBS), np.float32), dones=np.zeros(1, np.float32))
     with pytest.raises(wire.WireError, match="negative seq"):
@@ -82,8 +87,8 @@ def test_a_learner_crash_loses_nothing_the_actor_finished_and_stores_nothing_twi
     def send():
         r = np.random.rand(2).astype(np.float32)
         rows.extend(r.tolist())
-        sender.send(lambda seq: wire.encode(
-            "transitions", "a0", run="t1", actor_id="a0", seq=seq, episode_ids=np.zeros(2, np.int64),
+        sender.send(lambda stream, seq: wire.encode(
+            "transitions", "a0", run="t1", actor_id="a0", stream=stream, seq=seq, episode_ids=np.zeros(2, np.int64),
             weights_version=0, obs=np.random.rand(2, OBS).astype(np.float32),
             actions=np.random.rand(2, ACT).astype(np.float32), rewards=r,
             next_obs=np.random.rand(2, OBS).astype(np.float32), dones=np.zeros(2, np.float32)))

@@ -99,7 +99,7 @@ def test_resume_keeps_replay_and_version(run, tmp_path):
 
 def _malformed(run: str, n: int) -> list:
     """n bad payloads of every sort the protocol names."""
-    good = dict(run=run, actor_id="evil", seq=0, episode_ids=np.zeros(2, np.int64), weights_version=0,
+    good = dict(run=run, actor_id="evil", stream=1, seq=0, episode_ids=np.zeros(2, np.int64), weights_version=0,
                 obs=np.zeros((2, 6), np.float32), actions=np.zeros((2, 35), np.float32),
                 rewards=np.zeros(2, np.float32), next_obs=np.zeros((2, 6), np.float32), dones=np.zeros(2, np.float32))
     other_version = dict(msgpack.unpackb(wire.encode("transitions", "evil", **good)), v=99)

@@ -40,7 +40,7 @@ def _get(peer, *parts, kind):
 
 
 def _transitions(n, version=0, seq=0, **over):
-    f = dict(run="t1", actor_id="a0", seq=seq, episode_ids=np.zeros(n, np.int64), weights_version=version,
+    f = dict(run="t1", actor_id="a0", stream=1, seq=seq, episode_ids=np.zeros(n, np.int64), weights_version=version,
              obs=np.random.rand(n, OBS).astype(np.float32), actions=np.random.rand(n, ACT).astype(np.float32),
              rewards=np.random.rand(n).astype(np.float32), next_obs=np.random.rand(n, OBS).astype(np.float32),
              dones=np.zeros(n, np.float32))

@@ -98,6 +98,7 @@ def test_exploration_sweep_tiny(tmp_path):
     assert_one_line_error(rc, err)
 
 
+@pytest.mark.experiment
 def test_cbl_eval_on_a_committed_policy_reproduces_its_table_row():
     """results/table1.json and results/policies/<task>-<method>.pt: `cbl eval` on the row's
     committed policy (its median seed) over the first ICs of the table's held-out stream

@@ -15,7 +15,7 @@ B, OBS, ACT = 4, 6, 35
 
 
 def transitions(**over):
-    f = dict(run="r1", actor_id="a0", seq=0, episode_ids=np.arange(B, dtype=np.int64), weights_version=3,
+    f = dict(run="r1", actor_id="a0", stream=1, seq=0, episode_ids=np.arange(B, dtype=np.int64), weights_version=3,
              obs=np.random.rand(B, OBS).astype(np.float32), actions=np.random.rand(B, ACT).astype(np.float32),
              rewards=np.random.rand(B).astype(np.float32), next_obs=np.random.rand(B, OBS).astype(np.float32),
              dones=np.zeros(B, np.float32))
@@ -31,7 +31,7 @@ def test_round_trips():
         np.testing.assert_array_equal(m[k], f[k])
         assert m[k].dtype == f[k].dtype
     w = {"actor.mean.weight": np.random.rand(35, 256).astype(np.float32), "step": np.array([7])}
-    m = decode(encode("weights", "learner", run="r1", version=12, sent_at=time.time(), tensors=w), "weights")
+    m = decode(encode("weights", "learner", run="r1", epoch=1, version=12, sent_at=time.time(), tensors=w), "weights")
     assert m["version"] == 12 and set(m["tensors"]) == set(w)
     np.testing.assert_array_equal(m["tensors"]["actor.mean.weight"], w["actor.mean.weight"])
     stats = dict(run="r1", actor_id="a0", episodes=5, successes=2, collisions=1, violations=0,

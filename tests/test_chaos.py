@@ -1,0 +1,105 @@
+"""The fault-injection suite (cbl/chaos.py): each case at its quick setting, and the
+delivery audit that judges them. make test runs the learner kill (supervision, spools and
+redelivery) and the fuzz; the other cases carry the `chaos` marker (make test-chaos, which
+CI runs after make test); `cbl chaos` runs them all at full length."""
+import json
+
+import numpy as np
+import pytest
+
+from cbl.chaos import run_chaos
+from cbl.chaos_run import delivery_audit
+from cbl_core.transport import InProcessTransport
+from learner.checkpoint import save_checkpoint
+from learner.learner import Learner
+from learner.training_loop import checkpoint_payload
+
+from test_learner import ACT, CFG, OBS, RUN_CONFIG, _transitions
+
+
+def _case(tmp_path, name):
+    row = run_chaos(tmp_path, name, quick=True, progress=False)[0]
+    assert row["passed"], row
+    return row
+
+
+def test_the_delivery_audit_finds_a_lost_message_and_a_doubled_row(tmp_path):
+    from cbl_core import wire
+
+    learner = Learner("t1", RUN_CONFIG, CFG, InProcessTransport())
+    same = {k: np.random.rand(4, d).astype(np.float32) for k, d in (("obs", OBS), ("next_obs", OBS), ("actions", ACT))}
+    same["rewards"] = np.random.rand(4).astype(np.float32)
+    for seq in range(3):  # messages 1 and 2 carry the same rows
+        learner._on_transitions(wire.decode(_transitions(4, seq=seq, **(same if seq else {})), "transitions"))
+    learner.ingest()
+    payload = checkpoint_payload(learner, 0.0)
+    save_checkpoint(tmp_path / "policy.pt", payload)
+    (tmp_path / "deliveries").mkdir()
+    record = {"actor_id": "a0", "stream": 1, "sent": 3, "rows": 12, "resent": 0, "dropped": 0}
+    (tmp_path / "deliveries" / "a0.json").write_text(json.dumps(record))
+    audit = delivery_audit(tmp_path)
+    assert audit["lost"] == 0 and audit["rows_sent"] == audit["replay_rows"] == 12
+    assert audit["duplicated"] == 4
+    (tmp_path / "deliveries" / "a0.json").write_text(json.dumps({**record, "sent": 5}))
+    assert delivery_audit(tmp_path)["lost"] == 2
+    (tmp_path / "deliveries" / "a0.json").write_text(json.dumps({**record, "stream": 2}))
+    assert delivery_audit(tmp_path)["lost"] == 3  # another process's stream: none of its messages stored
+
+
+@pytest.mark.slow
+def test_chaos_learner_kill(tmp_path):
+    row = _case(tmp_path, "learner-kill")
+    assert row["learner_restarts"] == 1 and row["lost"] == 0 and row["duplicated"] == 0 and row["resent"] > 0
+
+
+@pytest.mark.slow
+def test_chaos_fuzz(tmp_path):
+    row = _case(tmp_path, "fuzz")
+    assert row["messages"] == row["accounted"] == 300 * row["keys"] and row["keys"] == 9
+
+
+@pytest.mark.chaos
+def test_chaos_actor_kill(tmp_path):
+    row = _case(tmp_path, "actor-kill")
+    assert row["kills"] == 2 and row["actor_restarts"] >= 2 and row["learner_restarts"] == 0
+
+
+@pytest.mark.chaos
+def test_chaos_learner_stop(tmp_path):
+    row = _case(tmp_path, "learner-stop")
+    assert row["lost"] == 0 and row["duplicated"] == 0
+
+
+def test_chaos_bad_case(tmp_path):
+    from cbl_core.errors import CBLError
+
+    with pytest.raises(CBLError, match="unknown case"):
+        run_chaos(tmp_path, "nope")
+
+
+def _needs_root():
+    import os
+    import shutil
+
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.skip("the two-host cases make network namespaces: root and iproute2 only")
+
+
+@pytest.mark.chaos
+def test_chaos_cut_link(tmp_path):
+    _needs_root()
+    row = _case(tmp_path, "cut-link")
+    assert row["status_before"] == row["status_after"] == 2 and row["lost"] == 0 and row["duplicated"] == 0
+
+
+@pytest.mark.chaos
+def test_chaos_router_kill(tmp_path):
+    _needs_root()
+    row = _case(tmp_path, "router-kill")
+    assert row["status_after"] == 2 and row["lost"] == 0 and row["duplicated"] == 0
+
+
+@pytest.mark.chaos
+def test_chaos_corrupt_files(tmp_path):
+    row = _case(tmp_path, "corrupt-files")
+    assert row["files"] == 12 and all(r["one_line"] and r["untouched"] for r in row["per_file"])
