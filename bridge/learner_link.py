@@ -28,11 +28,14 @@ from cbl_core.errors import CBLError
 
 
 class LearnerLink:
-    def __init__(self, endpoint: str, task: str, method: str, bridge_id: str | None = None, wait: float = 60.0):
+    def __init__(self, endpoint: str | None, task: str, method: str, bridge_id: str | None = None,
+                 wait: float = 60.0, zenoh_config: str | None = None):
+        """`endpoint`: the learner's (or router's); `zenoh_config`: a Zenoh profile, e.g. the
+        bridge's of a secured run (cbl certs), whose endpoints `endpoint` overrides."""
         from actors.supervisor import fetch_run_config
         from cbl_core.transport import ZenohTransport
 
-        self.transport = ZenohTransport(connect=[endpoint])
+        self.transport = ZenohTransport(connect=[endpoint] if endpoint else None, config_file=zenoh_config)
         try:
             self.run, self.run_config = fetch_run_config(self.transport.session, None, wait)
         except BaseException:
@@ -40,7 +43,7 @@ class LearnerLink:
             raise
         if (self.run_config["task"], self.run_config["method"]) != (task, method):
             self.transport.close()
-            raise CBLError(f"the run at {endpoint} trains {self.run_config['method']} on {self.run_config['task']}, "
+            raise CBLError(f"the run at {endpoint or zenoh_config} trains {self.run_config['method']} on {self.run_config['task']}, "
                            f"not {method} on {task}")
         self.bridge_id = bridge_id or f"{socket.gethostname()}-{os.getpid()}-bridge"
         self.rejects = wire.RejectCounter()
@@ -70,8 +73,11 @@ class LearnerLink:
             try:  # an agent that does not load into this run's networks is dropped, not raised
                 state = {**SAC.state_from_networks(m["tensors"]), "updates": m["updates"]}
                 spec = self.run_config["policy_spec"]
-                SAC(int(spec["obs_dim"]), int(spec["act_dim"]), SACConfig(**m["sac_config"]),
-                    device="cpu").load_networks(state)
+                ref = SAC(int(spec["obs_dim"]), int(spec["act_dim"]), SACConfig(**m["sac_config"]), device="cpu")
+                want = {k: tuple(np.shape(v)) for k, v in ref.networks().items()}
+                if {k: tuple(v.shape) for k, v in m["tensors"].items()} != want:
+                    raise ValueError("tensor names or shapes")  # load_state_dict would broadcast some
+                ref.load_networks(state)
             except (KeyError, ValueError, TypeError, RuntimeError):
                 self.rejects.reject("learner", "agent", "not the networks of this run's agent")
                 continue

@@ -40,6 +40,8 @@ def add_bridge_parser(sub, t) -> None:
     src.add_argument("--connect", default=None, help="a live run's Zenoh endpoint (e.g. tcp/learner-host:7447): refine from its learner's "
                      "newest agent, asked for before every refinement, and publish the refinement's "
                      "transitions to that run, as an actor")
+    br.add_argument("--zenoh-config", type=t._existing_file, default=None,
+                    help="the Zenoh profile for --connect, e.g. DIR/zenoh/bridge.json5 of a secured run (cbl certs)")
     br.add_argument("--method", default="sac-gmm-hap", choices=METHODS,
                     help="gmm: the skill alone; else the refining method (default sac-gmm-hap)")
     br.add_argument("--episodes", type=t._positive_int, default=10, help="episodes (default 10)")
@@ -101,10 +103,12 @@ def _write_report(run_dir: Path, results: list, task, method, robot, camera, pol
 
 def run_bridge(task: str, robot: str, camera: str, method: str = "sac-gmm-hap", checkpoint=None,
                episodes: int = 10, refine_episodes: int = 5, discrepancy: str = "table2", seed: int = IC_STREAM,
-               intrinsics=None, markers=None, run_dir=None, progress: bool = True, connect=None) -> dict:
+               intrinsics=None, markers=None, run_dir=None, progress: bool = True, connect=None,
+               zenoh_config=None) -> dict:
     """The bridge's run: its report (per episode and in total), also written to RUN_DIR/report.json.
     `connect`: a live run's Zenoh endpoint; the refinement starts from its learner's newest
-    agent and publishes its rollouts there (bridge/learner_link.py)."""
+    agent and publishes its rollouts there (bridge/learner_link.py); `zenoh_config`: the Zenoh
+    profile of that link (a secured run's bridge profile)."""
     from actors.envs import check_task
     from bridge.scenes import scene_for
 
@@ -121,7 +125,7 @@ def run_bridge(task: str, robot: str, camera: str, method: str = "sac-gmm-hap", 
     link = None
     if connect:
         from bridge.learner_link import LearnerLink
-        link = LearnerLink(connect, task, method)
+        link = LearnerLink(connect, task, method, zenoh_config=zenoh_config)
     try:
         if not twin_robot:
             return _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes, intrinsics,
@@ -229,7 +233,8 @@ def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes
 def cmd_bridge(args) -> int:
     report = run_bridge(args.task, args.robot, args.camera, args.method, args.checkpoint, args.episodes,
                         args.refine_episodes, args.discrepancy, args.seed, args.intrinsics, args.markers,
-                        args.run_dir, progress=not args.json and sys.stderr.isatty(), connect=args.connect)
+                        args.run_dir, progress=not args.json and sys.stderr.isatty(), connect=args.connect,
+                        zenoh_config=args.zenoh_config)
     tot = report["total"]
     lines = [f"bridge {report['method']} on {report['task']} ({report['robot']}): "
              f"{tot['success_rate']:.0%} success over {tot['episodes']} episodes, "

@@ -278,7 +278,12 @@ def _fuzz_bridge(run_config: dict, agent: bytes, n: int, rng, say) -> list:
         key = wire.key(run, "acks")
         say(f"fuzz: {n} messages on {key} (bridge)", flush=True)
         ga = wire.encode("acks", "learner", run=run, stored={}, acked={}, streams={})
-        rows.append(_fuzz_key(srv.publisher(key), key, "bridge", ga,
+        put_acks = srv.publisher(key)
+        # the routes first: a genuine ack heard, and an agent taken (a put before the
+        # subscriber's declaration reaches the publisher goes nowhere, and is no test)
+        if not (wait_for(lambda: link.transitions.spool.acks > 0, 20.0, lambda: put_acks(ga)) and takes_agent()):
+            raise CBLError("fuzz: the bridge's link to the stand-in learner never came up")
+        rows.append(_fuzz_key(put_acks, key, "bridge", ga,
                               _forger("acks", run, {}, ga, link.bridge_id, link.transitions.stream), n,
                               rng, lambda: link.rejects.total, lambda: 0, takes_agent))
         forged = _forger("agent", run, {}, genuine, link.bridge_id)

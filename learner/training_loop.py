@@ -35,7 +35,8 @@ from .sac import SACConfig
 COUNT_KEYS = ("episodes", "successes", "collisions", "violations", "steps")  # an actor_stats' counts
 # s between checkpoints: a learner crash loses at most this much learning (updates), and no
 # transitions (the actors' spools hold them until a checkpoint has them: cbl_core.delivery).
-# A checkpoint of a full 300k-transition replay takes about a second here (docs/reliability.md).
+# A checkpoint with a full replay (100,000 SAC-GMM rows, 48 MB) takes 0.1-0.3 s here: under
+# 1% of the learner's time (docs/reliability.md).
 CHECKPOINT_EVERY = 30.0
 ACK_EVERY = 1.0
 # At the end of a distributed run: after `stop`, the learner keeps storing what arrives

@@ -103,3 +103,13 @@ def test_chaos_router_kill(tmp_path):
 def test_chaos_corrupt_files(tmp_path):
     row = _case(tmp_path, "corrupt-files")
     assert row["files"] == 12 and all(r["one_line"] and r["untouched"] for r in row["per_file"])
+
+
+@pytest.mark.chaos
+def test_soak_for_a_minute(tmp_path):
+    from cbl.soak import soak
+
+    res = soak(tmp_path, minutes=1.0, progress=False)
+    assert res["passed"], res
+    assert {"learner", "actor0", "actor1"} <= set(res["processes"]) and res["transitions_in_window"] > 0
+    assert all(p["start_mb"] > 100 for p in res["processes"].values())  # real processes' memory, read from /proc

@@ -114,6 +114,7 @@ def _malformed(run: str, n: int) -> list:
     return [kinds[i % len(kinds)] for i in range(n)]
 
 
+@pytest.mark.chaos  # ~110 s: with the fault-injection cases (make test-chaos, run by CI)
 def test_faults_in_a_running_system(tmp_path):
     """SIGKILL one actor, SIGSTOP the other (its liveliness token lapses with the Zenoh
     lease), and send 1,000 malformed messages on the transition key: both actors are
@@ -169,6 +170,7 @@ def _cbl(*args):
                             text=True)
 
 
+@pytest.mark.chaos  # ~60 s: with the fault-injection cases (make test-chaos), whose router-kill case runs the same roles
 def test_roles_on_their_own_through_a_router(tmp_path):
     """cbl router, cbl learner --connect ROUTER, cbl actors --connect ROUTER, cbl status."""
     router_ep, learner_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
