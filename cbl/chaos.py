@@ -109,7 +109,9 @@ def case_actor_kill(run_dir: Path, quick: bool) -> dict:
 def case_learner_kill(run_dir: Path, quick: bool) -> dict:
     # 40 s in: after the first checkpoint (every 30 s); the quick version kills it before, so
     # its learner starts again from scratch and the spools deliver everything from seq 0.
-    at, seconds = (15, 20) if quick else (40, 90)
+    # The restarted learner needs a budget well past the actors' reconnection: with 20 s one
+    # run ended just as the actors found it, having stored nothing (a clean-clone CI run).
+    at, seconds = (20, 45) if quick else (40, 90)
     run = TrainRun.train(run_dir, seconds, _endpoint())
     try:
         run.wait_until(lambda: run.episodes() > 0, 240, "the first episodes")
