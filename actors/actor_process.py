@@ -63,11 +63,8 @@ class WeightFollower:
     def take(self, payload: bytes, sender: str = "learner", timed: bool = True) -> None:
         """Keep `payload` if it is newer; `timed`: count its latency (broadcasts, not replies
         to the start-up query, whose weights may have been encoded long before)."""
-        m = self.rejects.decode(payload, "weights", sender)
+        m = self.rejects.decode(payload, "weights", sender, run=self.run)
         if m is None:
-            return
-        if m["run"] != self.run:
-            self.rejects.reject(sender, "weights", "another run")
             return
         if self.shapes is not None and {k: tuple(v.shape) for k, v in m["tensors"].items()} != self.shapes:
             self.rejects.reject(sender, "weights", "not this policy's tensors")
@@ -129,10 +126,8 @@ class Actor:
         self._t0 = time.perf_counter()
 
     def _on_control(self, key: str, payload: bytes) -> None:
-        m = self.rejects.decode(payload, "control", "learner")
-        if m is not None and m["run"] != self.run:
-            self.rejects.reject("learner", "control", "another run")
-        elif m is not None and m["command"] == "stop":
+        m = self.rejects.decode(payload, "control", "learner", run=self.run)
+        if m is not None and m["command"] == "stop":
             self.stop.set()
 
     # ------------------------------------------------------------------ steps

@@ -64,11 +64,8 @@ class LearnerLink:
         from learner.sac import SAC, SACConfig
 
         for payload in self.transport.query(wire.key(self.run, "agent", "latest"), timeout=timeout):
-            m = self.rejects.decode(payload, "agent", "learner")
+            m = self.rejects.decode(payload, "agent", "learner", run=self.run)
             if m is None:
-                continue
-            if m["run"] != self.run:
-                self.rejects.reject("learner", "agent", "another run")
                 continue
             try:  # an agent that does not load into this run's networks is dropped, not raised
                 state = {**SAC.state_from_networks(m["tensors"]), "updates": m["updates"]}

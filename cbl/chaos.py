@@ -49,6 +49,15 @@ def _delivery_checks(run: TrainRun, rc: int, audit: dict, restarts: int) -> tupl
     return not why, "; ".join(why)
 
 
+def _delivery_result(run: TrainRun, rc: int, restarts: int, landed: bool, fault: str) -> tuple:
+    """(audit, passed, why) of a case whose fault on the learner must lose and double nothing."""
+    audit = _audit(run.run_dir)
+    ok, why = _delivery_checks(run, rc, audit, restarts)
+    if not landed:
+        ok, why = False, f"the learner was not found to {fault}"
+    return audit, ok, why
+
+
 def _summary(run: TrainRun) -> dict:
     try:
         return json.loads(run.stdout.strip().splitlines()[-1])
@@ -120,10 +129,7 @@ def case_learner_kill(run_dir: Path, quick: bool) -> dict:
         killed = signal_pid(run.learner_pid(), signal.SIGKILL)
     finally:
         rc = run.wait(seconds + 240)
-    audit = _audit(run_dir)
-    ok, why = _delivery_checks(run, rc, audit, restarts=1)
-    if not killed:
-        ok, why = False, "the learner was not found to kill"
+    audit, ok, why = _delivery_result(run, rc, restarts=1, landed=killed, fault="kill")
     return {"killed_at_s": at, "learner_restarts": _summary(run).get("learner_restarts"), **_figures(audit),
             "passed": ok, "why": why}
 
@@ -140,10 +146,7 @@ def case_learner_stop(run_dir: Path, quick: bool) -> dict:
         signal_pid(pid, signal.SIGCONT)
     finally:
         rc = run.wait(seconds + 240)
-    audit = _audit(run_dir)
-    ok, why = _delivery_checks(run, rc, audit, restarts=0)
-    if not stopped:
-        ok, why = False, "the learner was not found to stop"
+    audit, ok, why = _delivery_result(run, rc, restarts=0, landed=stopped, fault="stop")
     return {"paused_s": pause, **_figures(audit), "passed": ok, "why": why}
 
 

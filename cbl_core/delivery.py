@@ -166,11 +166,8 @@ class TransitionSender:
         transport.subscribe(wire.key(run, "acks"), self._on_acks)
 
     def _on_acks(self, key: str, payload: bytes) -> None:
-        m = self.rejects.decode(payload, "acks", "learner")
+        m = self.rejects.decode(payload, "acks", "learner", run=self.run)
         if m is None:
-            return
-        if m["run"] != self.run:
-            self.rejects.reject("learner", "acks", "another run")
             return
         # a sender it has not heard of (or an older process under this id): nothing stored
         mine = m["streams"].get(self.actor_id) == self.stream

@@ -223,12 +223,19 @@ class RejectCounter:
                                 kind, sender, reason)
         self.counts[(sender, kind, reason)] += 1
 
-    def decode(self, payload: bytes, expect_kind: str, sender_hint: str = "?", dims=None) -> Message | None:
-        """decode(), but a bad message is counted and None returned: safe in a callback."""
+    def decode(self, payload: bytes, expect_kind: str, sender_hint: str = "?", dims=None,
+               run: str | None = None) -> Message | None:
+        """decode(), but a bad message is counted and None returned: safe in a callback.
+        With `run`, a message of another run is one too."""
         try:
-            return decode(payload, expect_kind, dims)
+            m = decode(payload, expect_kind, dims)
         except WireError as e:
             self.reject(sender_hint, expect_kind, str(e))
+            return None
         except Exception as e:  # noqa: BLE001 - a callback must never raise
             self.reject(sender_hint, expect_kind, f"unexpected {e.__class__.__name__}")
-        return None
+            return None
+        if run is not None and m.fields.get("run") != run:
+            self.reject(sender_hint, expect_kind, "another run")
+            return None
+        return m

@@ -112,11 +112,8 @@ class Learner:
         counted and dropped; a good one goes to `handle(message)` (on the transport's thread)."""
         def on_sample(key: str, payload: bytes):
             sender = key.rsplit("/", 1)[-1]
-            m = self.rejects.decode(payload, kind, sender, dims=dims)
+            m = self.rejects.decode(payload, kind, sender, dims=dims, run=self.run)
             if m is None:
-                return
-            if m["run"] != self.run:
-                self.rejects.reject(sender, kind, "another run")
                 return
             if m.fields.get("actor_id", m.fields.get("supervisor_id", sender)) != sender:
                 self.rejects.reject(sender, kind, "id is not its key's")  # none may speak for another
