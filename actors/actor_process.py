@@ -89,7 +89,10 @@ class WeightFollower:
 
 class Actor:
     def __init__(self, run: str, actor_id: str, transport, seed: int, run_config: dict,
-                 validate: bool = False, publish_every: int = 8, spool_messages: int = SPOOL_MESSAGES):
+                 validate: bool = False, publish_every: int = 8, spool_messages: int = SPOOL_MESSAGES,
+                 max_message_bytes: int | None = None):
+        """`spool_messages`: the bound of its spool; `max_message_bytes`: the largest message
+        it decodes (None: wire.MAX_MESSAGE_BYTES)."""
         import actors  # noqa: F401  (registers the tasks with ManiSkill)
         from cbl_core import wire
         from cbl_core.policy import TanhGaussianPolicy
@@ -100,7 +103,7 @@ class Actor:
 
         self.run, self.actor_id, self.transport, self.seed = run, actor_id, transport, seed
         self.run_config, self.validate, self.publish_every = run_config, validate, publish_every
-        self.rejects = wire.RejectCounter()
+        self.rejects = wire.RejectCounter(max_bytes=max_message_bytes or wire.MAX_MESSAGE_BYTES)
         spec = run_config["policy_spec"]
         self.policy = TanhGaussianPolicy(spec["obs_dim"], spec["act_dim"], spec["hidden"], spec["input_scale"])
         self.weights = WeightFollower(run, self.rejects, {k: tuple(v.shape) for k, v in self.policy.state_dict().items()})
@@ -225,7 +228,8 @@ class Actor:
 
 def actor_main(run: str, actor_id: str, zenoh_args: dict, seed: int, run_config: dict,
                validate: bool = False, publish_every: int = 8, max_episodes: int | None = None,
-               delivery_file: str | None = None) -> None:
+               delivery_file: str | None = None, spool_messages: int = SPOOL_MESSAGES,
+               max_message_bytes: int | None = None) -> None:
     """A spawned actor process over Zenoh, until `stop`, `max_episodes` or an orphaning.
     On `stop` it waits (a few seconds at most) until the learner has stored all it sent,
     and writes its delivery record (`TransitionSender.record`) to `delivery_file`."""
@@ -236,7 +240,8 @@ def actor_main(run: str, actor_id: str, zenoh_args: dict, seed: int, run_config:
 
     torch.set_num_threads(1)
     transport = ZenohTransport(**zenoh_args)
-    actor = Actor(run, actor_id, transport, seed, run_config, validate, publish_every)
+    actor = Actor(run, actor_id, transport, seed, run_config, validate, publish_every, spool_messages,
+                  max_message_bytes)
     parent = os.getppid()
     try:
         while not actor.stop.is_set() and (max_episodes is None or actor.episode < max_episodes):

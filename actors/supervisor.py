@@ -26,6 +26,7 @@ from pathlib import Path
 
 from cbl_core import wire
 from cbl_core.atomic import atomic_write_text
+from cbl_core.delivery import SPOOL_MESSAGES
 from cbl_core.errors import CBLError
 from cbl_core.zenoh_session import open_session
 
@@ -80,13 +81,15 @@ class ActorSupervisor:
     def __init__(self, zenoh_args: dict, num: int, run: str | None = None, id_prefix: str = "actor",
                  base_seed: int = 0, run_dir=None, supervisor_id: str | None = None,
                  wait_for_learner: float = 120.0, startup_timeout: float = STARTUP_TIMEOUT,
-                 abort=lambda: False):
+                 abort=lambda: False, spool_messages: int = SPOOL_MESSAGES, max_message_bytes: int | None = None):
+        """`spool_messages` and `max_message_bytes`: each actor's bounds (Actor)."""
         if num < 1:
             raise CBLError(f"--num must be at least 1, got {num}")
         self.zenoh_args, self.num, self.id_prefix, self.base_seed = zenoh_args, num, id_prefix, base_seed
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.supervisor_id = supervisor_id or f"{id_prefix}-sup"
         self.startup_timeout = startup_timeout
+        self.bounds = {"spool_messages": spool_messages, "max_message_bytes": max_message_bytes}
         self.session = open_session(**zenoh_args)
         try:
             self.run, self.run_config = fetch_run_config(self.session, run, wait_for_learner, abort)
@@ -150,7 +153,7 @@ class ActorSupervisor:
             Path(record).parent.mkdir(parents=True, exist_ok=True)
         p = self._ctx.Process(target=actor_main, daemon=True, name=aid, args=(
             self.run, aid, self.zenoh_args, self.base_seed * 1000 + slot * 100 + generation, self.run_config,
-            slot == 0), kwargs={"delivery_file": record})
+            slot == 0), kwargs={"delivery_file": record, **self.bounds})
         p.start()
         return {"proc": p, "id": aid, "started": time.monotonic(), "generation": generation, "restart_at": None,
                 "failures": failures}

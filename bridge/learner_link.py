@@ -23,15 +23,17 @@ import time
 import numpy as np
 
 from cbl_core import wire
-from cbl_core.delivery import TransitionSender
+from cbl_core.delivery import SPOOL_MESSAGES, TransitionSender
 from cbl_core.errors import CBLError
 
 
 class LearnerLink:
     def __init__(self, endpoint: str | None, task: str, method: str, bridge_id: str | None = None,
-                 wait: float = 60.0, zenoh_config: str | None = None):
+                 wait: float = 60.0, zenoh_config: str | None = None, spool_messages: int = SPOOL_MESSAGES,
+                 max_message_bytes: int | None = None):
         """`endpoint`: the learner's (or router's); `zenoh_config`: a Zenoh profile, e.g. the
-        bridge's of a secured run (cbl certs), whose endpoints `endpoint` overrides."""
+        bridge's of a secured run (cbl certs), whose endpoints `endpoint` overrides. The
+        bounds of its spool and of the messages it decodes are an actor's (docs/reliability.md)."""
         from actors.supervisor import fetch_run_config
         from cbl_core.transport import ZenohTransport
 
@@ -46,10 +48,10 @@ class LearnerLink:
             raise CBLError(f"the run at {endpoint or zenoh_config} trains {self.run_config['method']} on {self.run_config['task']}, "
                            f"not {method} on {task}")
         self.bridge_id = bridge_id or f"{socket.gethostname()}-{os.getpid()}-bridge"
-        self.rejects = wire.RejectCounter()
+        self.rejects = wire.RejectCounter(max_bytes=max_message_bytes or wire.MAX_MESSAGE_BYTES)
         t = self.transport
         t.token(wire.key(self.run, "alive", "actor", self.bridge_id))
-        self.transitions = TransitionSender(t, self.run, self.bridge_id, self.rejects)
+        self.transitions = TransitionSender(t, self.run, self.bridge_id, self.rejects, spool_messages)
         self._put_stats = t.publisher(wire.key(self.run, "stats", "actor", self.bridge_id), reliable=False)
         self.version = -1  # of the agent the refinement starts from
         self.agents_received = 0

@@ -53,6 +53,7 @@ def add_bridge_parser(sub, t) -> None:
                     "the drawer takes the cube's friction and mass; the default) or none")
     br.add_argument("--seed", type=t._seed, default=IC_STREAM, help=f"the twin's IC stream (default {IC_STREAM})")
     br.add_argument("--run-dir", default=None, help="where the run log and report go (default runs/bridge-<time>)")
+    t._add_bounds(br, replay=False)  # of its link to a live run (--connect)
     br.add_argument("--json", action="store_true", help="print the report as JSON")
     br.set_defaults(func=cmd_bridge)
 
@@ -104,11 +105,12 @@ def _write_report(run_dir: Path, results: list, task, method, robot, camera, pol
 def run_bridge(task: str, robot: str, camera: str, method: str = "sac-gmm-hap", checkpoint=None,
                episodes: int = 10, refine_episodes: int = 5, discrepancy: str = "table2", seed: int = IC_STREAM,
                intrinsics=None, markers=None, run_dir=None, progress: bool = True, connect=None,
-               zenoh_config=None) -> dict:
+               zenoh_config=None, link_bounds: dict | None = None) -> dict:
     """The bridge's run: its report (per episode and in total), also written to RUN_DIR/report.json.
     `connect`: a live run's Zenoh endpoint; the refinement starts from its learner's newest
     agent and publishes its rollouts there (bridge/learner_link.py); `zenoh_config`: the Zenoh
-    profile of that link (a secured run's bridge profile)."""
+    profile of that link (a secured run's bridge profile); `link_bounds` its spool's and
+    message size's (LearnerLink's `spool_messages`, `max_message_bytes`)."""
     from actors.envs import check_task
     from bridge.scenes import scene_for
 
@@ -125,7 +127,7 @@ def run_bridge(task: str, robot: str, camera: str, method: str = "sac-gmm-hap", 
     link = None
     if connect:
         from bridge.learner_link import LearnerLink
-        link = LearnerLink(connect, task, method, zenoh_config=zenoh_config)
+        link = LearnerLink(connect, task, method, zenoh_config=zenoh_config, **(link_bounds or {}))
     try:
         if not twin_robot:
             return _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes, intrinsics,
@@ -234,7 +236,8 @@ def cmd_bridge(args) -> int:
     report = run_bridge(args.task, args.robot, args.camera, args.method, args.checkpoint, args.episodes,
                         args.refine_episodes, args.discrepancy, args.seed, args.intrinsics, args.markers,
                         args.run_dir, progress=not args.json and sys.stderr.isatty(), connect=args.connect,
-                        zenoh_config=args.zenoh_config)
+                        zenoh_config=args.zenoh_config, link_bounds={
+                            "spool_messages": args.spool_messages, "max_message_bytes": args.max_message_mb})
     tot = report["total"]
     lines = [f"bridge {report['method']} on {report['task']} ({report['robot']}): "
              f"{tot['success_rate']:.0%} success over {tot['episodes']} episodes, "

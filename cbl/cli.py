@@ -10,7 +10,9 @@ import math
 import os
 import sys
 
+from cbl_core.delivery import SPOOL_MESSAGES
 from cbl_core.errors import CBLError
+from cbl_core.wire import MAX_MESSAGE_BYTES, MIN_MESSAGE_BYTES
 from cbl_core.names import MAX_SEED, METHODS, TASK_IDS as TASKS
 
 from .aruco_commands import add_aruco_parsers
@@ -135,6 +137,25 @@ def _add_budgets(p) -> None:
 
 
 
+def _add_bounds(p, replay: bool = True, spool: bool = True) -> None:
+    """The run's resource bounds (docs/reliability.md, "Bounds")."""
+    if replay:
+        p.add_argument("--replay-capacity", type=_positive_int, default=None, metavar="N",
+                       help="transitions the replay holds, the oldest overwritten past it (default: the method's, 100000)")
+    if spool:
+        p.add_argument("--spool-messages", type=_positive_int, default=SPOOL_MESSAGES, metavar="N", help=(
+            f"unacknowledged messages each actor keeps, the oldest dropped and counted past it (default {SPOOL_MESSAGES})"))
+    p.add_argument("--max-message-mb", type=_message_mb, default=None, metavar="MB",
+                   help=f"larger incoming messages are counted and dropped (default {MAX_MESSAGE_BYTES / 2**20:g}, at least 4)")
+
+
+def _message_mb(text: str) -> int:
+    v = _finite_float(text)
+    if v * 2**20 < MIN_MESSAGE_BYTES:
+        raise argparse.ArgumentTypeError(f"must be at least {MIN_MESSAGE_BYTES / 2**20:g} (an agent is 2.3 MB), got {text}")
+    return int(v * 2**20)
+
+
 def _method(text: str) -> str:
     if text not in METHODS:
         raise argparse.ArgumentTypeError(f"unknown method {text!r}; choose one of: {', '.join(METHODS)}")
@@ -211,6 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--actors", type=_positive_int, default=None,
                     help="actor processes (default: the cores left after the learner, at least 1)")
     _add_budgets(tr)
+    _add_bounds(tr)
     tr.add_argument("--listen", type=_endpoint, default=None, help=LISTEN_HELP + "; where the default is taken, "
                     "a free port on 127.0.0.1, written to RUN_DIR/endpoint.json")
     tr.add_argument("--task", type=_task, default=None, help=" | ".join(TASKS) + " (required unless --resume)")
@@ -258,6 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     ln.add_argument("--run-dir", default=None, help="output directory (required unless --resume)")
     ln.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue the run in RUN_DIR/policy.pt")
     _add_budgets(ln)
+    _add_bounds(ln, spool=False)
     ln.add_argument("--listen", type=_endpoint, default=None, help=LISTEN_HELP)
     ln.add_argument("--connect", type=_endpoint, default=None, help="also connect to a router (cbl router)")
     ln.add_argument("--run", type=_key_part, default=None, help="run id in the key expressions (default: RUN_DIR's name)")
@@ -274,6 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="actor processes (default: one per core)")
     ac.add_argument("--seed", type=_seed, default=None, help="seed of the IC streams (default from the pid)")
     ac.add_argument("--id-prefix", type=_key_part, default=None, help="actor id prefix (default HOST-PID-actor)")
+    _add_bounds(ac, replay=False)
     ac.add_argument("--wait", type=_positive_float, default=120.0, help="seconds to wait for the learner")
     ac.add_argument("--out", default=None, help="write actors.json (actor id -> pid) and each actor's delivery "
                     "record (deliveries/<id>.json: messages sent, and what the learner acked) here")

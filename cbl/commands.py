@@ -133,7 +133,7 @@ def cmd_train(args) -> int:
     from .launcher import train_local
 
     res = train_local(args.task, args.method, args.episodes, args.seed, args.run_dir,
-                      progress=not args.json)
+                      progress=not args.json, replay_capacity=args.replay_capacity)
     _print(res, args.json, f"trained {res['method']} on {res['task']} for {res['episodes']} episodes "
            f"({res['transitions']} transitions, {res['updates']} updates, {res['seconds']:.0f} s); "
            f"final training success rate {res['final_success_rate']:.0%} -> {res['checkpoint']}")
@@ -147,7 +147,8 @@ def _train_distributed(args, checkpoint) -> int:
                             args.budget_episodes, args.budget_updates, args.budget_seconds,
                             listen=args.listen, seed=args.seed, progress=not args.json,
                             resume=bool(args.resume), broadcast_every=args.broadcast_every,
-                            checkpoint=checkpoint)
+                            checkpoint=checkpoint, replay_capacity=args.replay_capacity,
+                            spool_messages=args.spool_messages, max_message_bytes=args.max_message_mb)
     return finish_distributed(res, args)
 
 

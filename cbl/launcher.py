@@ -26,6 +26,7 @@ from actors.methods import LEARNING, check_method, constraint_for
 from actors.skill_episode import EpisodeConfig, default_config, observation_dim
 from actors.skills import base_skill_model
 from cbl_core.atomic import atomic_write_text
+from cbl_core.delivery import SPOOL_MESSAGES
 from cbl_core.errors import CBLError
 from learner.configs import sac_config
 from learner.learner import policy_spec
@@ -79,9 +80,13 @@ def run_id_for(run_dir) -> str:
 
 
 def make_run_config(task: str, method: str, seed: int, progress: bool = True, checkpoint: dict | None = None,
-                    sac_config_override=None, episode_config_override=None, validation: dict | None = None):
+                    sac_config_override=None, episode_config_override=None, validation: dict | None = None,
+                    replay_capacity: int | None = None):
     """(run_config, sac_config) for a new run, or for one resumed from `checkpoint`. The
-    overrides (a SACConfig, an EpisodeConfig) replace the method's settings, for probes."""
+    overrides (a SACConfig, an EpisodeConfig) replace the method's settings, for probes;
+    `replay_capacity` (--replay-capacity) that of the replay, also on a resume."""
+    from dataclasses import replace
+
     from learner.sac import SACConfig
 
     check_task(task), check_method(method), check_seed(seed)
@@ -95,6 +100,10 @@ def make_run_config(task: str, method: str, seed: int, progress: bool = True, ch
         skill_model = base_skill_model(task, progress=progress).to_dict()
         episode_config = (episode_config_override or default_config(task, training=True)).to_dict()
         sac_cfg = sac_config_override or sac_config(method)
+    if replay_capacity is not None:
+        if replay_capacity < 1:
+            raise CBLError(f"--replay-capacity must be at least 1, got {replay_capacity}")
+        sac_cfg = replace(sac_cfg, replay_capacity=int(replay_capacity))
     if method == "sac":
         obs_dim, act_dim = EE_OBS_DIM, EE_ACT_DIM
     else:
@@ -123,7 +132,7 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
                 log_every: int = 10, sac_config=None, episode_config=None,
                 validate_every: int = LOCAL_VALIDATION["every"],
                 validate_episodes: int = LOCAL_VALIDATION["episodes"], transport: str = "inprocess",
-                threads: int = 1) -> dict:
+                threads: int = 1, replay_capacity: int | None = None) -> dict:
     """The one training core (learner/training_loop.py) with one actor in step (Sample
     Factory's serial mode): one actor episode, then every update the rate limiter allows,
     then a broadcast, so each episode acts with the newest weights. The actor's ICs are the
@@ -154,7 +163,8 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
     torch.set_num_threads(threads)
     run_config, sac_cfg = make_run_config(task, method, seed, progress, sac_config_override=sac_config,
                                           episode_config_override=episode_config,
-                                          validation={"every": validate_every, "episodes": validate_episodes})
+                                          validation={"every": validate_every, "episodes": validate_episodes},
+                                          replay_capacity=replay_capacity)
     if transport == "inprocess":
         learner_link = actor_link = InProcessTransport()
     else:
@@ -202,10 +212,13 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
                       listen: str | None = None, seed: int = 0, run: str | None = None,
                       progress: bool = True, report_every: float = 2.0, checkpoint_every: float = CHECKPOINT_EVERY,
                       resume: bool = False, broadcast_every: int = 50, checkpoint: dict | None = None,
-                      sac_config=None, validation: dict | None = None) -> dict:
+                      sac_config=None, validation: dict | None = None, replay_capacity: int | None = None,
+                      spool_messages: int = SPOOL_MESSAGES, max_message_bytes: int | None = None) -> dict:
     """`listen`: the learner's endpoint (None: DEFAULT_LISTEN, or a free port on its address
     when another run holds it). `sac_config` replaces the method's SAC settings (a new run
-    only); `validation` ({"every", "episodes"}) the validating actor's cadence."""
+    only); `validation` ({"every", "episodes"}) the validating actor's cadence. The bounds:
+    `replay_capacity` (None: the method's), each actor's `spool_messages`, and the largest
+    message any role decodes, `max_message_bytes` (None: wire.MAX_MESSAGE_BYTES)."""
     from actors.supervisor import ActorSupervisor
 
     if actors < 1:
@@ -220,7 +233,7 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
         task, method, seed = checkpoint["task"], checkpoint["method"], int(checkpoint.get("seed", seed))
     run_config, sac_cfg = make_run_config(task, method, seed, progress, checkpoint,
                                           sac_config_override=None if checkpoint is not None else sac_config,
-                                          validation=validation)
+                                          validation=validation, replay_capacity=replay_capacity)
     run = run or run_id_for(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     listen = announce_endpoint(run, run_dir, listen, progress)
@@ -230,7 +243,8 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
         run=run, run_config=run_config, sac_config=sac_cfg, run_dir=str(run_dir),
         budget_episodes=budget_episodes, budget_updates=budget_updates, budget_seconds=budget_seconds,
         zenoh_args={"listen": [listen]}, resume=resume, progress=progress, report_every=report_every,
-        checkpoint_every=checkpoint_every, broadcast_every=broadcast_every, threads=max(1, (os.cpu_count() or 2) - actors),
+        checkpoint_every=checkpoint_every, broadcast_every=broadcast_every, max_message_bytes=max_message_bytes,
+        threads=max(1, (os.cpu_count() or 2) - actors),
         error_file=str(run_dir / ".learner-error")), run_dir, log)
     for stale in ("summary.json", ".learner-error"):
         (run_dir / stale).unlink(missing_ok=True)
@@ -238,7 +252,8 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
     try:
         sup = ActorSupervisor({"connect": [listen.replace("0.0.0.0", "127.0.0.1")]}, actors, run=run, id_prefix="actor",
                               base_seed=seed, run_dir=run_dir, supervisor_id="launcher",
-                              abort=lambda: learner.poll())
+                              abort=lambda: learner.poll(), spool_messages=spool_messages,
+                              max_message_bytes=max_message_bytes)
         try:
             # The learner's `control` `stop` ends the supervisor too; polling restarts a dead learner.
             sup.run_until_stopped(should_stop=learner.poll, log=log)
@@ -258,6 +273,7 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
         raise CBLError(f"the learner failed: {learner.failure or 'it wrote no summary'}")
     summary = json.loads((run_dir / "summary.json").read_text())
     summary["actors"] = actors
+    summary.setdefault("limits", {})["spool_messages"] = spool_messages
     summary["learner_restarts"] = learner.restarts
     val = run_config["validation"]
     # Without a validated snapshot `cbl eval` takes the final weights already.

@@ -58,7 +58,8 @@ def cmd_learner(args) -> int:
 
     check_budgets(args.budget_episodes, args.budget_updates, args.budget_seconds)
     checkpoint = resolve_run_args(args)
-    run_config, sac_cfg = make_run_config(args.task, args.method, args.seed, not args.json, checkpoint)
+    run_config, sac_cfg = make_run_config(args.task, args.method, args.seed, not args.json, checkpoint,
+                                          replay_capacity=args.replay_capacity)
     run = args.run or run_id_for(args.run_dir)
     if args.listen or not args.zenoh_config:  # a config file's own endpoints stand as they are
         Path(args.run_dir).mkdir(parents=True, exist_ok=True)
@@ -73,7 +74,8 @@ def cmd_learner(args) -> int:
               file=sys.stderr)
     res = run_learner(run, run_config, sac_cfg, args.run_dir, args.budget_episodes, args.budget_updates,
                       args.budget_seconds, zenoh_args=zargs, resume=bool(args.resume),
-                      progress=not args.json, broadcast_every=args.broadcast_every)
+                      progress=not args.json, broadcast_every=args.broadcast_every,
+                      max_message_bytes=args.max_message_mb)
     return finish_distributed(res, args)
 
 
@@ -86,7 +88,8 @@ def cmd_actors(args) -> int:
     seed = args.seed if args.seed is not None else (os.getpid() * 7919) % 100_000
     _stop_on_sigterm()
     sup = ActorSupervisor(_zenoh_args(args), args.num, run=args.run, id_prefix=prefix, base_seed=seed,
-                          supervisor_id=prefix + "-sup", wait_for_learner=args.wait, run_dir=args.out)
+                          supervisor_id=prefix + "-sup", wait_for_learner=args.wait, run_dir=args.out,
+                          spool_messages=args.spool_messages, max_message_bytes=args.max_message_mb)
     print(f"{args.num} actors ({prefix}0..) joining run {sup.run} "
           f"({sup.run_config['method']} on {sup.run_config['task']}) at {args.connect or args.zenoh_config}", file=sys.stderr)
     try:

@@ -205,5 +205,6 @@ class TransitionSender:
         """What this sender delivered: `sent` messages (seqs 0 .. sent-1), the learner's
         newest `stored` and `acked`, and the spool's counters."""
         s = self.spool
-        return {"actor_id": self.actor_id, "stream": self.stream, "sent": s.next_seq, "stored": s.stored, "acked": s.acked,
+        return {"actor_id": self.actor_id, "stream": self.stream, "spool_limit": s.limit, "sent": s.next_seq,
+                "stored": s.stored, "acked": s.acked,
                 "unacked": len(s), "dropped": s.dropped, "resent": s.resent, "acks": s.acks}

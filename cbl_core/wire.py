@@ -23,9 +23,11 @@ import numpy as np
 PROTOCOL_VERSION = 2  # 2: transitions carry `seq`, and the learner acknowledges them (`acks`)
 DTYPES = {"<f4", "<f8", "<i4", "<i8", "|u1", "|b1"}
 MAX_ACK_ENTRIES = 4096  # actor ids in one `acks` message
-# The largest message any receiver decodes: the biggest genuine one, an `agent` (actor and
-# two critics of 256x256, about 2.3 MB) or a transitions batch, is far below it.
+# The largest message a receiver decodes, by default: the biggest genuine one, an `agent`
+# (actor and two critics of 256x256, about 2.3 MB) or a transitions batch, is far below it.
+# Each role's --max-message-mb sets its own (at least MIN_MESSAGE_BYTES).
 MAX_MESSAGE_BYTES = 16 * 2**20
+MIN_MESSAGE_BYTES = 4 * 2**20  # an agent must still pass
 # Counts that may never be negative, and those bounded by a message's `episodes`
 COUNTS = {"actor_stats": ("episodes", "successes", "collisions", "violations", "steps", "weights_received"),
           "supervisor_stats": ("actors", "restarts"), "validation": ("episodes", "successes")}
@@ -131,10 +133,11 @@ def encode(kind: str, sender: str, **fields) -> bytes:
     return msgpack.packb(out, use_bin_type=True)
 
 
-def decode(payload: bytes, expect_kind: str | None = None, dims: dict | None = None) -> Message:
+def decode(payload: bytes, expect_kind: str | None = None, dims: dict | None = None,
+           max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
     """Decode and validate. `dims` may fix widths, e.g. {"obs": 6, "actions": 35}."""
-    if len(payload) > MAX_MESSAGE_BYTES:
-        raise WireError(f"over {MAX_MESSAGE_BYTES} bytes")
+    if len(payload) > max_bytes:
+        raise WireError(f"over {max_bytes} bytes")
     try:
         d = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
     except Exception:  # msgpack raises several types for garbage
@@ -205,9 +208,13 @@ def _check_transitions(f: dict, dims: dict) -> None:
 
 
 class RejectCounter:
-    """Counts rejected messages by (sender, kind, reason); logs once per (sender, kind)."""
+    """Counts rejected messages by (sender, kind, reason); logs once per (sender, kind).
+    `max_bytes`: the largest message this receiver decodes."""
 
-    def __init__(self, logger: logging.Logger = log):
+    def __init__(self, logger: logging.Logger = log, max_bytes: int = MAX_MESSAGE_BYTES):
+        if max_bytes < 1024:
+            raise ValueError(f"the message size limit must be at least 1024 bytes, got {max_bytes}")
+        self.max_bytes = int(max_bytes)
         self.counts: Counter = Counter()
         self.logger = logger
         self._logged: set = set()
@@ -228,7 +235,7 @@ class RejectCounter:
         """decode(), but a bad message is counted and None returned: safe in a callback.
         With `run`, a message of another run is one too."""
         try:
-            m = decode(payload, expect_kind, dims)
+            m = decode(payload, expect_kind, dims, self.max_bytes)
         except WireError as e:
             self.reject(sender_hint, expect_kind, str(e))
             return None

@@ -60,8 +60,10 @@ def policy_spec(obs_dim: int, act_dim: int, config: SACConfig) -> dict:
 
 class Learner:
     def __init__(self, run: str, run_config: dict, sac_config: SACConfig, transport, broadcast_every: int = 50,
-                 samples_per_insert: float | None = None, seed: int = 0):
-        """`transport`: a cbl_core.transport.Transport, or `open_session` arguments for Zenoh."""
+                 samples_per_insert: float | None = None, seed: int = 0, max_message_bytes: int | None = None):
+        """`transport`: a cbl_core.transport.Transport, or `open_session` arguments for Zenoh.
+        The replay holds `sac_config.replay_capacity` transitions; `max_message_bytes` is
+        the largest message it decodes (None: wire.MAX_MESSAGE_BYTES)."""
         spec = run_config["policy_spec"]
         self.run, self.obs_dim, self.act_dim = run, int(spec["obs_dim"]), int(spec["act_dim"])
         self.run_config = run_config
@@ -75,7 +77,7 @@ class Learner:
         # A restarted learner resumes the version of its checkpoint, below what its
         # predecessor may have broadcast since: the epoch tells followers its weights are newer.
         self.epoch = time.time_ns() // 1_000_000
-        self.rejects = wire.RejectCounter()
+        self.rejects = wire.RejectCounter(max_bytes=max_message_bytes or wire.MAX_MESSAGE_BYTES)
         self._queue: deque = deque()
         self._lock = threading.Lock()
         self.ledger = Ledger()  # touched on the learner's thread only (ingest, checkpoints, acks)

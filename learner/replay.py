@@ -45,7 +45,17 @@ class ReplayBuffer:
                 "pos": self.pos, "size": self.size, "inserted": self.inserted, "capacity": self.capacity}
 
     def load_state_dict(self, d: dict) -> None:
-        n = int(d["size"])
+        """Restore a state_dict, also one saved at another capacity (a resume with a new
+        `--replay-capacity`): then the rows go in oldest first, so the newest are kept."""
+        n, pos = int(d["size"]), int(d["pos"])
+        if int(d.get("capacity", self.capacity)) == self.capacity:
+            for k in ("obs", "actions", "rewards", "next_obs", "dones"):
+                getattr(self, k)[:n] = d[k]
+            self.pos, self.size, self.inserted = pos, n, int(d["inserted"])
+            return
+        order = np.roll(np.arange(n), -pos) if n and pos < n else np.arange(n)  # a full ring's oldest is at pos
+        keep = order[-self.capacity:]
+        m = len(keep)
         for k in ("obs", "actions", "rewards", "next_obs", "dones"):
-            getattr(self, k)[:n] = d[k]
-        self.pos, self.size, self.inserted = int(d["pos"]), n, int(d["inserted"])
+            getattr(self, k)[:m] = np.asarray(d[k])[keep]
+        self.pos, self.size, self.inserted = m % self.capacity, m, int(d["inserted"])

@@ -191,6 +191,7 @@ def run_training(learner: Learner, run_dir, drive: Callable[[], object], budget_
     summary = {"task": task, "method": method, "run": learner.run, "seed": rc["seed"], **counters,
                "final_success_rate": log.rows[-1]["success_rate"] if log.rows else 0.0,
                "rejected_messages": learner.rejects.total, "actors_seen": len(learner.actor_stats),
+               "limits": {"replay_capacity": learner.replay.capacity, "max_message_bytes": learner.rejects.max_bytes},
                "selection": None if best["actor"] is None else {
                    "validation_success": best["success"], "weights_version": best["version"],
                    "episode": best["at_episode"]},
@@ -220,11 +221,11 @@ def run_learner(run: str, run_config: dict, sac_config: SACConfig, run_dir, budg
                 budget_updates: int | None = None, budget_seconds: float | None = None,
                 zenoh_args: dict | None = None, resume: bool = False,
                 progress: bool = True, report_every: float = 2.0, checkpoint_every: float = CHECKPOINT_EVERY,
-                broadcast_every: int = 50) -> dict:
+                broadcast_every: int = 50, max_message_bytes: int | None = None) -> dict:
     """The distributed learner: the core over Zenoh, stepping as transitions arrive."""
     check_budgets(budget_episodes, budget_updates, budget_seconds)
     learner = Learner(run, run_config, sac_config, zenoh_args or {}, broadcast_every=broadcast_every,
-                      seed=run_config["seed"])
+                      seed=run_config["seed"], max_message_bytes=max_message_bytes)
 
     def drive():
         if learner.step() == 0:

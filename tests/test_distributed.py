@@ -42,10 +42,15 @@ def run(tmp_path_factory):
     # Updates from 64 transitions on (batches of 64): the test is about the pipeline, whatever the machine's load.
     cfg = replace(sac_config("sac-gmm"), learning_starts=64, batch_size=64)
     # Weights every 10 updates, so versions move on however few updates a loaded machine makes.
+    # Bounds other than the defaults, to see them reach every role.
     res = train_distributed(TASK, "sac-gmm", 2, out, budget_seconds=35, sac_config=cfg,
                             validation={"every": 10, "episodes": 5}, broadcast_every=10,
-                            listen=f"tcp/127.0.0.1:{free_port()}", progress=False, report_every=1.0)
+                            listen=f"tcp/127.0.0.1:{free_port()}", progress=False, report_every=1.0,
+                            spool_messages=SPOOL, max_message_bytes=MESSAGE_BYTES)
     return out, res
+
+
+SPOOL, MESSAGE_BYTES = 777, 5 * 2**20
 
 
 def test_transitions_arrive_and_weights_rise(run):
@@ -62,6 +67,13 @@ def test_transitions_arrive_and_weights_rise(run):
     # recorded lag of a few versions while the learner is many versions on means they follow.
     lags = [float(r["policy_lag_mean"]) for r in rows if r["policy_lag_mean"] != ""]
     assert lags and min(lags) >= 0 and max(lags) < 5 and max(lags) < versions[-1]
+
+
+def test_configured_bounds_reach_the_learner_and_every_actor(run):
+    out, res = run
+    assert res["limits"] == {"replay_capacity": 100_000, "max_message_bytes": MESSAGE_BYTES, "spool_messages": SPOOL}
+    records = [json.loads(p.read_text()) for p in (out / "deliveries").glob("*.json")]
+    assert len(records) == 2 and all(r["spool_limit"] == SPOOL and r["dropped"] == 0 for r in records)
 
 
 def test_checkpoint_holds_the_trained_and_the_selected_policy(run):
@@ -88,9 +100,13 @@ def test_resume_keeps_replay_and_version(run, tmp_path):
     shutil.copytree(out, tmp_path, dirs_exist_ok=True)
     data = load_checkpoint(tmp_path / "policy.pt")
     assert int(data["replay"]["size"]) == first["transitions"] > 0
+    capacity = max(64, first["transitions"] // 2)  # a smaller replay: the resume keeps the newest rows
     second = train_distributed(TASK, "sac-gmm", 1, tmp_path, budget_seconds=15, resume=True,
-                               listen=f"tcp/127.0.0.1:{free_port()}", progress=False, report_every=1.0)
+                               listen=f"tcp/127.0.0.1:{free_port()}", progress=False, report_every=1.0,
+                               replay_capacity=capacity)
     assert second["transitions"] > first["transitions"]  # replay kept, then grew
+    assert second["limits"]["replay_capacity"] == capacity
+    assert int(load_checkpoint(tmp_path / "policy.pt")["replay"]["size"]) == min(capacity, second["transitions"])
     assert second["weights_version"] > first["weights_version"]
     assert second["updates"] > first["updates"] and second["episodes"] > first["episodes"]
     rows = rows_of(tmp_path)  # appended, one header

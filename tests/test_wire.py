@@ -122,6 +122,16 @@ def test_counter_counts_every_reject_and_logs_once_per_sender_and_kind(caplog):
 
 
 
+def test_each_receiver_sets_its_own_message_size_limit():
+    big = encode("transitions", "a0", **transitions())
+    assert 1024 < len(big) < wire.MAX_MESSAGE_BYTES
+    small = RejectCounter(max_bytes=1024)
+    assert small.decode(big, "transitions", "a0") is None
+    assert small.counts[("a0", "transitions", "over 1024 bytes")] == 1
+    assert RejectCounter().decode(big, "transitions", "a0") is not None  # the default takes it
+    with pytest.raises(ValueError, match="at least 1024"):
+        RejectCounter(max_bytes=10)
+
 
 def test_through_zenoh_on_loopback():
     """1,000 malformed messages and a few good ones over a real Zenoh link: only the good
