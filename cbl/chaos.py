@@ -10,6 +10,7 @@ and stops by itself; `quick` runs a shorter version of the same case (the tests)
 | actor-kill | SIGKILL a random actor, 10 times | the learner runs on (no restart), every kill is restarted, the replay holds no non-finite or doubled row |
 | learner-kill | SIGKILL the learner 40 s in | `cbl train` restarts it from its checkpoint, 0 transitions lost, 0 doubled |
 | learner-stop | SIGSTOP the learner 20 s, then SIGCONT | 0 lost, 0 doubled, no restart needed |
+| learner-resume | `cbl learner` SIGKILLed after its first checkpoint, `cbl learner --resume` by hand 15 s later, `cbl actors` live throughout | the same actors deliver their spools to it: 0 lost, 0 doubled, no actor restarted |
 | cut-link | the veth between learner and actors hosts down 20 s | both reconnect, 0 lost, 0 doubled |
 | router-kill | the router between them killed, restarted after 10 s | the same |
 | fuzz | 10,000 fuzzed messages on every key | every one accounted for, replay untouched, all still work |
@@ -130,8 +131,9 @@ def case_learner_kill(run_dir: Path, quick: bool) -> dict:
     finally:
         rc = run.wait(seconds + 240)
     audit, ok, why = _delivery_result(run, rc, restarts=1, landed=killed, fault="kill")
-    return {"killed_at_s": at, "learner_restarts": _summary(run).get("learner_restarts"), **_figures(audit),
-            "passed": ok, "why": why}
+    summary = _summary(run)  # the restarted learner's: how long the actors took to reach it
+    return {"killed_at_s": at, "learner_restarts": summary.get("learner_restarts"),
+            "reconnect_s": summary.get("first_transitions_s"), **_figures(audit), "passed": ok, "why": why}
 
 
 def case_learner_stop(run_dir: Path, quick: bool) -> dict:
@@ -148,6 +150,53 @@ def case_learner_stop(run_dir: Path, quick: bool) -> dict:
         rc = run.wait(seconds + 240)
     audit, ok, why = _delivery_result(run, rc, restarts=0, landed=stopped, fault="stop")
     return {"paused_s": pause, **_figures(audit), "passed": ok, "why": why}
+
+
+def case_learner_resume(run_dir: Path, quick: bool) -> dict:
+    """A learner host's own recovery: no `cbl train` to restart it, the operator does."""
+    from .chaos_net import _audit
+    from .chaos_run import METHOD, TASK
+
+    after_ckpt, down, seconds = (2, 5, 40) if quick else (10, 15, 60)
+    endpoint, ldir = _endpoint(), run_dir / "learner"
+    common = ["--listen", endpoint, "--eval-episodes", "0", "--json"]
+    learner = TrainRun(ldir, ["learner", "--task", TASK, "--method", METHOD, "--run-dir", str(ldir),
+                              "--budget-seconds", "600"] + common, log_name="learner.log")
+    actors = TrainRun(run_dir / "actors", ["actors", "--connect", endpoint, "--num", "2", "--seed", "0",
+                                           "--out", str(run_dir / "actors"), "--wait", "240", "--json"],
+                      log_name="actors.log")
+    resumed, rc, rc_actors, killed = None, None, None, False
+    try:
+        learner.wait_until(lambda: (ldir / "policy.pt").exists() and learner.episodes() > 0, 300,
+                           "the first checkpoint")
+        time.sleep(after_ckpt)
+        learner.kill()  # SIGKILL: its process group is the learner alone
+        killed = learner.wait(10) == -signal.SIGKILL
+        time.sleep(down)  # the actors act on into their spools
+        resumed = TrainRun(ldir, ["learner", "--resume", str(ldir), "--budget-seconds", str(seconds)] + common,
+                           log_name="learner-resumed.log")
+        rc = resumed.wait(seconds + 240)
+        rc_actors = actors.wait(60)
+    finally:
+        for p in (learner, actors, resumed):
+            if p is not None:
+                p.kill()
+    audit = _audit(run_dir)
+    summary = _summary(resumed) if resumed is not None else {}
+    why = []
+    if not killed:
+        why.append(f"the first learner was not killed: {learner.tail(1)}")
+    if rc != 0 or rc_actors != 0:
+        why.append(f"resumed learner exited {rc}, actors {rc_actors}: {resumed and resumed.tail(1)} {actors.tail(1)}")
+    if summary.get("actor_restarts"):
+        why.append(f"{summary.get('actor_restarts')} actor restarts: the spools went with them")
+    if audit.get("lost") or audit.get("duplicated") or audit.get("rows_sent") != audit.get("replay_rows"):
+        why.append(f"delivery: {audit}")
+    if not audit.get("actors_recorded"):
+        why.append("no actor wrote its delivery record")
+    return {"down_s": down, "actor_restarts": summary.get("actor_restarts"),
+            "reconnect_s": summary.get("first_transitions_s"), **_figures(audit), "passed": not why,
+            "why": "; ".join(why)}
 
 
 def case_fuzz(run_dir: Path, quick: bool) -> dict:
@@ -184,7 +233,7 @@ def case_corrupt_files(run_dir: Path, quick: bool) -> dict:
 
 
 CASES = {"actor-kill": case_actor_kill, "learner-kill": case_learner_kill, "learner-stop": case_learner_stop,
-         "cut-link": case_cut_link, "router-kill": case_router_kill, "fuzz": case_fuzz,
+         "learner-resume": case_learner_resume, "cut-link": case_cut_link, "router-kill": case_router_kill, "fuzz": case_fuzz,
          "corrupt-files": case_corrupt_files}
 
 

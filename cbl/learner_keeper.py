@@ -62,6 +62,7 @@ class LearnerKeeper:
                 self._restart_at = None
                 resume = (self.run_dir / "policy.pt").exists()
                 self.kwargs["resume"] = resume
+                self.kwargs["append_metrics"] = True  # from scratch too: the rows before it stay
                 self.restarts += 1
                 self.log(f"restarting the learner ({self.restarts} restart{'s' * (self.restarts > 1)}) "
                          + ("from its newest checkpoint" if resume else "from scratch (no checkpoint yet)"))

@@ -91,6 +91,7 @@ class Learner:
         self.last_lag = {"min": None, "mean": None, "max": None}
         self.before = {"episodes": 0, "successes": 0, "collisions": 0, "violations": 0}  # runs before a resume
         self._t0 = time.perf_counter()
+        self.first_transitions_s = None  # s from opening its session to the first transitions message
         self.transport = t = as_transport(transport)
         self._subscribe("transitions", ("transitions", "*"), self._on_transitions,
                         dims={"obs": self.obs_dim, "actions": self.act_dim})
@@ -125,6 +126,8 @@ class Learner:
 
     def _on_transitions(self, m):
         with self._lock:
+            if self.first_transitions_s is None:  # how long the actors took to reach this learner
+                self.first_transitions_s = round(time.perf_counter() - self._t0, 2)
             self._queue.append(m)
             self.received["transitions"] += len(m["rewards"])
 

@@ -113,7 +113,9 @@ def run_training(learner: Learner, run_dir, drive: Callable[[], object], budget_
                  budget_updates: int | None = None, budget_seconds: float | None = None, resume: bool = False,
                  progress: bool = True, report_every: float | None = 2.0, log_every: int | None = None,
                  checkpoint_every: float | None = CHECKPOINT_EVERY, title: str | None = None,
-                 drain: bool = False) -> dict:
+                 drain: bool = False, append_metrics: bool = False) -> dict:
+    """`append_metrics`: metrics.csv goes on after its rows even without `resume` (a
+    supervisor's restart of a learner that died before its first checkpoint)."""
     from tqdm import tqdm
 
     check_budgets(budget_episodes, budget_updates, budget_seconds)
@@ -135,7 +137,7 @@ def run_training(learner: Learner, run_dir, drive: Callable[[], object], budget_
         return payload["counters"]
 
     bar = tqdm(total=budget_episodes, desc=f"train {method} {task}", unit="ep", disable=not progress)
-    log = MetricsLog(run_dir, resume=resume)
+    log = MetricsLog(run_dir, resume=resume or append_metrics)
     window = EpisodeWindow(WINDOW)
     last_report = last_checkpoint = last_ack = 0.0
     logged_bucket, shown_validation = 0, None
@@ -191,6 +193,7 @@ def run_training(learner: Learner, run_dir, drive: Callable[[], object], budget_
     summary = {"task": task, "method": method, "run": learner.run, "seed": rc["seed"], **counters,
                "final_success_rate": log.rows[-1]["success_rate"] if log.rows else 0.0,
                "rejected_messages": learner.rejects.total, "actors_seen": len(learner.actor_stats),
+               "first_transitions_s": learner.first_transitions_s,
                "limits": {"replay_capacity": learner.replay.capacity, "max_message_bytes": learner.rejects.max_bytes},
                "selection": None if best["actor"] is None else {
                    "validation_success": best["success"], "weights_version": best["version"],
@@ -221,7 +224,8 @@ def run_learner(run: str, run_config: dict, sac_config: SACConfig, run_dir, budg
                 budget_updates: int | None = None, budget_seconds: float | None = None,
                 zenoh_args: dict | None = None, resume: bool = False,
                 progress: bool = True, report_every: float = 2.0, checkpoint_every: float = CHECKPOINT_EVERY,
-                broadcast_every: int = 50, max_message_bytes: int | None = None) -> dict:
+                broadcast_every: int = 50, max_message_bytes: int | None = None,
+                append_metrics: bool = False) -> dict:
     """The distributed learner: the core over Zenoh, stepping as transitions arrive."""
     check_budgets(budget_episodes, budget_updates, budget_seconds)
     learner = Learner(run, run_config, sac_config, zenoh_args or {}, broadcast_every=broadcast_every,
@@ -234,6 +238,6 @@ def run_learner(run: str, run_config: dict, sac_config: SACConfig, run_dir, budg
     try:
         return run_training(learner, run_dir, drive, budget_episodes, budget_updates, budget_seconds, resume=resume,
                             progress=progress, report_every=report_every, checkpoint_every=checkpoint_every,
-                            drain=True)
+                            drain=True, append_metrics=append_metrics)
     finally:
         learner.close()

@@ -2,6 +2,7 @@
 delivery audit that judges them. make test runs the learner kill (supervision, spools and
 redelivery) and the fuzz; the other cases carry the `chaos` marker (make test-chaos, which
 CI runs after make test); `cbl chaos` runs them all at full length."""
+import csv
 import json
 
 import numpy as np
@@ -50,6 +51,18 @@ def test_the_delivery_audit_finds_a_lost_message_and_a_doubled_row(tmp_path):
 def test_chaos_learner_kill(tmp_path):
     row = _case(tmp_path, "learner-kill")
     assert row["learner_restarts"] == 1 and row["lost"] == 0 and row["duplicated"] == 0 and row["resent"] > 0
+    assert row["reconnect_s"] is not None  # the actors reached the restarted learner
+    # Killed before its first checkpoint, it restarted from scratch: metrics.csv kept the
+    # first learner's rows (its clock starts again at the restart).
+    times = [float(r["time"]) for r in csv.DictReader(open(tmp_path / "learner-kill" / "metrics.csv"))]
+    assert sum(b < a for a, b in zip(times, times[1:])) == 1
+
+
+@pytest.mark.chaos
+def test_chaos_learner_resume_by_hand(tmp_path):
+    row = _case(tmp_path, "learner-resume")
+    assert row["actor_restarts"] == 0 and row["lost"] == 0 and row["duplicated"] == 0
+    assert row["rows_sent"] == row["replay_rows"] > 0
 
 
 @pytest.mark.slow
