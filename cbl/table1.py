@@ -11,7 +11,9 @@ reference row, not learned.
 
 Resumable: each finished run leaves DIR/runs/<task>/<method>/seed-<s>/eval.json and is
 skipped next time; an unfinished one is started again from scratch. A task not asked for
-this time stays in the table where all its runs finished before. DIR gets
+this time stays in the table where all its runs finished before, or where DIR/table1.json
+already holds its row (so one task can be rerun, at its own budget, into a table whose
+other rows were built elsewhere). DIR gets
 - table1.md: the paper's layout, our mean (min) over seeds beside the paper's figure;
 - table1.json: every number, seed, budget, wall time, per-IC outcome, learning curve and
   the git commit;
@@ -204,6 +206,21 @@ def _finished_row(task: str, settings: dict, out_dir: Path) -> dict | None:
     return None if ref is None else {"methods": rows, "hand_written": ref["success_rate"]}
 
 
+def _table_rows(path: Path) -> dict:
+    """The rows of an earlier table1.json ({} where there is none); a damaged one is an error,
+    since writing the new table would lose its rows."""
+    if not path.exists():
+        return {}
+    try:
+        tasks = json.loads(path.read_text())["tasks"]
+        if not isinstance(tasks, dict) or not all(
+                t in TASK_IDS and set(METHODS) <= set(r["methods"]) and "hand_written" in r for t, r in tasks.items()):
+            raise ValueError("not a table1.json")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise CBLError(f"{path} is damaged ({e.__class__.__name__}): move it away, or use another --out") from None
+    return tasks
+
+
 def table1(out_dir, task: str | None = None, quick: bool = False, seeds: int | None = None,
            episodes: int | None = None, eval_episodes: int | None = None, eval_seed: int = 99,
            actors: int = 2, progress: bool = True) -> dict:
@@ -217,9 +234,10 @@ def table1(out_dir, task: str | None = None, quick: bool = False, seeds: int | N
     out_dir = Path(out_dir)
     res = {"tasks": {}, "settings": settings, "eval_seed": eval_seed, "actors": actors, "quick": quick,
            "git_commit": git_commit(), "paper": PAPER}
+    earlier = _table_rows(out_dir / "table1.json")
     for t in TASK_IDS:
         row = (_task_row(t, settings, out_dir, eval_seed, actors, progress) if t in chosen
-               else _finished_row(t, settings, out_dir))  # a task not chosen joins where it is done
+               else _finished_row(t, settings, out_dir) or earlier.get(t))  # a task not chosen joins where it is done
         if row is not None:
             res["tasks"][t] = row
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -3,6 +3,7 @@
 run again, it skips what is done) and `cbl experiment exploration`."""
 import json
 import time
+from pathlib import Path
 
 import pytest
 
@@ -19,12 +20,18 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 @pytest.mark.experiment
 def test_table1_quick_end_to_end_and_resumable(tmp_path):
     out = tmp_path / "t1"
+    # A row built elsewhere (the committed drawer row) stays in the table this run rewrites.
+    committed = json.loads((Path(__file__).resolve().parent.parent / "results" / "table1.json").read_text())["tasks"]
+    out.mkdir()
+    (out / "table1.json").write_text(json.dumps({"tasks": {"CBL-DrawerPull-v0": committed["CBL-DrawerPull-v0"]}}))
     rc, stdout, err = run_cli("experiment", "table1", "--out", str(out), "--task", TASK, "--quick", "--json",
                               timeout=900)
     assert rc == 0, err
     res = json.loads(stdout)
     assert set(res["tasks"][TASK]) == set(METHODS)
     full = json.loads((out / "table1.json").read_text())
+    assert full["tasks"]["CBL-DrawerPull-v0"] == committed["CBL-DrawerPull-v0"]
+    assert "Drawer pulling" in (out / "table1.md").read_text()
     assert full["quick"] is True and full["settings"]["seeds"] == 1
     row = full["tasks"][TASK]
     for method in METHODS:
@@ -75,6 +82,12 @@ def test_table1_bad_input(tmp_path):
         rc, _, err = run_cli("experiment", "table1", "--out", str(tmp_path / "x"), *args)
         assert_one_line_error(rc, err)
         assert words in err, err
+    damaged = tmp_path / "d" / "table1.json"  # its rows would be lost: refused before any training
+    damaged.parent.mkdir()
+    damaged.write_text('{"tasks": {"CBL-DrawerPull-v0": 3}}')
+    rc, _, err = run_cli("experiment", "table1", "--out", str(damaged.parent), "--task", TASK, "--quick")
+    assert_one_line_error(rc, err)
+    assert "damaged" in err and damaged.read_text() == '{"tasks": {"CBL-DrawerPull-v0": 3}}', err
 
 
 @pytest.mark.experiment
@@ -103,7 +116,6 @@ def test_cbl_eval_on_a_committed_policy_reproduces_its_table_row():
     """results/table1.json and results/policies/<task>-<method>.pt: `cbl eval` on the row's
     committed policy (its median seed) over the first ICs of the table's held-out stream
     gives what the table recorded for those ICs, within sampling error."""
-    from pathlib import Path
 
     results = Path(__file__).resolve().parent.parent / "results"
     table = json.loads((results / "table1.json").read_text())
