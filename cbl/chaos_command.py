@@ -104,7 +104,7 @@ def cmd_soak(args) -> int:
 
 def table(rows: list) -> str:
     cols = ["case", "passed", "seconds", "lost", "duplicated", "rows_sent", "replay_rows", "resent", "kills",
-            "actor_restarts", "learner_restarts", "messages", "accounted"]
+            "actor_restarts", "learner_restarts", "reconnect_s", "messages", "accounted"]
     cols = [c for c in cols if any(c in r for r in rows)]
     out = ["| " + " | ".join(cols) + " | why |", "|" + "---|" * (len(cols) + 1)]
     for r in rows:
