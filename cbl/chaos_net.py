@@ -80,6 +80,18 @@ def _status(hosts: TwoHosts, endpoint: str) -> dict:
         return {"error": p.stderr.strip().splitlines()[-1:] or ["no answer"]}
 
 
+def _status_until(hosts: TwoHosts, endpoint: str, live: int = 2, within: float = 40.0) -> tuple[dict, float]:
+    """`cbl status` from the actors' host, again until it shows `live` actors or `within` s
+    passed: after a fault each side reconnects on its own retry (Zenoh's: up to 4 s apart),
+    and the liveliness tokens then travel again. Returns the last answer and the seconds."""
+    t0 = time.monotonic()
+    while True:
+        st = _status(hosts, endpoint)
+        if st.get("live_actors") == live or time.monotonic() - t0 > within:
+            return st, round(time.monotonic() - t0, 1)
+        time.sleep(1.0)
+
+
 def _two_host_run(run_dir: Path, quick: bool, fault) -> dict:
     """The learner in one namespace, two actors in the other, `fault(hosts, ...)` in between."""
     seconds = 60 if quick else 110
@@ -148,9 +160,8 @@ def _cut_fault(hosts: TwoHosts, router, run_dir: Path, endpoint: str) -> dict:
     hosts.link(False)
     time.sleep(LINK_DOWN_S)
     hosts.link(True)
-    time.sleep(8.0)
-    st = _status(hosts, endpoint)
-    return {"link_down_s": LINK_DOWN_S, "status_after": st.get("live_actors")}
+    st, took = _status_until(hosts, endpoint)
+    return {"link_down_s": LINK_DOWN_S, "status_after": st.get("live_actors"), "status_after_s": took}
 
 
 def _router_fault(hosts: TwoHosts, router, run_dir: Path, endpoint: str) -> dict:
@@ -159,10 +170,9 @@ def _router_fault(hosts: TwoHosts, router, run_dir: Path, endpoint: str) -> dict
     router.wait(10)
     time.sleep(ROUTER_DOWN_S)
     again = TrainRun(run_dir / "router2", ["router", "--listen", endpoint], prefix=hosts.on(hosts.learner_ns))
-    time.sleep(8.0)
-    st = _status(hosts, endpoint)
     router.proc = again.proc  # the case's cleanup kills the new one
-    return {"router_down_s": ROUTER_DOWN_S, "status_after": st.get("live_actors")}
+    st, took = _status_until(hosts, endpoint)
+    return {"router_down_s": ROUTER_DOWN_S, "status_after": st.get("live_actors"), "status_after_s": took}
 
 
 def case_cut_link(run_dir: Path, quick: bool) -> dict:
