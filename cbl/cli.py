@@ -6,15 +6,17 @@ on stderr and a non-zero exit, never a traceback (set CBL_DEBUG=1 to see one).
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 
 from cbl_core.delivery import SPOOL_MESSAGES
 from cbl_core.errors import CBLError
-from cbl_core.wire import MAX_MESSAGE_BYTES, MIN_MESSAGE_BYTES
-from cbl_core.names import MAX_SEED, METHODS, TASK_IDS as TASKS
+from cbl_core.names import METHODS, TASK_IDS as TASKS
+from cbl_core.wire import MAX_MESSAGE_BYTES
 
+# The argument types; the role modules' parsers take them from here (`t._task`, ...).
+from .arg_types import (_endpoint, _existing_file, _finite_float, _float_list, _int_at_least,  # noqa: F401
+                        _key_part, _message_mb, _method, _nonneg_int, _positive_float, _positive_int, _seed, _task)
 from .aruco_commands import add_aruco_parsers
 from .bridge_command import add_bridge_parser
 from .chaos_command import add_chaos_parser
@@ -24,90 +26,6 @@ from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_ben
                        cmd_hap_audit, cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
                        cmd_ur5_fk, cmd_ur5_ik, cmd_ur5_urdf)
 
-
-
-def _finite_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"not a finite number: {text!r}")
-    return v
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seed must be an integer, got {text!r}") from None
-    if not 0 <= v <= MAX_SEED:
-        raise argparse.ArgumentTypeError(f"seed must be in [0, {MAX_SEED}], got {v}")
-    return v
-
-
-def _int_at_least(lo: int):
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"must be at least {lo}, got {v}")
-        return v
-    return parse
-
-
-_positive_int, _nonneg_int = _int_at_least(1), _int_at_least(0)
-
-
-def _task(text: str) -> str:
-    if text not in TASKS:
-        raise argparse.ArgumentTypeError(f"unknown task {text!r}; choose one of: {', '.join(TASKS)}")
-    return text
-
-
-def _float_list(text: str) -> list:
-    try:
-        values = [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-    if not values:
-        raise argparse.ArgumentTypeError("expected at least one number")
-    return values
-
-
-def _positive_float(text: str) -> float:
-    v = _finite_float(text)
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-    return v
-
-
-def _endpoint(text: str) -> str:
-    """A Zenoh locator, e.g. tcp/127.0.0.1:7447 or tcp/[::1]:7447."""
-    proto, _, addr = text.partition("/")
-    host, _, port = addr.rpartition(":")
-    if proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream") or not host:
-        raise argparse.ArgumentTypeError(f"bad Zenoh endpoint {text!r} (expected e.g. tcp/127.0.0.1:7447)")
-    if not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise argparse.ArgumentTypeError(f"bad port in Zenoh endpoint {text!r}")
-    return text
-
-
-def _key_part(text: str) -> str:
-    """A run id or actor id prefix: one chunk of a Zenoh key expression."""
-    import re
-
-    if not re.fullmatch(r"[A-Za-z0-9_.-]{1,64}", text):
-        raise argparse.ArgumentTypeError(f"{text!r}: use 1-64 letters, digits, '_', '.' or '-'")
-    return text
-
-
-def _existing_file(text: str) -> str:
-    if not os.path.isfile(text):
-        raise argparse.ArgumentTypeError(f"no such file: {text}")
-    return text
 
 
 LISTEN_HELP = "Zenoh endpoint the learner listens on (default tcp/127.0.0.1:7447; tcp/0.0.0.0:7447 for other hosts)"
@@ -147,20 +65,6 @@ def _add_bounds(p, replay: bool = True, spool: bool = True) -> None:
             f"unacknowledged messages each actor keeps, the oldest dropped and counted past it (default {SPOOL_MESSAGES})"))
     p.add_argument("--max-message-mb", type=_message_mb, default=None, metavar="MB",
                    help=f"larger incoming messages are counted and dropped (default {MAX_MESSAGE_BYTES / 2**20:g}, at least 4)")
-
-
-def _message_mb(text: str) -> int:
-    v = _finite_float(text)
-    if v * 2**20 < MIN_MESSAGE_BYTES:
-        raise argparse.ArgumentTypeError(f"must be at least {MIN_MESSAGE_BYTES / 2**20:g} (an agent is 2.3 MB), got {text}")
-    return int(v * 2**20)
-
-
-def _method(text: str) -> str:
-    if text not in METHODS:
-        raise argparse.ArgumentTypeError(f"unknown method {text!r}; choose one of: {', '.join(METHODS)}")
-    return text
-
 
 
 # ----------------------------------------------------------------------------- parser
