@@ -103,7 +103,7 @@ class Actor:
 
         self.run, self.actor_id, self.transport, self.seed = run, actor_id, transport, seed
         self.run_config, self.validate, self.publish_every = run_config, validate, publish_every
-        self.rejects = wire.RejectCounter(max_bytes=max_message_bytes or wire.MAX_MESSAGE_BYTES)
+        self.rejects = wire.RejectCounter(max_bytes=max_message_bytes)
         spec = run_config["policy_spec"]
         self.policy = TanhGaussianPolicy(spec["obs_dim"], spec["act_dim"], spec["hidden"], spec["input_scale"])
         self.weights = WeightFollower(run, self.rejects, {k: tuple(v.shape) for k, v in self.policy.state_dict().items()})

@@ -48,7 +48,7 @@ class LearnerLink:
             raise CBLError(f"the run at {endpoint or zenoh_config} trains {self.run_config['method']} on {self.run_config['task']}, "
                            f"not {method} on {task}")
         self.bridge_id = bridge_id or f"{socket.gethostname()}-{os.getpid()}-bridge"
-        self.rejects = wire.RejectCounter(max_bytes=max_message_bytes or wire.MAX_MESSAGE_BYTES)
+        self.rejects = wire.RejectCounter(max_bytes=max_message_bytes)
         t = self.transport
         t.token(wire.key(self.run, "alive", "actor", self.bridge_id))
         self.transitions = TransitionSender(t, self.run, self.bridge_id, self.rejects, spool_messages)

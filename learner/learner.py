@@ -77,7 +77,7 @@ class Learner:
         # A restarted learner resumes the version of its checkpoint, below what its
         # predecessor may have broadcast since: the epoch tells followers its weights are newer.
         self.epoch = time.time_ns() // 1_000_000
-        self.rejects = wire.RejectCounter(max_bytes=max_message_bytes or wire.MAX_MESSAGE_BYTES)
+        self.rejects = wire.RejectCounter(max_bytes=max_message_bytes)
         self._queue: deque = deque()
         self._lock = threading.Lock()
         self.ledger = Ledger()  # touched on the learner's thread only (ingest, checkpoints, acks)
