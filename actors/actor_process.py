@@ -28,7 +28,7 @@ import json
 import os
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -207,11 +207,12 @@ class Actor:
         from cbl_core import wire
 
         from .envs import validation_ic_seed
+        from .skill_episode import evaluation_config
         from .episode_rollout import run_episode
 
         self.swap_in_newest()
         train_cfg = self.env.config
-        self.env.config = replace(train_cfg, obs_noise_std=0.0)
+        self.env.config = evaluation_config(train_cfg)
         try:
             ok = sum(run_episode(self.env, validation_ic_seed(int(self.run_config["seed"]), i),
                                  lambda o: self.policy.act(o, deterministic=True))["success"] for i in range(episodes))

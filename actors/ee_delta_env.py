@@ -20,7 +20,7 @@ from cbl_core import ur5_kinematics as kin
 
 from .envs import make_env
 from .pose_controller import track_poses
-from .skill_episode import EpisodeConfig
+from .skill_episode import EpisodeConfig, task_reset_options
 
 POSITION_STEP = 0.01
 ROTATION_STEP = 0.05
@@ -48,7 +48,7 @@ class EEDeltaEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._noise = np.random.default_rng(seed + 7919)
-        _, info = self.env.reset(seed=seed, options=options)
+        _, info = self.env.reset(seed=seed, options=task_reset_options(self.config, options))
         self._q = self.env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy().astype(np.float64)
         self._pose = kin.fk(self._q)
         self.steps = 0

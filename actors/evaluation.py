@@ -7,7 +7,6 @@ is used where it has one, else its final actor.
 """
 from __future__ import annotations
 
-from dataclasses import replace
 
 import numpy as np
 
@@ -18,7 +17,7 @@ from cbl_core.skill_model import SkillModel
 from .envs import check_seed, check_task, eval_ic_seed, validation_ic_seed
 from .episode_rollout import run_episode
 from .methods import LEARNING, check_method, constraint_for, make_method_env
-from .skill_episode import EpisodeConfig, default_config
+from .skill_episode import EpisodeConfig, default_config, evaluation_config
 from .skills import base_skill_model
 
 
@@ -53,7 +52,7 @@ def evaluate(task: str, method: str, checkpoint=None, episodes: int = 20, seed: 
     else:
         model = base_skill_model(task, progress=progress)
         cfg = default_config(task)
-    cfg = replace(cfg, obs_noise_std=0.0)
+    cfg = evaluation_config(cfg)
     env = make_method_env(task, method, model, cfg, constraint_for(task, method))
     act_dim = env.action_space.shape[0]
     if policy is not None and act_dim != policy.act_dim:
@@ -75,7 +74,7 @@ def evaluate_reference(task: str, episodes: int = 20, seed: int = 0, progress: b
     if episodes < 1:
         raise CBLError(f"--episodes must be at least 1, got {episodes}")
     env = make_method_env(task, "sac-gmm", base_skill_model(task, progress=progress),
-                          replace(default_config(task), obs_noise_std=0.0))
+                          evaluation_config(default_config(task)))
     reference = HandWrittenRefinement(env)
     return _evaluate_on(env, reference.act, task, "hand-written", episodes, seed, progress)
 

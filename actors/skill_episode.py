@@ -71,6 +71,12 @@ class EpisodeConfig:
     # from the batch's first step. A real arm cannot jump where delta theta moves the
     # trajectory: the hardware bridge's mirror refines with the eased batches it executes.
     junction_steps: int = 0
+    # Training samples its ICs over the task's ranges widened by the task's
+    # `training_margin` (a cabinet placed, or a base standing, a little off the nominal
+    # range must still be a trained-for IC: the bridge's twin puts the drawer's cabinet
+    # 1.8 cm off its sampled place). Evaluation stays on the nominal ranges
+    # (`evaluation_config`). False here so that checkpoints from before it load as trained.
+    training_ics: bool = False
     delta: DeltaThetaConfig = None
 
     def __post_init__(self):
@@ -106,8 +112,22 @@ TRAIN_NOISE = 0.005  # m: observation noise while training (paper section IV-A)
 def default_config(task: str, training: bool = False) -> EpisodeConfig:
     cfg = replace(TASK_DEFAULTS[task], delta=DeltaThetaConfig())
     if training:
-        cfg.obs_noise_std = TRAIN_NOISE
+        cfg.obs_noise_std, cfg.training_ics = TRAIN_NOISE, True
     return cfg
+
+
+def evaluation_config(config: EpisodeConfig) -> EpisodeConfig:
+    """A training config as evaluation, validation and refinement run it: no observation
+    noise, ICs from the task's nominal ranges."""
+    return replace(config, obs_noise_std=0.0, training_ics=False)
+
+
+def task_reset_options(config: EpisodeConfig, options: dict | None) -> dict | None:
+    """The options of the task env's reset: `training_ics` asks the task for its widened
+    ranges (an IC given in `options` is used as it is)."""
+    if not config.training_ics:
+        return options
+    return {**(options or {}), "training_ics": True}
 
 
 def observation_dim(config: EpisodeConfig, theta_dim: int) -> int:
@@ -188,7 +208,7 @@ class SkillRefinementEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._noise = np.random.default_rng(seed + 7919)
-        _, info = self.env.reset(seed=seed, options=options)
+        _, info = self.env.reset(seed=seed, options=task_reset_options(self.config, options))
         if hasattr(self.constraint, "set_ic_obstacles"):
             self.constraint.set_ic_obstacles(self.env.unwrapped.ic_obstacles())
         self.refinement.reset()

@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 
 from actors.episode_rollout import run_episode
 from actors.methods import LEARNING, check_method, constraint_for, make_method_env
-from actors.skill_episode import EpisodeConfig, default_config
+from actors.skill_episode import EpisodeConfig, default_config, evaluation_config
 from actors.skills import base_skill_model
 from cbl_core.errors import CBLError
 from cbl_core.skill_model import SkillModel
@@ -64,7 +64,7 @@ class FewShotRefiner:
         if method == "sac":
             raise CBLError("few-shot refinement refines a skill (sac-gmm methods), not plain SAC")
         self.method, self.batches = method, ep_cfg.batches
-        self.episode_config = replace(ep_cfg, obs_noise_std=0.0, **(episode_overrides or {}))
+        self.episode_config = replace(evaluation_config(ep_cfg), **(episode_overrides or {}))
         self.env = make_method_env(task, method, model, self.episode_config,
                                    constraint_for(task, method))
         self.dims = (self.env.observation_space.shape[0], self.env.action_space.shape[0])

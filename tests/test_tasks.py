@@ -127,6 +127,35 @@ def test_drawer_ic_ranges(envs):
         assert float(obs["extra"]["drawer_qpos"][0, 0]) == pytest.approx(0.0, abs=1e-6)
 
 
+def test_training_ics_reach_past_the_drawer_ranges_and_evaluation_does_not(envs):
+    """`training_ics` widens the sampled ranges by the task's `training_margin`; without
+    it the same seeds give the same ICs as before (the held-out ICs do not move)."""
+    from actors.skill_episode import default_config, evaluation_config, task_reset_options
+
+    env, u = envs[DRAWER], envs[DRAWER].unwrapped
+    train = default_config(DRAWER, training=True)
+    assert train.training_ics and not evaluation_config(train).training_ics
+    assert task_reset_options(evaluation_config(train), None) is None
+    margin = np.asarray(u.training_margin)
+    low = np.array([u.cabinet_x_range[0], u.cabinet_y_range[0], u.cabinet_yaw_range[0]]) - margin
+    high = np.array([u.cabinet_x_range[1], u.cabinet_y_range[1], u.cabinet_yaw_range[1]]) + margin
+    outside = 0
+    for seed in range(40):
+        obs, _ = env.reset(seed=seed, options=task_reset_options(train, None))
+        x, y, _, yaw = obs["extra"]["cabinet_pose"][0].numpy().astype(float)
+        assert np.all(low - 1e-5 <= (x, y, yaw)) and np.all((x, y, yaw) <= high + 1e-5)
+        outside += not (u.cabinet_x_range[0] <= x <= u.cabinet_x_range[1]
+                        and u.cabinet_y_range[0] <= y <= u.cabinet_y_range[1])
+        nominal, _ = env.reset(seed=seed)
+        x0, y0 = nominal["extra"]["cabinet_pose"][0, :2].numpy().astype(float)
+        assert u.cabinet_x_range[0] <= x0 <= u.cabinet_x_range[1] and u.cabinet_y_range[0] <= y0 <= u.cabinet_y_range[1]
+    assert outside >= 8  # 1 - (0.08 * 0.20) / (0.13 * 0.25) = 51% of them, expected
+    # an IC given in full is used as it is
+    obs, _ = env.reset(seed=0, options=task_reset_options(train, {"initial_condition": {
+        "cabinet_xy": [0.54, 0.0], "cabinet_yaw": 0.0}}))
+    np.testing.assert_allclose(obs["extra"]["cabinet_pose"][0].numpy()[[0, 1, 3]], [0.54, 0.0, 0.0], atol=1e-5)
+
+
 # ----------------------------------------------------------------------------- observation noise
 def test_obs_noise_std(noisy_env):
     env = noisy_env

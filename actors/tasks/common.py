@@ -80,6 +80,9 @@ class CBLTaskEnv(BaseEnv):
     SUPPORTED_ROBOTS = ["ur5_pusher"]
     agent: UR5Pusher
     collision_impulse_threshold = 1e-3  # N·s; 0.1 N sustained over a 10 ms sub-step
+    # How far training's ICs reach past the task's ranges (skill_episode.EpisodeConfig's
+    # `training_ics`), per entry of the task's sampled IC; None: training uses the ranges.
+    training_margin = None
     # Render camera looking at the workspace from the front-left, above the table.
     render_eye = (0.75, 1.15, 0.85)
     render_target = (0.3, -0.05, 0.12)
@@ -137,9 +140,14 @@ class CBLTaskEnv(BaseEnv):
         self._obstacle_components = {b for o in bodies for b in o._bodies}
 
     # ----------------------------------------------------------------- episodes
-    def _uniform(self, env_idx, low, high) -> torch.Tensor:
-        """Seeded uniform samples (len(env_idx), len(low)) from ManiSkill's episode RNG."""
+    def _uniform(self, env_idx, low, high, options: dict | None = None) -> torch.Tensor:
+        """Seeded uniform samples (len(env_idx), len(low)) from ManiSkill's episode RNG;
+        with `options` asking for `training_ics`, over [low, high] widened by the task's
+        `training_margin` (the same length as low) at both ends."""
         low, high = np.asarray(low, float), np.asarray(high, float)
+        if self.training_margin is not None and (options or {}).get("training_ics"):
+            margin = np.asarray(self.training_margin, float)
+            low, high = low - margin, high + margin
         rng = self._batched_episode_rng[env_idx]
         return torch.as_tensor(rng.uniform(low=low, high=high, size=(len(low),)),
                                dtype=torch.float32, device=self.device)

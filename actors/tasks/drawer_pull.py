@@ -12,6 +12,8 @@ Initial condition (uniform, by seed; override with `reset(options={"initial_cond
 - `cabinet_xy`: front face at x in [0.50, 0.58], y in [-0.10, 0.10],
 - `cabinet_yaw`: in [-0.2, 0.2] rad about z,
 - `robot_qpos`: rest plus U(+-0.01) rad per joint.
+Training's ICs (`options["training_ics"]`) come from these ranges widened by
+`training_margin`: 2.5 cm in x and y, 0.02 rad in yaw.
 
 Success: drawer opened by at least OPEN_SUCCESS (0.15 m) with no robot contact with the
 cabinet body or the table (contact with the drawer and handle is the task). Target for
@@ -65,6 +67,11 @@ class DrawerPullEnv(CBLTaskEnv):
     cabinet_x_range = (0.50, 0.58)
     cabinet_y_range = (-0.10, 0.10)
     cabinet_yaw_range = (-0.2, 0.2)
+    # x, y (m), yaw (rad): the bridge's Table II twin puts the cabinet 1.8 cm off its sampled
+    # place in the base frame (object and base offsets), and perception adds a few mm and a
+    # fraction of a degree. Trained only on the ranges, the policies solved every IC inside
+    # them and 10 to 11 of 15 up to 1.5 cm outside (docs/results.md).
+    training_margin = (0.025, 0.025, 0.02)
 
     # ----------------------------------------------------------------- scene
     def _load_scene(self, options: dict):
@@ -110,7 +117,8 @@ class DrawerPullEnv(CBLTaskEnv):
             self._initialize_robot(env_idx, options)
             s = self._uniform(env_idx,
                               [self.cabinet_x_range[0], self.cabinet_y_range[0], self.cabinet_yaw_range[0]],
-                              [self.cabinet_x_range[1], self.cabinet_y_range[1], self.cabinet_yaw_range[1]])
+                              [self.cabinet_x_range[1], self.cabinet_y_range[1], self.cabinet_yaw_range[1]],
+                              options)
             xy = self._ic_value(ic, "cabinet_xy", s[:, :2])
             yaw = self._ic_value(ic, "cabinet_yaw", s[:, 2:3])[:, 0]
             b = len(env_idx)
