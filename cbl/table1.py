@@ -282,18 +282,23 @@ def table_markdown(res: dict) -> str:
              f"`{res['git_commit'] or 'unknown'}`.{_validation_commits(res)}", ""]
     cols = ["gmm", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap", "sac"]
     head = " | ".join(COLUMN_NAMES[c] for c in cols)
-    lines.append(f"| Task | training episodes per run | {head} | hand-written refinement (not learned) |")
-    lines.append("|---" * (len(cols) + 3) + "|")
+    lines.append(f"| Task | training episodes per run | {head} |")
+    lines.append("|---" * (len(cols) + 2) + "|")
     for t, row in res["tasks"].items():
         cells = []
         for c in cols:
             m = row["methods"][c]
             ours = _pct(m["mean"]) if c == "gmm" else f"{_pct(m['mean'])} ({_pct(m['min'])})"
             cells.append(f"{ours} / {_pct(PAPER[t].get(c))}")
-        lines.append(f"| {ROW_NAMES[t]} | {_budget(row)} | " + " | ".join(cells) + f" | {_pct(row['hand_written'])} |")
+        lines.append(f"| {ROW_NAMES[t]} | {_budget(row)} | " + " | ".join(cells) + " |")
+    tasks = list(res["tasks"])
     lines += ["", "Each cell: ours / the paper's. Plain SAC is not in the paper's table (it \"cannot "
-              "produce any meaningful trajectory\", section V-D). The hand-written refinement is a "
-              "reference, not a method: it shows what the delta-theta space holds.", "",
+              "produce any meaningful trajectory\", section V-D).", "",
+              "The reference row: the hand-written refinement is not learned; it shows what the "
+              "delta-theta space holds, on the same held-out ICs.", "",
+              "| Reference | " + " | ".join(ROW_NAMES[t] for t in tasks) + " |", "|---" * (len(tasks) + 1) + "|",
+              "| hand-written refinement (not learned) | "
+              + " | ".join(_pct(res["tasks"][t]["hand_written"]) for t in tasks) + " |", "",
               "The same runs' final weights (learning, not selection): mean (min) over seeds.", "",
               "| Task | " + " | ".join(COLUMN_NAMES[c] for c in LEARNING) + " |", "|---" * (len(LEARNING) + 1) + "|"]
     for t, row in res["tasks"].items():

@@ -54,7 +54,9 @@ def test_table1_quick_end_to_end_and_resumable(tmp_path):
         assert len(runs[0]["success_by_ic"]) == full["settings"]["eval_episodes"]
     assert 0.0 <= row["hand_written"] <= 1.0
     md = (out / "table1.md").read_text()
-    assert "SAC-GMM-HAP" in md and "plain SAC" in md and "not learned" in md
+    assert "SAC-GMM-HAP" in md and "plain SAC" in md
+    reference = [line for line in md.splitlines() if line.startswith("| hand-written refinement (not learned) |")]
+    assert len(reference) == 1 and f"{100 * row['hand_written']:.0f}%" in reference[0]  # the reference row
     assert "ended in a collision" in md
     assert f"{100 * PAPER[TASK]['sac-gmm-hap']:.0f}%" in md  # the paper's figure beside ours
     assert (out / "fig4.png").read_bytes()[:8] == PNG_SIGNATURE
