@@ -121,7 +121,7 @@ def test_cbl_eval_on_a_committed_policy_reproduces_its_table_row():
 
     results = Path(__file__).resolve().parent.parent / "results"
     table = json.loads((results / "table1.json").read_text())
-    # The drawer's SAC-GMM-HAP row: its seeds differ (not all 100%), and its policy is pi-hat.
+    # The drawer's SAC-GMM-HAP row: its policy is pi-hat, the one cbl refine and cbl bridge start from.
     task, method = "CBL-DrawerPull-v0", "sac-gmm-hap"
     row = table["tasks"][task]["methods"][method]
     record = next(r for r in row["runs"] if r["seed"] == row["policy_seed"])

@@ -246,3 +246,28 @@ def test_cbl_bridge_pulls_the_drawer_on_the_twin(tmp_path):
     assert ep["success"] and not ep["collision"] and ep["refusals"] == 0 and ep["watchdog_stops"] == 0, ep
     assert ep["perception_error"]["object"]["median_xy_mm"] < 15.0
     assert (tmp_path / "report.json").is_file() and (tmp_path / "run.jsonl").stat().st_size > 0
+
+
+@pytest.mark.experiment
+def test_the_drawer_pi_hat_holds_past_the_nominal_range():
+    """The twin puts the cabinet up to 1.8 cm off its sampled place, past the IC ranges: the
+    committed pi-hat, trained on ranges widened by `training_margin`, solves such ICs
+    zero-shot with the mirror's eased batches (the pi-hats trained on the ranges alone, at 600
+    and 1000 episodes, solve 6 and 7 of these 10)."""
+    from pathlib import Path
+
+    from actors.episode_rollout import run_episode
+    from bridge.few_shot import FewShotRefiner
+
+    task = "CBL-DrawerPull-v0"
+    policy = Path(__file__).resolve().parents[2] / "results" / "policies" / f"{task}-sac-gmm-hap.pt"
+    refiner = FewShotRefiner(task, policy, episode_overrides={"junction_steps": 15})
+    try:
+        sac, rng = refiner._starting_agent(), np.random.default_rng(7)
+        ics = [{"cabinet_xy": [rng.uniform(0.485, 0.50), rng.uniform(-0.1, 0.1)],
+                "cabinet_yaw": rng.uniform(-0.2, 0.2), "drawer_qpos": 0.0} for _ in range(10)]
+        solved = sum(run_episode(refiner.env, 0, lambda o: sac.act(o, True),
+                                 options={"initial_condition": ic})["success"] for ic in ics)
+    finally:
+        refiner.close()
+    assert solved >= 9, solved
