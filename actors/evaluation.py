@@ -7,7 +7,6 @@ is used where it has one, else its final actor.
 """
 from __future__ import annotations
 
-
 import numpy as np
 
 from cbl_core.errors import CBLError

@@ -129,7 +129,7 @@ def test_drawer_ic_ranges(envs):
 
 def test_training_ics_reach_past_the_drawer_ranges_and_evaluation_does_not(envs):
     """`training_ics` widens the sampled ranges by the task's `training_margin`; without
-    it the same seeds give the same ICs as before (the held-out ICs do not move)."""
+    it the same seeds stay in the nominal ranges (where the held-out ICs come from)."""
     from actors.skill_episode import default_config, evaluation_config, task_reset_options
 
     env, u = envs[DRAWER], envs[DRAWER].unwrapped

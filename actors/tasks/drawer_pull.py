@@ -70,7 +70,7 @@ class DrawerPullEnv(CBLTaskEnv):
     # x, y (m), yaw (rad): the bridge's Table II twin puts the cabinet 1.8 cm off its sampled
     # place in the base frame (object and base offsets), and perception adds a few mm and a
     # fraction of a degree. Trained only on the ranges, the policies solved every IC inside
-    # them and 10 to 11 of 15 up to 1.5 cm outside (docs/results.md).
+    # them and 10 to 15 of 15 up to 1.5 cm past an edge (docs/results.md).
     training_margin = (0.025, 0.025, 0.02)
 
     # ----------------------------------------------------------------- scene
