@@ -211,7 +211,7 @@ class RejectCounter:
     """Counts rejected messages by (sender, kind, reason); logs once per (sender, kind).
     `max_bytes`: the largest message this receiver decodes (None: MAX_MESSAGE_BYTES)."""
 
-    def __init__(self, logger: logging.Logger = log, max_bytes: int | None = MAX_MESSAGE_BYTES):
+    def __init__(self, logger: logging.Logger = log, max_bytes: int | None = None):
         max_bytes = MAX_MESSAGE_BYTES if max_bytes is None else max_bytes
         if max_bytes < 1024:
             raise ValueError(f"the message size limit must be at least 1024 bytes, got {max_bytes}")
