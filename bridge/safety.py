@@ -131,8 +131,13 @@ class SafetyMonitor:
                 if self._hold is None and self._paused is None:
                     self._hold = f"missed servo deadline ({misses} so far)"
                     self._stop("stop", self._hold)
-            if getattr(b, "emergency_stopped", lambda: False)():
-                fatal = "emergency stop"
+            held = b.hold_reason()
+            if held is not None and self._paused is None and fatal is None:
+                # The robot says hold (a paused program, a safeguard stop, stale output, a
+                # refused servoL): refuse everything until it clears and the markers are fresh.
+                self._paused = f"robot: {held}"
+                self._stop("robot_hold", self._paused)
+            fatal = b.fatal_reason() or fatal
             if getattr(b, "error", None) is not None:
                 fatal = f"servo loop failed: {b.error}"
         if fatal:
@@ -163,7 +168,7 @@ class SafetyMonitor:
                 self._oldest_marker, oldest = max(items, key=lambda kv: float(kv[1]))
                 self._marker_time = now - float(oldest)
                 cleared = False
-                if self._paused and not self.backend.protective_stopped():
+                if self._paused and self.backend.hold_reason() is None:
                     self._paused, cleared = None, True
                 if self._hold and not self._paused:
                     self._hold, cleared = None, True
@@ -172,7 +177,7 @@ class SafetyMonitor:
                     if self.backend.resume():
                         self.log.write("resume", reason="fresh markers")
                     else:
-                        self._paused = "protective stop"
+                        self._paused = f"robot: {self.backend.hold_reason() or 'cannot resume'}"
 
     def tick(self, now: float) -> None:
         """The watchdog's check, every control period: markers older than the limit stop the
@@ -217,14 +222,16 @@ class SafetyMonitor:
     # ------------------------------------------------------------------ the checks
     def _violation(self, P: np.ndarray, dt: float):
         """(allowed, reason, velocities, IK solutions) of poses P (N, 6) from here on: the
-        last command while in flight (under two steps old) or else the robot's TCP pose and
-        joints, at rest. The servo loop and the controller's lookahead lag behind the
-        commands, so measuring from the TCP mid-motion would refuse any move at full speed."""
+        last command while in flight (under two steps old) or else the robot's commanded
+        pose and its joints, at rest. The servo loop and the controller's lookahead lag
+        behind the commands, so the actual TCP is never the reference: measured from it,
+        the lag would read as a jump."""
         L, last = self.limits, self._last
         if last is not None and self.clock() - last[3] <= 2 * dt:
             ref, ref_v, q_ref = last[:3]
         else:
-            ref, ref_v, q_ref = self.backend.tcp_pose(), None, self.backend.joint_positions()
+            # At rest: from where the robot is commanded to be, which the actual pose trails.
+            ref, ref_v, q_ref = self.backend.commanded_pose(), None, self.backend.joint_positions()
         if ref_v is not None and float(np.linalg.norm(ref_v)) <= REST_SPEED:
             ref_v = None  # commanded to creep: still at rest, as check_batch saw it
         with np.errstate(all="ignore"):

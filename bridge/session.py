@@ -14,6 +14,10 @@ An episode:
    by the safety monitor and executed pose by pose, a picture every `picture_every`
    control periods, the watchdog ticking every period.
 Every picture that shows the tool marker is checked against the joints (`_hand_eye`).
+Time: every skill step is one skill period (`SKILL_PERIOD`, the tasks' 20 Hz). On the twin
+a step is itself one period of the twin's physics (lock step: reproducible and as fast as
+the physics); on a robot in wall-clock time the same loop waits for each step's deadline
+(`Pacer`), so the executed timing follows the mirror's; `timing_ratio` reports it.
 A refused pose ends the episode as the constraint's violation does in simulation; a hold
 (stale markers, a protective stop) waits up to `hold_periods` for the markers to be fresh
 and the robot free again, then ends the episode. The refinement runs on the bridge's own
@@ -26,6 +30,7 @@ import time
 
 import numpy as np
 
+from actors.pose_controller import CONTROL_FREQ
 from cbl_core import ur5_kinematics as kin
 from cbl_core.refinement import ThetaRefinement
 
@@ -41,6 +46,8 @@ HAND_EYE_PICTURES = 3
 # s: how far behind a moving tool the filtered marker track may be: the filter's time
 # constant (bridge.perception, 0.05 s) and up to one control period of latency (0.05 s).
 HAND_EYE_LAG = 0.1
+# s: one skill step, the skill model's control period (what the mirror simulates).
+SKILL_PERIOD = 1.0 / CONTROL_FREQ
 
 
 @dataclasses.dataclass
@@ -55,11 +62,39 @@ def _median(values) -> float | None:
     return None if not values else round(float(np.median(values)), 2)
 
 
+class Pacer:
+    """Deadlines one `period` apart on the monotonic clock. `wait()` sleeps until the next;
+    a step that ran past it is counted as an overrun and the deadlines start again from
+    now, so a late step is never followed by a burst of early ones."""
+
+    def __init__(self, period: float, clock=time.monotonic, sleep=time.sleep):
+        self.period, self.clock, self.sleep = float(period), clock, sleep
+        self.overruns = 0
+        self._next = None
+
+    def wait(self) -> None:
+        now = self.clock()
+        self._next = now + self.period if self._next is None else self._next + self.period
+        if self._next < now:
+            self.overruns += 1
+            self._next = now
+        else:
+            self.sleep(self._next - now)
+
+    def restart(self) -> None:
+        self._next = None
+
+
 class BridgeSession:
-    def __init__(self, robot, camera, perception, mirror, monitor, world=None, config=BridgeConfig()):
+    """`world`: the twin's scene (lock step, ground truth); `scene`: on a robot in wall-clock
+    time, who puts the scene back between episodes and, where it can, says how an episode
+    ended (bridge.scene_operator: a person at the cell, or `cbl ursim`'s scene)."""
+
+    def __init__(self, robot, camera, perception, mirror, monitor, world=None, config=BridgeConfig(), scene=None):
         self.robot, self.camera, self.perception, self.mirror = robot, camera, perception, mirror
-        self.monitor, self.world, self.config = monitor, world, config
-        self.period = robot.period
+        self.monitor, self.world, self.config, self.scene = monitor, world, config, scene
+        self.period = SKILL_PERIOD
+        self.pacer = None if robot.lock_step else Pacer(self.period)
         self.max_age = monitor.limits.marker_max_age
         self._reset_hand_eye()
 
@@ -71,10 +106,25 @@ class BridgeSession:
         return self.monitor.clock()
 
     def _wait_one_period(self) -> None:
-        if self.world is not None:
+        """One skill period passes with the robot holding still."""
+        if self.robot.lock_step:
             self.robot.hold()
         else:
-            time.sleep(self.period)
+            self.pacer.wait()
+
+    def _outcome(self) -> tuple:
+        """(success, collision) now, where the scene can say; else (None, None)."""
+        if self.world is not None:
+            return bool(self.world.success), bool(self.world.collision)
+        if self.scene is not None:
+            status = self.scene.status()
+            if status:
+                return status.get("success"), status.get("collision")
+        return None, None
+
+    def _ended(self) -> bool:
+        success, collision = self._outcome()
+        return bool(success) or bool(collision)
 
     def _picture(self, errors: dict) -> None:
         image, stamp = self.camera.read()
@@ -138,12 +188,14 @@ class BridgeSession:
         for _ in range(self.config.hold_periods + 1):
             self.monitor.tick(self._now())
             if self.monitor.command(pose, self.period):
+                if not self.robot.lock_step:
+                    self.pacer.wait()  # the waypoint is the robot's target one period from now
                 return None
             held = self.monitor.holding
             if held is None:
                 return "refused"
             stats["held_periods"] += 1
-            if self.world is not None and self.world.collision:
+            if self._outcome()[1]:
                 return "protective stop"
             self._wait_one_period()
             self._picture(errors)
@@ -198,13 +250,19 @@ class BridgeSession:
     # ------------------------------------------------------------------ one episode
     def episode(self, ic_seed: int | None = None) -> dict:
         t_start, cfg, log = time.perf_counter(), self.config, self.monitor.log
-        before = {k: log.counts.get(k, 0) for k in ("refused", "stop", "protective_stop")}
+        before = {k: log.counts.get(k, 0) for k in ("refused", "stop", "protective_stop", "robot_hold")}
+        servo_false_before = self.robot.servo_false
         if self.world is not None:
             self.world.reset(ic_seed)
-            self.robot.sync()
+        elif self.scene is not None:
+            self.scene.reset(ic_seed)
+        self.robot.sync()
+        self.robot.max_step_mm = 0.0
+        if self.pacer is not None:
+            self.pacer.restart()
         self.perception.filter = MarkerFilter(self.perception.filter.time_constant)
         self._reset_hand_eye()
-        errors, stats = {}, {"held_periods": 0, "steps": 0}
+        errors, stats = {}, {"held_periods": 0, "steps": 0, "executed_s": 0.0, "mirror_s": 0.0}
         for _ in range(cfg.settle_pictures):
             self._wait_one_period()
             self._picture(errors)
@@ -223,7 +281,7 @@ class BridgeSession:
             refine_s = time.perf_counter() - t
             # The robot held still while the bridge refined: on the twin that time passes now
             # (on hardware it has passed); then it starts from rest.
-            self._hold_for(refine_s if self.world is not None else 0.0, errors)
+            self._hold_for(refine_s if self.robot.lock_step else 0.0, errors)
             theta = ThetaRefinement(env.model, env.config.delta)
             theta.reset()
             for b in range(env.config.batches):
@@ -238,29 +296,40 @@ class BridgeSession:
                 poses = self._within_speed(env.junction_poses(b, theta.theta, before_theta))
                 allowed, reason = self.monitor.check_batch(poses, self.period)
                 batches += 1
+                t_batch, executed = self._now(), 0
                 for pose in poses[:allowed]:
                     why = self._command(pose, errors, stats)
                     if why is not None:
                         end = why
                         break
                     stats["steps"] += 1
+                    executed += 1
                     if stats["steps"] % cfg.picture_every == 0:
                         self._picture(errors)
-                    if self.world is not None and (self.world.success or self.world.collision):
+                    if self._ended():
                         break
-                if self.world is not None and (self.world.success or self.world.collision):
+                if executed:  # the batch's time against the mirror's for the same steps
+                    stats["executed_s"] += self._now() - t_batch
+                    stats["mirror_s"] += executed * self.period
+                if self._ended():
                     break
                 if end is None and allowed < len(poses):
                     end = f"refused: {reason}"
                 if end is not None:
                     break
         counts = {k: log.counts.get(k, 0) - v for k, v in before.items()}
+        success, collision = self._outcome()
         return {
             "ic_seed": ic_seed,
-            "success": bool(self.world.success) if self.world is not None else None,
-            "collision": bool(self.world.collision) if self.world is not None else None,
+            "success": None if success is None else bool(success),
+            "collision": None if collision is None else bool(collision),
             "refusals": counts["refused"], "watchdog_stops": counts["stop"],
-            "protective_stops": counts["protective_stop"], "ended_by": end, "batches": batches,
+            "protective_stops": counts["protective_stop"], "robot_holds": counts["robot_hold"],
+            "servo_false": self.robot.servo_false - servo_false_before,
+            "max_step_mm": round(float(self.robot.max_step_mm), 3),
+            "executed_s": round(stats["executed_s"], 3), "mirror_s": round(stats["mirror_s"], 3),
+            "timing_ratio": round(stats["executed_s"] / stats["mirror_s"], 4) if stats["mirror_s"] else None,
+            "ended_by": end, "batches": batches,
             "steps": stats["steps"], "held_periods": stats["held_periods"],
             "refinement": None if refine is None else {
                 "episodes": len(refine["success_by_episode"]), "zero_shot": refine["zero_shot"],

@@ -30,6 +30,17 @@ from .perception import MARKER_IDS
 from .robot import RobotBackend, _as_pose
 from .scenes import scene_for
 RESET_SECONDS = 30.0  # s of twin time to put the scene back between episodes, as a person would
+MIN_SIM_FREQ = 500  # Hz: the physics rate of a twin run at its own control rate (UR servo rates divide it)
+
+
+def sim_freq_for(control_freq) -> int:
+    """The physics rate (Hz) of a twin stepped `control_freq` times a second: the smallest
+    multiple of it of at least MIN_SIM_FREQ (ManiSkill needs sim_freq % control_freq == 0)."""
+    f = float(control_freq)
+    if not (np.isfinite(f) and f > 0 and f == int(f)):
+        raise CBLError(f"twin control_freq must be a whole number of Hz > 0, got {control_freq!r}")
+    f = int(f)
+    return f * max(1, -(-MIN_SIM_FREQ // f))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,12 +88,18 @@ class TwinWorld:
     the bridge's report compares perception with."""
 
     def __init__(self, task: str, discrepancy: TwinDiscrepancy = TwinDiscrepancy(), seed: int = 0,
-                 dictionary: str = "DICT_4X4_50"):
+                 dictionary: str = "DICT_4X4_50", control_freq: int | None = None):
         from actors.envs import make_env
 
         self.layout = scene_for(task)
         self.task, self.discrepancy, self.seed, self.dictionary = task, discrepancy, seed, dictionary
-        self.env = make_env(task, control_mode="pd_joint_pos", obs_mode="none")
+        # `control_freq` (Hz): one `step` per period of that rate instead of the task's 20 Hz
+        # (the UR emulator steps the twin once per servo period: 125 or 500 Hz). The physics
+        # then runs at `sim_freq_for(control_freq)`, a whole number of sub-steps per period.
+        kwargs = {}
+        if control_freq is not None:
+            kwargs["sim_config"] = dict(sim_freq=sim_freq_for(control_freq), control_freq=int(control_freq))
+        self.env = make_env(task, control_mode="pd_joint_pos", obs_mode="none", **kwargs)
         self.u = self.env.unwrapped
         self.mounts = self.layout.mounts
         self.time = 0.0
@@ -154,6 +171,8 @@ class TwinWorld:
         return spec
 
     def camera(self, **kwargs):
+        """The twin's camera, made on the first call: `kwargs` go to TwinCamera (e.g.
+        `clock=time.monotonic` for stamps in wall-clock time instead of the twin's clock)."""
         from .twin_camera import TwinCamera
 
         if self._camera is None:
@@ -162,7 +181,7 @@ class TwinWorld:
             self._camera = TwinCamera(self.u.scene.sub_scenes[0], mounts, self.layout.camera_eye,
                                       self.layout.camera_target, self.dictionary,
                                       marker_noise=self.discrepancy.marker_noise,
-                                      clock=lambda: self.time, seed=self.seed, **kwargs)
+                                      **{"clock": lambda: self.time, "seed": self.seed, **kwargs})
         return self._camera
 
     def close(self) -> None:
@@ -172,9 +191,13 @@ class TwinWorld:
 class TwinRobot(RobotBackend):
     """The UR5 of the twin, behind the bridge's robot interface (see the module docstring)."""
 
+    lock_step = True
+
     def __init__(self, world: TwinWorld):
         self.world = world
         self.period = world.period
+        self.controller = {"model": "twin", "version": None, "frequency": 1.0 / world.period}
+        self.max_step_mm = 0.0
         self._held, self._open = False, False
         self._queue = collections.deque()
         self._q_target = None
@@ -206,6 +229,10 @@ class TwinRobot(RobotBackend):
     def protective_stopped(self) -> bool:
         return self._stopped_in_contact
 
+    def commanded_pose(self) -> np.ndarray:
+        self._check_open()
+        return kin.fk(self._q_target)
+
     def servo_to(self, pose) -> bool:
         self._check_open()
         if self._held or self._stopped_in_contact:
@@ -213,6 +240,8 @@ class TwinRobot(RobotBackend):
         q, ok = kin.nearest_ik(_as_pose(pose), self._q_target)
         if not bool(ok):
             raise CBLError("no IK solution for the pose")
+        step = np.linalg.norm(kin.fk(q)[:3] - kin.fk(self._q_target)[:3])
+        self.max_step_mm = max(self.max_step_mm, 1000.0 * float(step))
         self._q_target = np.asarray(q, float)
         self._queue.append(self._q_target.copy())
         # the target sent `latency_steps` periods ago runs; until there is one, the last
