@@ -9,7 +9,7 @@ DEMOS   ?= demos
 NUM     ?= 30
 TRAIN_SECONDS ?= 240
 
-.PHONY: setup demo test test-fast test-experiments test-chaos bench roadmaps clean
+.PHONY: setup demo test test-fast test-experiments test-chaos test-robot bench roadmaps clean
 
 setup: $(STAMP)
 
@@ -34,7 +34,7 @@ demo: setup
 
 # Everything but the paper's experiments end to end (under 10 minutes on 2 cores).
 test: setup
-	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not experiment and not chaos" --durations=20
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not experiment and not chaos and not robot" --durations=20
 
 # `cbl experiment table1 --quick` and the exploration sweep at tiny budgets (about 4
 # minutes): every method through the distributed system; CI runs them after make test.
@@ -46,10 +46,15 @@ test-experiments: setup
 test-chaos: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m chaos
 
+# The robot path through the genuine ur-rtde client against `cbl ursim` at length: pauses,
+# stops, the watchdog, SIGKILL and SIGTERM of the bridge, frozen output (a few minutes).
+test-robot: setup
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m robot
+
 # The quick loop while editing (under a minute): SAC, replay, checkpoints, wire protocol,
 # the learner over Zenoh, UR5 kinematics and collision model; no simulator, no training.
 test-fast: setup
-	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not slow"
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not slow and not robot"
 
 bench: setup
 	$(PY) -m pip install -q -e ".[bench]"  # stable-baselines3, the learner's reference in bench pipeline

@@ -93,6 +93,10 @@ class RobotBackend(abc.ABC):
         """Why the robot itself says hold now (a stop, a paused program, a refusal), else None."""
         return "protective stop" if self.protective_stopped() else None
 
+    def resumable(self) -> bool:
+        """Whether `resume()` can clear the hold itself (e.g. by starting the robot's program again)."""
+        return False
+
     def fatal_reason(self):
         """Why the robot can no longer be driven (an emergency stop, a fault), else None."""
         return "emergency stop" if self.emergency_stopped() else None

@@ -82,7 +82,7 @@ class RTDEBackend(RobotBackend):
     `dashboard_client.DashboardClient`. `clock` times the loop's bookkeeping."""
 
     def __init__(self, host, frequency=125.0, speed=0.25, acceleration=0.5, lookahead=0.1, gain=300,
-                 waypoint_period=0.05, watchdog_frequency=WATCHDOG_FREQUENCY, control_factory=None,
+                 waypoint_period=0.05, watchdog_frequency=None, control_factory=None,
                  receive_factory=None, dashboard_factory=None, angular_speed=ANGULAR_SPEED):
         if not isinstance(host, str) or not host.strip():
             raise CBLError(f"RTDE host must be a robot's address, got {host!r}")
@@ -97,8 +97,10 @@ class RTDEBackend(RobotBackend):
                                        lo_open=True)
         self.period = 1.0 / self.frequency
         self.waypoint_period = _in_range("waypoint_period", waypoint_period, 0.0, 1.0, "s", lo_open=True)
-        self.watchdog_frequency = _in_range("watchdog_frequency", watchdog_frequency, 0.0, self.frequency,
-                                            "Hz", lo_open=True)
+        # The loop kicks once a cycle: the watchdog must allow a few missed cycles.
+        most = self.frequency / 4.0
+        self.watchdog_frequency = _in_range("watchdog_frequency", min(WATCHDOG_FREQUENCY, most) if watchdog_frequency
+                                            is None else watchdog_frequency, 0.0, most, "Hz", lo_open=True)
         self._factories = (control_factory, receive_factory, dashboard_factory)
         self._lock = threading.RLock()       # every control call and the loop's state
         self._control = self._receive = None
@@ -109,6 +111,11 @@ class RTDEBackend(RobotBackend):
         self._segment = None                 # (from pose, to pose, t from, t to): the waypoint in flight
         self._commanded = None               # the pose of the last servoL (or the actual, after a resync)
         self._hold_reason = None             # the controller's reason to hold, this cycle
+        self._hold_code = None
+        # The program stopped for a reason this backend saw (a protective stop, its own stall
+        # or stale output, which the watchdog ends): resume() may upload it again. A stop it
+        # cannot explain (the pendant's Stop) ends the run.
+        self._expect_restart = False
         self._refused = None                 # servoL returned False: why, until resume()
         self._fatal_reason = None
         self._pstop = self._estop = False
@@ -256,6 +263,11 @@ class RTDEBackend(RobotBackend):
     def fatal_reason(self):
         return self._fatal_reason
 
+    def resumable(self) -> bool:
+        """Held only by a program that stopped for a reason this backend saw: resume() uploads it again."""
+        with self._lock:
+            return self._refused is None and self._hold_code == "not_playing" and self._expect_restart
+
     @property
     def held(self) -> bool:
         return self._held
@@ -301,7 +313,7 @@ class RTDEBackend(RobotBackend):
             self._check_open()
             state = self._read_state(time.monotonic())
             verdict = assess(state, self.period)
-            if verdict.code == "not_playing" and state.runtime_state == RUNTIME_STOPPED:
+            if verdict.code == "not_playing" and state.runtime_state == RUNTIME_STOPPED and self._expect_restart:
                 # ur-rtde's control script ended (a protective stop, the watchdog, stopScript):
                 # send it again, then judge the controller afresh. A paused program is the
                 # operator's to play again: the bridge never presses play.
@@ -312,6 +324,7 @@ class RTDEBackend(RobotBackend):
                 return False
             self._commanded = _as_pose(self._receive.getActualTCPPose())
             self._held, self._segment, self._refused, self._hold_reason = False, None, None, None
+            self._hold_code, self._expect_restart = None, False
             return True
 
     # ------------------------------------------------------------------ the servo loop
@@ -359,14 +372,22 @@ class RTDEBackend(RobotBackend):
         events, verdict = [], assess(state, self.period)
         if state.protective_stop and not self._pstop:
             self.protective_stops += 1
+            self._expect_restart = True  # a protective stop ends the program
             events.append(("protective_stop", {"safety_bits": state.safety_bits}))
         if state.emergency_stop and not self._estop:
             events.append(("emergency_stop", {"safety_bits": state.safety_bits}))
         self._pstop, self._estop = state.protective_stop, state.emergency_stop
+        if verdict.code == "stale":
+            self._expect_restart = True  # no kicks while stale: the watchdog may end the program
+        if (verdict.code == "not_playing" and state.runtime_state == RUNTIME_STOPPED and not self._expect_restart
+                and self._fatal_reason is None):
+            self._fatal_reason = ("the control script was stopped from outside the bridge (the pendant's Stop, "
+                                  "or another program)")
         if verdict.kind == "abort":
             self._fatal_reason = verdict.reason
         was = self._hold_reason
         self._hold_reason = None if verdict.kind == "move" else verdict.reason
+        self._hold_code = verdict.code
         if self._hold_reason is not None and was is None:
             stale = verdict.code == "stale"
             self.stale_stops += int(stale)
@@ -378,12 +399,15 @@ class RTDEBackend(RobotBackend):
 
     def _run(self) -> None:
         control = self._control
-        last_servo = None
+        last_servo = last_cycle = None
         try:
             while not self._closing.is_set():
                 t_start = control.initPeriod()
                 now = time.monotonic()
                 events = []
+                if last_cycle is not None and now - last_cycle > 0.5 / self.watchdog_frequency:
+                    self._expect_restart = True  # this loop stalled: the watchdog may have ended the program
+                last_cycle = now
                 if last_servo is not None and now - last_servo > MISSED_DEADLINE_PERIODS * self.period:
                     self.missed_deadlines += 1
                     events.append(("missed_deadline", {"late_s": now - last_servo - self.period,

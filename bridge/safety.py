@@ -168,7 +168,7 @@ class SafetyMonitor:
                 self._oldest_marker, oldest = max(items, key=lambda kv: float(kv[1]))
                 self._marker_time = now - float(oldest)
                 cleared = False
-                if self._paused and self.backend.hold_reason() is None:
+                if self._paused and (self.backend.hold_reason() is None or self.backend.resumable()):
                     self._paused, cleared = None, True
                 if self._hold and not self._paused:
                     self._hold, cleared = None, True

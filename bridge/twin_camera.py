@@ -1,6 +1,7 @@
-"""Cameras for the bridge: the twin's, which renders ArUco markers on the twin's bodies
-through a SAPIEN camera, and a real one through OpenCV. Both give (BGR image, stamp) from
-`read()` and their intrinsics as `K` and `dist`, so perception cannot tell them apart.
+"""The twin's camera, which renders ArUco markers on the twin's bodies through a SAPIEN
+camera. Like the real cameras (bridge.camera: OpenCVCamera, StreamCamera) it gives
+(BGR image, stamp) from `read()` and its intrinsics as `K` and `dist`, so perception
+cannot tell them apart.
 
 The twin's markers are textured quads (the marker image of the run's dictionary inside a
 white quiet zone) that follow the body they are mounted on: before every picture each
@@ -13,8 +14,6 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import sapien
-
-from cbl_core.errors import CBLError
 
 from .aruco import get_dictionary
 
@@ -64,8 +63,12 @@ class TwinCamera:
 
     def __init__(self, scene: sapien.Scene, mounts: dict, eye, target, dictionary: str = "DICT_4X4_50",
                  size=IMAGE_SIZE, focal=FOCAL_PX,
-                 marker_noise: float = 0.0, clock=None, seed: int = 0):
+                 marker_noise: float = 0.0, clock=None, seed: int = 0, fast_noise: bool = False):
         self.scene, self.size, self.marker_noise, self.clock = scene, tuple(size), float(marker_noise), clock
+        # fast_noise: the same noise drawn in float32, about 40 ms a 1280x720 picture instead
+        # of 100 (for the UR emulator's camera, which runs in wall-clock time); other values
+        # of the seeded noise than the default's, so lock-step twin runs keep the default.
+        self.fast_noise = bool(fast_noise)
         self._rng = np.random.default_rng(seed)
         w, h = self.size
         self.K = np.array([[focal, 0.0, w / 2.0], [0.0, focal, h / 2.0], [0.0, 0.0, 1.0]])
@@ -97,36 +100,37 @@ class TwinCamera:
         """The marker's true pose in the camera frame (4x4), as perception should find it."""
         return self.T_cam_world() @ self.T_world_marker(marker_id)
 
-    def read(self):
-        """(BGR uint8 image, stamp): the picture of the scene as it is now."""
+    def update(self) -> None:
+        """Put the scene as it is now into the picture to come: the marker quads onto their
+        bodies and the bodies' poses into the renderer. This reads the physics; `develop`
+        does not, so a caller that steps the physics in another thread holds its lock over
+        this call only (cbl.ursim.twin_plant)."""
         for marker_id, (entity, _, _) in self._quads.items():
             entity.set_pose(sapien.Pose(self.T_world_marker(marker_id)))
         self.scene.update_render()
+
+    def develop(self) -> np.ndarray:
+        """The BGR uint8 picture of the scene as of the last `update`."""
         self._camera.take_picture()
         rgba = self._camera.get_picture("Color")
         rgb = rgba[..., :3] if rgba.dtype == np.uint8 else (np.clip(rgba[..., :3], 0, 1) * 255).astype(np.uint8)
         image = np.ascontiguousarray(rgb[..., ::-1])
-        if self.marker_noise > 0:
+        if self.marker_noise > 0 and self.fast_noise:
+            noise = self._rng.standard_normal(image.shape, dtype=np.float32)
+            noise *= self.marker_noise
+            noise += image
+            image = np.clip(noise, 0, 255, out=noise).astype(np.uint8)
+        elif self.marker_noise > 0:
             noise = self._rng.normal(0.0, self.marker_noise, image.shape)
             image = np.clip(image.astype(float) + noise, 0, 255).astype(np.uint8)
+        return image
+
+    def read(self):
+        """(BGR uint8 image, stamp): the picture of the scene as it is now."""
+        self.update()
+        image = self.develop()
         return image, (self.clock() if self.clock is not None else 0.0)
 
 
-class OpenCVCamera:
-    """A real camera through OpenCV's VideoCapture; intrinsics from K.yaml (bridge.aruco_files)."""
-
-    def __init__(self, index: int, K, dist, clock):
-        self.K, self.dist, self.clock = np.asarray(K, float), np.asarray(dist, float), clock
-        self._cap = cv2.VideoCapture(int(index))
-        if not self._cap.isOpened():
-            raise CBLError(f"camera {index} cannot be opened")
-
-    def read(self):
-        stamp = self.clock()
-        ok, image = self._cap.read()
-        if not ok or image is None:
-            return None, stamp
-        return image, stamp
-
-    def close(self) -> None:
-        self._cap.release()
+# The real camera lives in bridge.camera now; imported here for the callers of old.
+from .camera import OpenCVCamera  # noqa: E402,F401

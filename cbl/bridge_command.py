@@ -30,8 +30,9 @@ def add_bridge_parser(sub, t) -> None:
         "error against the twin's ground truth, refinement time per batch.")
     br.add_argument("--task", type=t._task, required=True, help="CBL-DrawerPull-v0 | CBL-CubePushSimple-v0 | CBL-CubePushDifficult-v0 (their marker "
                     "layouts: docs/robot.md)")
-    br.add_argument("--robot", required=True, help="ur-rtde://HOST (the UR5) or twin")
-    br.add_argument("--camera", required=True, help="a camera index for OpenCV, or twin")
+    br.add_argument("--robot", required=True, help="ur-rtde://HOST (a UR5, or `cbl ursim` on HOST) or twin")
+    br.add_argument("--camera", required=True, help="a camera index for OpenCV; twin; or ursim (the camera of `cbl ursim` "
+                    "on the --robot host, which also puts its scene back between episodes and says how each ended)")
     br.add_argument("--intrinsics", default=None, help="K.yaml (default with --camera twin: the twin's own)")
     br.add_argument("--markers", default=None, help="M.yaml (default with --camera twin: the twin's own)")
     src = br.add_mutually_exclusive_group()
@@ -73,10 +74,12 @@ def _totals(episodes: list) -> dict:
     n = len(episodes)
 
     def rate(key):
-        return sum(bool(e[key]) for e in episodes) / n if n else 0.0
+        known = [e[key] for e in episodes if e.get(key) is not None]
+        return sum(map(bool, known)) / len(known) if known else (None if n else 0.0)
 
     per_batch = [e["refinement_seconds_per_batch"] for e in episodes if e["refinement_seconds_per_batch"] is not None]
     roles = sorted({r for e in episodes for r in e["perception_error"]})
+    mirror_s = sum(e["mirror_s"] for e in episodes)
     import numpy as np
 
     def med(role, key):
@@ -88,6 +91,10 @@ def _totals(episodes: list) -> dict:
             "refusals": sum(e["refusals"] for e in episodes),
             "watchdog_stops": sum(e["watchdog_stops"] for e in episodes),
             "protective_stops": sum(e["protective_stops"] for e in episodes),
+            "robot_holds": sum(e.get("robot_holds", 0) for e in episodes),
+            "max_step_mm": max((e["max_step_mm"] for e in episodes), default=0.0),
+            "timing_ratio": (round(sum(e["executed_s"] for e in episodes) / mirror_s, 4) if mirror_s else None),
+            "servo_false": sum(e["servo_false"] for e in episodes),
             "perception_error": {r: {k: med(r, k) for k in ("median_mm", "median_xy_mm", "median_deg")} for r in roles},
             "refinement_seconds_per_batch": round(float(np.mean(per_batch)), 2) if per_batch else None}
 
@@ -119,6 +126,8 @@ def run_bridge(task: str, robot: str, camera: str, method: str = "sac-gmm-hap", 
     twin_robot, twin_camera = robot == "twin", camera == "twin"
     if twin_robot != twin_camera:
         raise CBLError("--robot twin and --camera twin go together: the twin's camera sees the twin's scene")
+    if camera == "ursim" and not robot.startswith("ur-rtde://"):
+        raise CBLError("--camera ursim goes with --robot ur-rtde://HOST, the host where `cbl ursim` runs")
     if connect and method == "gmm":
         raise CBLError("--connect gives a policy to refine; the gmm method has none")
     policy = _policy_file(task, method, checkpoint, connect)
@@ -131,7 +140,7 @@ def run_bridge(task: str, robot: str, camera: str, method: str = "sac-gmm-hap", 
     try:
         if not twin_robot:
             return _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes, intrinsics,
-                                 markers, run_dir, link)
+                                 markers, run_dir, link, seed=seed)
         return _run_twin(task, method, policy, episodes, refine_episodes, discrepancy, seed, intrinsics, markers,
                          run_dir, progress, link)
     finally:
@@ -170,6 +179,7 @@ def _run_twin(task, method, policy, episodes, refine_episodes, discrepancy, seed
     mirror = SimMirror(task, policy, method, FewShotConfig(), link=link)
     results = []
     with TwinRobot(world) as bot:
+        controller = dict(bot.controller)
         monitor = SafetyMonitor(SafetyLimits(), bot, run_dir / "run.jsonl", clock=lambda: world.time)
         session = BridgeSession(bot, cam, perception, mirror, monitor, world=world,
                                 config=BridgeConfig(refine_episodes=refine_episodes))
@@ -181,55 +191,88 @@ def _run_twin(task, method, policy, episodes, refine_episodes, discrepancy, seed
             mirror.close()
             world.close()
     return _write_report(run_dir, results, task=task, method=method, robot="twin", camera="twin", policy=policy,
-                         refine_episodes=refine_episodes, discrepancy=world.discrepancy.to_dict(),
+                         refine_episodes=refine_episodes, controller=controller, discrepancy=world.discrepancy.to_dict(),
                          ic_seeds=[r["ic_seed"] for r in results], **_source(policy, link))
 
 
 def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes, intrinsics, markers,
                   run_dir, link=None) -> dict:
-    """The UR5 over ur-rtde and a real camera; the operator puts the scene back between
-    episodes (Enter). Success is not known to the bridge here (None): the report says what
-    it executed, refused and perceived."""
+    """A UR5 over ur-rtde (or `cbl ursim`) in wall-clock time, and a real camera (or the
+    emulator's). A person puts the scene back between episodes (Enter) and success is not
+    known to the bridge (None); with `--camera ursim` the emulator's scene does both."""
+    import signal
+
     from bridge.aruco_files import load_intrinsics, load_markers
+    from bridge.camera import OpenCVCamera, StreamCamera
     from bridge.few_shot import FewShotConfig
     from bridge.mirror import SimMirror
     from bridge.perception import ScenePerception
+    from bridge.rtde_backend import RTDEBackend
+    from bridge.safety import OperatorKey, SafetyLimits, SafetyMonitor
+    from bridge.scene_operator import PersonAtTheCell, UrsimScene
     from bridge.scenes import scene_for
-    from bridge.robot import RTDEBackend
-    from bridge.safety import SafetyLimits, SafetyMonitor
-    from bridge.session import BridgeConfig, BridgeSession
-    from bridge.twin_camera import OpenCVCamera
+    from bridge.session import SKILL_PERIOD, BridgeConfig, BridgeSession
 
-    if not robot.startswith("ur-rtde://") or not robot[len("ur-rtde://"):]:
+    host = robot[len("ur-rtde://"):] if robot.startswith("ur-rtde://") else ""
+    if not host:
         raise CBLError(f"--robot must be ur-rtde://HOST or twin, got {robot!r}")
-    try:
-        index = int(camera)
-    except ValueError:
-        raise CBLError(f"--camera must be a camera index or twin, got {camera!r}") from None
-    if intrinsics is None or markers is None:
-        raise CBLError("a real camera needs --intrinsics K.yaml and --markers M.yaml")
-    K, dist = load_intrinsics(intrinsics)
-    perception = ScenePerception(load_markers(markers), K, dist, scene_for(task).mounts)
-    cam = OpenCVCamera(index, K, dist, time.monotonic)
+    if camera == "ursim":
+        cam = StreamCamera(host)
+        K, dist = cam.K, cam.dist
+        markers_file = Path(markers) if markers else run_dir / "M.yaml"
+        if markers is None:
+            import yaml
+            atomic_write_text(markers_file, yaml.safe_dump(cam.marker_spec))
+        marker_set = load_markers(markers_file)
+    else:
+        try:
+            index = int(camera)
+        except ValueError:
+            raise CBLError(f"--camera must be a camera index, twin or ursim, got {camera!r}") from None
+        if intrinsics is None or markers is None:
+            raise CBLError("a real camera needs --intrinsics K.yaml and --markers M.yaml")
+        K, dist, size = load_intrinsics(intrinsics, with_size=True)
+        marker_set = load_markers(markers)
+        cam = OpenCVCamera(index, K, dist, size)
+    perception = ScenePerception(marker_set, K, dist, scene_for(task).mounts)
+    scene = UrsimScene(host) if camera == "ursim" else PersonAtTheCell(episodes)
     mirror = SimMirror(task, policy, method, FewShotConfig(), link=link)
-    results = []
+    results, controller, stats = [], None, {}
+    key = None
+    previous = {}
+
+    def stop_on_signal(signum, frame):  # SIGTERM or SIGINT: servoStop, then stopScript, then exit
+        bot.close()
+        raise SystemExit(128 + signum)
     try:
-        with RTDEBackend(robot[len("ur-rtde://"):]) as bot:
+        with RTDEBackend(host, waypoint_period=SKILL_PERIOD) as bot:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                previous[sig] = signal.signal(sig, stop_on_signal)
+            controller = dict(bot.controller)
             monitor = SafetyMonitor(SafetyLimits(), bot, run_dir / "run.jsonl")
             monitor.start_watchdog()
-            session = BridgeSession(bot, cam, perception, mirror, monitor,
+            key = OperatorKey(monitor)
+            key.start()
+            session = BridgeSession(bot, cam, perception, mirror, monitor, scene=scene,
                                     config=BridgeConfig(refine_episodes=refine_episodes))
             try:
                 for i in range(episodes):
-                    input(f"episode {i + 1}/{episodes}: set the scene up, then press Enter ")
                     results.append(session.episode(i))
             finally:
+                key.stop()
                 monitor.close()
+                stats = bot.stats()
+                stats["step_limit_mm"] = round(1000.0 * bot.speed * bot.period, 3)
+                stats["overruns"] = session.pacer.overruns
     finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         cam.close()
+        scene.close()
         mirror.close()
     return _write_report(run_dir, results, task=task, method=method, robot=robot, camera=camera, policy=policy,
-                         refine_episodes=refine_episodes, **_source(policy, link))
+                         refine_episodes=refine_episodes, controller=controller, robot_stats=stats,
+                         ic_seeds=[r["ic_seed"] for r in results], **_source(policy, link))
 
 
 def cmd_bridge(args) -> int:
@@ -239,10 +282,14 @@ def cmd_bridge(args) -> int:
                         zenoh_config=args.zenoh_config, link_bounds={
                             "spool_messages": args.spool_messages, "max_message_bytes": args.max_message_mb})
     tot = report["total"]
+    def pct(v):
+        return "unknown" if v is None else f"{v:.0%}"
     lines = [f"bridge {report['method']} on {report['task']} ({report['robot']}): "
-             f"{tot['success_rate']:.0%} success over {tot['episodes']} episodes, "
-             f"{tot['collision_rate']:.0%} collisions, {tot['refusals']} refusals, "
-             f"{tot['watchdog_stops']} watchdog stops, refinement {tot['refinement_seconds_per_batch']} s per batch"]
+             f"{pct(tot['success_rate'])} success over {tot['episodes']} episodes, "
+             f"{pct(tot['collision_rate'])} collisions, {tot['refusals']} refusals, "
+             f"{tot['watchdog_stops']} watchdog stops, refinement {tot['refinement_seconds_per_batch']} s per batch",
+             f"  timing {tot['timing_ratio']} of the mirror's, largest step {tot['max_step_mm']} mm per servo period, "
+             f"{tot['servo_false']} servoL refused, {tot['robot_holds']} robot holds"]
     for role, e in tot["perception_error"].items():
         lines.append(f"  perception {role}: {e['median_mm']} mm ({e['median_xy_mm']} mm in xy), {e['median_deg']} deg")
     _print(report, args.json, "\n".join(lines))

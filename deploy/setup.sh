@@ -22,8 +22,10 @@ if ! .venv/bin/python -c "import torch" 2>/dev/null; then
   $PIP install -q --upgrade pip
   $PIP install -q "torch==2.13.0"
 fi
-say "installing the project, its dependencies and the tensorboard extra into .venv"
-$PIP install -q -e ".[tensorboard]" 2>&1 | grep -vE "^(WARNING|DEPRECATION|  )" || true
+say "installing the project, its dependencies and the tensorboard and robot (ur-rtde) extras into .venv"
+$PIP install -q -e ".[tensorboard,robot]" 2>&1 | grep -vE "^(WARNING|DEPRECATION|  )" || true
 .venv/bin/python -c "import cbl, cbl_core, actors" >/dev/null 2>&1 || { echo "[setup] project import failed" >&2; exit 1; }
+.venv/bin/python -c "import rtde_control, rtde_receive, dashboard_client" >/dev/null 2>&1 \
+  || { echo "[setup] ur-rtde (the robot extra) failed to import" >&2; exit 1; }
 bash deploy/setup-vulkan.sh .venv/bin/python
 say "ready: .venv/bin/cbl --help"
