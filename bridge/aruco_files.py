@@ -46,8 +46,12 @@ def _matrix(fs, name):
         return None
 
 
-def load_intrinsics(path, image_size=None):
-    """(K 3x3, dist) from an OpenCV K.yaml; `image_size` (w, h), if given, must be the calibrated one."""
+def load_intrinsics(path, image_size=None, with_size: bool = False):
+    """(K 3x3, dist) from an OpenCV K.yaml; `image_size` (w, h), if given, must be the calibrated one.
+
+    `with_size`: (K, dist, (w, h)), the size it was calibrated at (image_width and
+    image_height, which `cbl aruco calibrate` writes), which K.yaml must then give: a real
+    camera is set to that size and checked against it."""
     fs = _file_storage(_read_text(path, "intrinsics"), path, "intrinsics")
     K, dist = _matrix(fs, "camera_matrix"), _matrix(fs, "distortion_coefficients")
     if K is None or K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
@@ -58,7 +62,13 @@ def load_intrinsics(path, image_size=None):
     if image_size is not None and w > 0 and (int(w), int(h)) != tuple(image_size):
         raise CBLError(f"{path} was calibrated at {int(w)}x{int(h)} but the image is "
                        f"{image_size[0]}x{image_size[1]}")
-    return K.astype(float), dist.astype(float).reshape(1, -1)
+    K, dist = K.astype(float), dist.astype(float).reshape(1, -1)
+    if not with_size:
+        return K, dist
+    if not (w > 0 and h > 0 and w == int(w) and h == int(h)):
+        raise CBLError(f"{path} does not say the image size it was calibrated at (image_width, "
+                       f"image_height): add them, or calibrate again with `cbl aruco calibrate`")
+    return K, dist, (int(w), int(h))
 
 
 def save_intrinsics(path, K, dist, image_size, rms=None) -> None:

@@ -311,11 +311,12 @@ class SafetyMonitor:
         self._sync_backend()
         with self._lock:
             k, reason = 0, self._refusal()
+            kind = "held" if reason is not None and not self.aborted else "refused"
             if reason is None:
                 self._dt = float(dt)
                 k, reason, _, _ = self._violation(P, float(dt))
             if reason is not None:
-                self.log.write("refused", P[min(k, len(P) - 1)], reason, index=k)
+                self.log.write(kind, P[min(k, len(P) - 1)], reason, index=k)
         self._raise_if_fatal()
         return k, reason
 
@@ -331,19 +332,21 @@ class SafetyMonitor:
         self._sync_backend()
         with self._lock:
             reason = self._refusal()
+            # held: a pause or hold refused it before any check (nothing was wrong with the pose)
+            kind = "held" if reason is not None and not self.aborted else "refused"
             if reason is None:
                 _, reason, V, qs = self._violation(pose[None], dt)
             if reason is None:
                 try:
                     if not self.backend.servo_to(pose):
-                        reason = "the robot is holding (stopped)"
+                        reason, kind = "the robot is holding (stopped)", "held"
                 except CBLError as e:
                     reason = f"the robot refused: {e}"
             if reason is None:
                 self._last = (pose.copy(), V[0], qs[0], self.clock())
                 self.log.write("command", pose)
             else:
-                self.log.write("refused", pose, reason)
+                self.log.write(kind, pose, reason)
         self._sync_backend()
         self._raise_if_fatal()
         return reason is None

@@ -196,12 +196,13 @@ def _run_twin(task, method, policy, episodes, refine_episodes, discrepancy, seed
 
 
 def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes, intrinsics, markers,
-                  run_dir, link=None) -> dict:
+                  run_dir, link=None, seed: int = IC_STREAM) -> dict:
     """A UR5 over ur-rtde (or `cbl ursim`) in wall-clock time, and a real camera (or the
     emulator's). A person puts the scene back between episodes (Enter) and success is not
     known to the bridge (None); with `--camera ursim` the emulator's scene does both."""
     import signal
 
+    from actors.envs import eval_ic_seed
     from bridge.aruco_files import load_intrinsics, load_markers
     from bridge.camera import OpenCVCamera, StreamCamera
     from bridge.few_shot import FewShotConfig
@@ -257,7 +258,7 @@ def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes
                                     config=BridgeConfig(refine_episodes=refine_episodes))
             try:
                 for i in range(episodes):
-                    results.append(session.episode(i))
+                    results.append(session.episode(eval_ic_seed(seed, i) if camera == "ursim" else i))
             finally:
                 key.stop()
                 monitor.close()

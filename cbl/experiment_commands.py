@@ -56,7 +56,12 @@ def add_experiment_parsers(sub, t) -> None:
         "mass 1.3x, one control period of latency), and writes OUT/table2.md and OUT/table2.json. A "
         "method's finished report (OUT/table2/<task>/<method>/report.json) is kept and reused.")
     t2.add_argument("--out", required=True, help="output directory")
-    t2.add_argument("--task", type=_task, default="CBL-CubePushDifficult-v0", help="the task (default CBL-CubePushDifficult-v0, the paper's)")
+    t2.add_argument("--task", default=None, help="the task (default CBL-CubePushDifficult-v0, the paper's; with "
+                    "--robot ursim every task), or a comma-separated list, or all")
+    t2.add_argument("--robot", choices=("twin", "ursim"), default="twin",
+                    help="twin: the lock-step twin (default); ursim: also through the genuine ur-rtde client against "
+                    "`cbl ursim` in wall-clock time, beside the twin's figures (OUT/table2-ursim.md)")
+    t2.add_argument("--ursim-host", default="127.0.0.1", help="the loopback address cbl ursim binds (default 127.0.0.1)")
     t2.add_argument("--methods", default="gmm,sac-gmm,sac-gmm-hap", help="comma-separated (default gmm,sac-gmm,sac-gmm-hap)")
     t2.add_argument("--episodes", type=_positive_int, default=20, help="ICs (default 20)")
     t2.add_argument("--refine-episodes", type=t._nonneg_int, default=5, help="refinement episodes per IC (default 5)")
@@ -128,6 +133,21 @@ def cmd_experiment_table2(args) -> int:
     from .table2 import table2
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    res = table2(args.out, args.task, methods, args.episodes, args.refine_episodes, progress=not args.json)
+    from actors.envs import check_task
+    from cbl_core.names import TASK_IDS
+
+    default = ",".join(TASK_IDS) if args.robot == "ursim" else "CBL-CubePushDifficult-v0"
+    tasks = [check_task(x.strip()) for x in (args.task or default).replace("all", ",".join(TASK_IDS)).split(",") if x.strip()]
+    if args.robot == "ursim":
+        from .table2 import table2_ursim
+
+        res = table2_ursim(args.out, tasks, methods, args.episodes, args.refine_episodes, host=args.ursim_host,
+                           progress=not args.json)
+        _print(res, args.json, (Path(args.out) / "table2-ursim.md").read_text()
+               + f"wrote {args.out}/table2-ursim.md and table2-ursim.json")
+        return 0
+    if len(tasks) != 1:
+        raise CBLError("--robot twin runs one --task at a time")
+    res = table2(args.out, tasks[0], methods, args.episodes, args.refine_episodes, progress=not args.json)
     _print(res, args.json, (Path(args.out) / "table2.md").read_text() + f"wrote {args.out}/table2.md and table2.json")
     return 0

@@ -1,10 +1,17 @@
 """`cbl experiment table2`: the paper's Table II analogue. Each method runs the hardware
 bridge (cbl/bridge_command.py) on the twin with the Table II discrepancies
-(bridge.twin.TABLE_II), on the same ICs; a method's finished report is kept and reused."""
+(bridge.twin.TABLE_II), on the same ICs; a method's finished report is kept and reused.
+
+`--robot ursim` runs the same episodes through the genuine ur-rtde client against
+`cbl ursim` (the twin's scene behind an emulated UR controller, in wall-clock time), beside
+the lock-step twin's, on every task: the robot path with real timing."""
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
+import sys
+import time
 from pathlib import Path
 
 from cbl_core.atomic import atomic_write_text
@@ -24,31 +31,45 @@ def _commit() -> str | None:
         return None
 
 
-def table2(out_dir, task: str = "CBL-CubePushDifficult-v0", methods=DEFAULT_METHODS, episodes: int = 20,
-           refine_episodes: int = 5, progress: bool = True) -> dict:
-    out_dir = Path(out_dir)
+def _finished(done: Path, episodes: int, refine_episodes: int):
+    """A finished report of this budget, or None; another budget is refused."""
+    if not done.is_file():
+        return None
+    try:
+        report = json.loads(done.read_text())
+    except (OSError, ValueError):
+        return None
+    if report.get("refine_episodes") != refine_episodes or len(report.get("episodes", [])) != episodes:
+        raise CBLError(f"{done} holds another budget; use another --out")
+    return report
+
+
+def _check_methods(methods) -> None:
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:
         raise CBLError(f"--methods: unknown {', '.join(bad) or '(none given)'}; known: {', '.join(METHODS)}")
+
+
+def _twin_rows(out_dir: Path, task, methods, episodes, refine_episodes, progress) -> dict:
     rows = {}
     for method in methods:
         run_dir = out_dir / "table2" / task / method
         done = run_dir / "report.json"
-        report = None
-        if done.is_file():
-            try:
-                report = json.loads(done.read_text())
-            except (OSError, ValueError):
-                report = None
-            if report is not None and (report.get("refine_episodes") != refine_episodes
-                                       or len(report.get("episodes", [])) != episodes):
-                raise CBLError(f"{done} holds another budget; use another --out")
+        report = _finished(done, episodes, refine_episodes)
         if report is None:
             report = run_bridge(task, "twin", "twin", method, episodes=episodes, refine_episodes=refine_episodes,
                                 seed=IC_STREAM, run_dir=run_dir, progress=progress)
             report["git_commit"] = _commit()
             atomic_write_text(done, json.dumps(report, indent=2))
         rows[method] = report
+    return rows
+
+
+def table2(out_dir, task: str = "CBL-CubePushDifficult-v0", methods=DEFAULT_METHODS, episodes: int = 20,
+           refine_episodes: int = 5, progress: bool = True) -> dict:
+    out_dir = Path(out_dir)
+    _check_methods(methods)
+    rows = _twin_rows(out_dir, task, methods, episodes, refine_episodes, progress)
     result = {"task": task, "episodes": episodes, "refine_episodes": refine_episodes,
               "discrepancy": next(iter(rows.values()))["discrepancy"],
               "methods": {m: {**r["total"], "git_commit": r.get("git_commit"),
@@ -72,4 +93,97 @@ def _markdown(res: dict) -> str:
         lines.append(f"| {m} | {r['success_rate']:.0%} | {r['collision_rate']:.0%} | {r['refusals']} | "
                      f"{r['watchdog_stops']} | {obj} | {r['refinement_seconds_per_batch']} | {PAPER.get(m, '')} | "
                      f"{r.get('git_commit') or ''} |")
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------ through cbl ursim
+URSIM_READY_S = 180.0  # s for `cbl ursim --task` to build its twin scene and listen
+
+
+class _Emulator:
+    """`cbl ursim --task T --discrepancy table2` in a child process on `host`, until closed."""
+
+    def __init__(self, task: str, host: str, log_path: Path):
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log = open(log_path, "w")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "cbl.ursim.cli", "--host", host, "--task", task, "--discrepancy", "table2",
+             "--seed", str(IC_STREAM), "--json"], stdout=subprocess.PIPE, stderr=self._log, text=True)
+        end = time.monotonic() + URSIM_READY_S
+        line = ""
+        while time.monotonic() < end and self.proc.poll() is None:
+            line = self.proc.stdout.readline()
+            if line.startswith("{") and json.loads(line).get("ready"):
+                return
+        self.close()
+        raise CBLError(f"cbl ursim did not start on {host} (its log: {log_path}): {line.strip()[:200]}")
+
+    def close(self) -> dict:
+        stats = {}
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                out, _ = self.proc.communicate(timeout=30)
+                last = [x for x in out.splitlines() if x.startswith("{")]
+                stats = json.loads(last[-1]) if last else {}
+            except (subprocess.TimeoutExpired, ValueError):
+                self.proc.kill()
+        self._log.close()
+        return stats
+
+
+def table2_ursim(out_dir, tasks, methods=DEFAULT_METHODS, episodes: int = 20, refine_episodes: int = 5,
+                 host: str = "127.0.0.1", progress: bool = True) -> dict:
+    """Each task's methods on the lock-step twin and through ur-rtde against `cbl ursim`, on
+    the same ICs; OUT/table2-ursim.json and .md. Finished reports are kept and reused."""
+    out_dir = Path(out_dir)
+    _check_methods(methods)
+    result = {"episodes": episodes, "refine_episodes": refine_episodes, "tasks": {}}
+    for task in tasks:
+        twin = _twin_rows(out_dir, task, methods, episodes, refine_episodes, progress)
+        rows = {}
+        for method in methods:
+            run_dir = out_dir / "table2-ursim" / task / method
+            done = run_dir / "report.json"
+            report = _finished(done, episodes, refine_episodes)
+            if report is None:
+                emulator = _Emulator(task, host, run_dir / "ursim.log")
+                try:
+                    report = run_bridge(task, f"ur-rtde://{host}", "ursim", method, episodes=episodes,
+                                        refine_episodes=refine_episodes, seed=IC_STREAM, run_dir=run_dir,
+                                        progress=progress)
+                finally:
+                    report_stats = emulator.close()
+                report["ursim"] = report_stats
+                report["git_commit"] = _commit()
+                atomic_write_text(done, json.dumps(report, indent=2))
+            rows[method] = report
+        result["tasks"][task] = {m: {"twin": {**twin[m]["total"], "git_commit": twin[m].get("git_commit")},
+                                     "ursim": {**rows[m]["total"], "controller": rows[m].get("controller"),
+                                               "robot_stats": rows[m].get("robot_stats"),
+                                               "emulator": rows[m].get("ursim"),
+                                               "git_commit": rows[m].get("git_commit")}}
+                                 for m in methods}
+    atomic_write_text(out_dir / "table2-ursim.json", json.dumps(result, indent=2))
+    atomic_write_text(out_dir / "table2-ursim.md", _markdown_ursim(result))
+    return result
+
+
+def _markdown_ursim(res: dict) -> str:
+    lines = [f"# Table II through ur-rtde against cbl ursim, {res['episodes']} ICs per task", "",
+             "The same ICs and discrepancies as the lock-step twin; the bridge drives the emulated UR5 "
+             "(CB-series, 125 Hz) through the genuine ur-rtde client in wall-clock time, and reads the "
+             "emulator's camera. Targets: success at least the twin's minus 5 points, timing within 10% "
+             "of the mirror's, 0 refusals, no servo period's step above the loop's limit.", "",
+             "| task | method | success, twin | success, ursim | timing ratio | largest step (mm) / limit | "
+             "servoL refused | refusals | robot holds | collisions | commit |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for task, methods in res["tasks"].items():
+        for m, r in methods.items():
+            tw, us = r["twin"], r["ursim"]
+            limit = (us.get("robot_stats") or {}).get("step_limit_mm")
+            lines.append(f"| {task} | {m} | {tw['success_rate']:.0%} | {us['success_rate']:.0%} | "
+                         f"{us['timing_ratio']} | {us['max_step_mm']} / {limit} | {us['servo_false']} | "
+                         f"{us['refusals']} | {us.get('robot_holds', 0)} | {us['collision_rate']:.0%} | "
+                         f"{us.get('git_commit') or ''} |")
     return "\n".join(lines) + "\n"

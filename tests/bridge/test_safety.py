@@ -201,7 +201,7 @@ def test_stale_markers_stop_at_the_first_tick_after_they_go_stale(rig):
     monitor.tick(t0 + 0.2)
     assert len(robot.of("servoStop")) == 1  # held: not stopped again and again
     monitor.feed_markers(t0 + 0.3, {"end_effector": 0.0, "object": 0.0})
-    assert [r["kind"] for r in read_log(monitor)[-4:]] == ["command", "stop", "refused", "resume"]
+    assert [r["kind"] for r in read_log(monitor)[-4:]] == ["command", "stop", "held", "resume"]
     assert monitor.command(robot.pose + [0, 0.01, 0, 0, 0, 0], DT)
     monitor.feed_markers(t0 + 0.4, {"end_effector": None, "object": 0.0})  # lost: stop at once
     assert len(robot.of("servoStop")) == 2

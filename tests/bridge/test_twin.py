@@ -160,7 +160,7 @@ def test_stale_markers_hold_the_twin_robot_within_one_control_period(world, tmp_
         assert monitor.holding and not monitor.command(pose, robot.period)
         monitor.close()
     kinds = [json.loads(line)["kind"] for line in (tmp_path / "run.jsonl").read_text().splitlines()]
-    assert "stop" in kinds and kinds[-1] == "refused"
+    assert "stop" in kinds and kinds[-1] == "held"
 
 
 def test_easing_a_batch_starts_where_the_skill_was_heading():
