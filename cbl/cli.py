@@ -21,6 +21,7 @@ from .aruco_commands import add_aruco_parsers
 from .bridge_command import add_bridge_parser
 from .chaos_command import add_chaos_parser
 from .experiment_commands import add_experiment_parsers
+from .ursim.cli import add_ursim_parser
 from .roles import cmd_actors, cmd_learner, cmd_router, cmd_status
 from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_refine, cmd_hap_build,
                        cmd_hap_audit, cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
@@ -175,6 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_aruco_parsers(sub, sys.modules[__name__])
     add_bridge_parser(sub, sys.modules[__name__])
     add_chaos_parser(sub, sys.modules[__name__])
+    add_ursim_parser(sub, sys.modules[__name__])
 
     ln = sub.add_parser("learner", help="the learner role alone (actors join it from other hosts)",
                         description="Serve a run: SAC updates on what the actors publish, weights "

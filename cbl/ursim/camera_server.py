@@ -39,6 +39,8 @@ SEND_TIMEOUT_S = 5.0  # a client that takes no bytes for this long is dropped
 
 
 class CameraServer:
+    """See the module docstring. `port` 0: any free port (then `.port`)."""
+
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, source=None, fps: float = 30.0):
         if source is None:
             raise CBLError("the camera server needs a source of pictures")
@@ -55,11 +57,11 @@ class CameraServer:
         self.host, self.port = host, self._listener.getsockname()[1]
         self._stop = threading.Event()
         self._cond = threading.Condition()
-        self._frame, self._seq = None, 0  # newest (header + bytes, stamp) and its number
+        self._frame, self._seq = None, 0  # the newest (header, image bytes) and its number
         self._clients: dict = {}  # socket -> thread
         self._clients_lock = threading.Lock()
         self.error = None  # why the render thread stopped, if it did
-        self.frames, self._render_s, self._started = 0, 0.0, time.monotonic()
+        self.frames, self._render_s = 0, 0.0
         self._threads = [threading.Thread(target=self._accept, name="camera-accept", daemon=True),
                          threading.Thread(target=self._render, name="camera-render", daemon=True)]
         for t in self._threads:
@@ -67,7 +69,7 @@ class CameraServer:
 
     # ------------------------------------------------------------------ status
     def stats(self) -> dict:
-        """Frames captured, the rate achieved while rendering, mean capture time."""
+        """Frames captured, the rate achieved while rendering, clients now, why it stopped."""
         with self._clients_lock:
             clients = len(self._clients)
         n = self.frames
@@ -238,7 +240,8 @@ def _child_main(conn, ctrl, task, discrepancy, seed, host, port, fps, nice, rend
 class TwinCameraProcess:
     """A CameraServer in a child process, rendering the state of `plant` (a TwinPlant, see
     the module docstring). `nice`: the child's niceness increment, so that on a busy host
-    the servo loop wins the CPU over the renderer."""
+    the servo loop wins the CPU over the renderer; `render_threads`: lavapipe's thread count
+    in the child (LP_NUM_THREADS; default: one per core)."""
 
     START_TIMEOUT_S = 120.0
 

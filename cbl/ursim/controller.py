@@ -69,6 +69,7 @@ class URController:
         self.motion = "hold"  # hold | servo | stop | move | speed | teach
         self.decel = STOP_DECEL
         self.servo_cmd = self.smoothed = None
+        self._servo_l_key = None
         self.lookahead, self.gain = 0.1, 300.0
         self.move_plan = None
         self.speed_cmd, self.speed_acc = np.zeros(6), 1.0
@@ -137,6 +138,10 @@ class URController:
         feeds the RTDE watchdog of its variable, as on the real controller."""
         from .rtde_fields import register
         with self.lock:
+            # servoj/servol packages (command 11/24 in ur-rtde's command register, 0 or 24
+            # with the upper range): what `ursim stats` reports as servo commands received
+            if values.get("input_int_register_0", values.get("input_int_register_24")) in (11, 24):
+                self.stats["servo_commands"] += 1
             for name, v in values.items():
                 self.last_write[name] = self.time
                 reg = register(name)
@@ -201,7 +206,6 @@ class URController:
     # ------------------------------------------------------------------ motion commands
     def servo_j(self, q, lookahead: float = 0.1, gain: float = 300.0) -> None:
         with self.lock:
-            self.stats["servo_commands"] += 1
             if self.motion != "servo":
                 self.motion, self.smoothed = "servo", self.q_target.copy()
             self.servo_cmd = np.asarray(q, float).copy()
@@ -211,11 +215,17 @@ class URController:
 
     def servo_l(self, pose, lookahead: float = 0.1, gain: float = 300.0) -> bool:
         with self.lock:
-            near = self.servo_cmd if self.servo_cmd is not None else self.q_target
-            q = self.arm.ik(pose, near)
-            if q is None:
-                self.stats["ik_failures"] += 1
-                return False
+            pose = np.asarray(pose, float)
+            key = (pose.tobytes(), self.arm.tcp.tobytes())
+            if self.servo_cmd is not None and key == self._servo_l_key:
+                q = self.servo_cmd  # the same pose again (a held command): the same joints
+            else:
+                near = self.servo_cmd if self.servo_cmd is not None else self.q_target
+                q = self.arm.ik(pose, near)
+                if q is None:
+                    self.stats["ik_failures"] += 1
+                    return False
+                self._servo_l_key = key
             self.servo_j(q, lookahead, gain)
             return True
 

@@ -95,7 +95,11 @@ class Arm:
             err = _pose_error(T_goal, Ts[0])
             if np.linalg.norm(err[:3]) < 1e-7 and np.linalg.norm(err[3:]) < 1e-6:
                 return q
-            J = np.stack([_pose_error(Ts[i + 1], Ts[0]) for i in range(6)], 1) / 1e-6
+            # the Jacobian's columns: finite differences; their tiny rotations need no log map
+            dR = Ts[1:, :3, :3] @ Ts[0, :3, :3].T
+            J = np.concatenate([(Ts[1:, :3, 3] - Ts[0, :3, 3]).T,
+                                0.5 * np.stack([dR[:, 2, 1] - dR[:, 1, 2], dR[:, 0, 2] - dR[:, 2, 0],
+                                                dR[:, 1, 0] - dR[:, 0, 1]])]) / 1e-6
             q = q + J.T @ np.linalg.solve(J @ J.T + damping ** 2 * np.eye(6), err)
         err = _pose_error(T_goal, dh_fk(q, self.model.d, self.model.a))
         return q if np.linalg.norm(err[:3]) < 1e-5 and np.linalg.norm(err[3:]) < 1e-4 else None

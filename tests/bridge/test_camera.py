@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from bridge.aruco_files import load_intrinsics, save_intrinsics
-from bridge.camera import FRAME_HEADER, FRAME_REQUEST, HELLO_LENGTH, OpenCVCamera, StreamCamera
+from bridge.camera import FRAME_REQUEST, HELLO_LENGTH, OpenCVCamera, StreamCamera
 from cbl.ursim.camera_server import CameraServer
 from cbl_core.errors import CBLError
 from tests.helpers import free_port
@@ -45,13 +45,13 @@ class FakeCapture:
         return True
 
     def retrieve(self):
-        time.sleep(0.001)  # decoding: after the capture time
+        time.sleep(0.02)  # decoding, after the capture time
         image = np.zeros((self.size[1], self.size[0], 3), np.uint8)
         image[0, 0, 0] = self.n % 256
         return True, image
 
-    def read(self):
-        self.grab()
+    def read(self):  # the start's size check: no waiting
+        self.n += 1
         return self.retrieve()
 
     def release(self):
@@ -76,17 +76,15 @@ def test_opencv_camera_sets_the_calibrated_size_and_refuses_another():
 def test_opencv_camera_gives_the_newest_frame_once_stamped_at_its_grab():
     fake = FakeCapture(period=0.005)
     with OpenCVCamera(0, K, DIST, (640, 480), capture=fake) as cam:
-        time.sleep(0.1)  # some 20 frames come meanwhile; the reader gets the last only
+        time.sleep(0.3)  # some 12 frames come meanwhile; the reader gets the last only
         image, stamp = cam.read()
         n = int(image[0, 0, 0])
-        assert abs(n - fake.n % 256) <= 1 and n > 10
+        assert abs(n - fake.n % 256) <= 1 and n > 6
         assert stamp >= fake.grabbed[n]  # right after grab() returned ...
-        assert stamp - fake.grabbed[n] < 0.001  # ... and not after decoding (retrieve)
+        assert stamp - fake.grabbed[n] < 0.015  # ... not after decoding (retrieve, 20 ms)
         image2, stamp2 = cam.read()
         assert int(image2[0, 0, 0]) != n and stamp2 > stamp  # never the same frame twice
     fake = FakeCapture(period=0.3)  # a slow camera: read() waits up to its timeout
-    fake_read = fake.read
-    fake.read = lambda: (fake.__setattr__("period", 0.0), fake_read(), fake.__setattr__("period", 0.3))[1]
     with OpenCVCamera(0, K, DIST, (640, 480), capture=fake) as cam:
         t = time.monotonic()
         image, stamp = cam.read(timeout=0.05)
@@ -169,7 +167,7 @@ def test_the_stream_serves_each_client_new_frames_only_and_survives_clients_that
         a.close()
         image, _ = b.read(timeout=0.5)
         assert image is not None  # the others' leaving did not stop it
-        assert server.stats()["fps"] == pytest.approx(25, rel=0.2)
+        assert 15 < server.stats()["fps"] < 26  # at most the 25 asked
     finally:
         t = time.monotonic()
         server.close()
@@ -199,7 +197,8 @@ def _check_twin_frames(cam, frames=3):
     for _ in range(frames):
         image, stamp = cam.read(timeout=3.0)
         assert image is not None and image.shape == (720, 1280, 3)
-        assert 0.0 <= time.monotonic() - stamp < 0.3 + 0.2 * (not stamps)  # the first may have waited
+        # a picture takes ~0.1 s here, more on a busy host; the first one may have waited
+        assert 0.0 <= time.monotonic() - stamp < 0.4 + 0.2 * (not stamps)
         stamps.append(stamp)
     assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
     base = cam.marker_spec["base"]

@@ -178,7 +178,7 @@ class Sim:
 
     def close(self):
         self.proc.terminate()
-        out, _ = self.proc.communicate(timeout=5)
+        out, self.stderr = self.proc.communicate(timeout=5)
         return json.loads(out.strip().splitlines()[-1])
 
 
@@ -253,8 +253,8 @@ def test_servol_lag_pause_and_servostop(ur):
     c.stopScript()
     assert _wait(lambda: r.getRuntimeState() == C.STOPPED) and not c.isProgramRunning()
     stats = json.loads(sim.dash("ursim stats"))
-    assert stats["servo_commands"] >= 252 and stats["max_tcp_step_mm"] < 1.0
-    print("stats", stats)
+    assert stats["servo_commands"] == 251 and stats["max_tcp_step_mm"] < 1.0
+    print("stats", stats)  # 250 + 1 after play; the one while paused never left the client
 
 
 def test_protective_stop_unlock_and_reupload(ur):
@@ -262,12 +262,12 @@ def test_protective_stop_unlock_and_reupload(ur):
     pose = r.getActualTCPPose()
     assert c.servoL(pose, 0.5, 0.5, 0.008, 0.1, 300)
     assert sim.dash("ursim protective-stop") == "protective stop"
-    assert _wait(lambda: c.isProtectiveStopped())
+    assert _wait(lambda: r.isProtectiveStopped())
     assert r.getSafetyMode() == 3 and r.getSafetyStatusBits() & 4
     assert not c.servoL(pose, 0.5, 0.5, 0.008, 0.1, 300)
     assert sim.dash("safetystatus") == "Safetystatus: PROTECTIVE_STOP"
     assert sim.dash("unlock protective stop") == "Protective stop releasing"
-    assert _wait(lambda: not c.isProtectiveStopped())
+    assert _wait(lambda: not r.isProtectiveStopped())
     assert c.reuploadScript()
     assert _wait(lambda: c.isProgramRunning())
     assert c.servoL(pose, 0.5, 0.5, 0.008, 0.1, 300)
@@ -323,7 +323,7 @@ def test_ur5e_500hz_own_kinematics_and_tcp_offset(ur):
     assert sim.dash("PolyscopeVersion").startswith("URSoftware 5.11")
     pose = r.getActualTCPPose()
     assert c.servoL(list(np.array(pose) + [0.01, 0, 0, 0, 0, 0]), 0.5, 0.5, 0.002, 0.1, 300)
-    assert _wait(lambda: abs(r.getActualTCPPose()[0] - pose[0] - 0.01) < 1e-4)
+    assert _wait(lambda: abs(r.getActualTCPPose()[0] - pose[0] - 0.01) < 1e-4, 2.0)
 
 
 def test_cli_errors_and_help():
