@@ -1,8 +1,10 @@
 """The UR5 over ur-rtde: the bridge's robot backend on hardware (and on `cbl ursim`).
 
-A servo loop in its own thread, paced by the control interface's `initPeriod`/`waitPeriod`
-at the controller's rate (125 Hz on a CB-series, up to 500 Hz on an e-Series), as
-diffusion_policy's RTDE controller runs one. Every cycle it:
+A servo loop in its own thread at the controller's rate (125 Hz on a CB-series, up to
+500 Hz on an e-Series), as diffusion_policy's RTDE controller runs one, at real-time
+priority where the OS allows (cbl_core.realtime). It sleeps to each period's deadline: ur-rtde's
+`waitPeriod` spins through the end of every period, 20% of a core at 125 Hz measured here,
+which on a small robot PC is taken from the perception and refinement. Every cycle it:
 1. reads the controller's state (runtime state, safety status bits, robot status bits,
    the receive timestamp) and judges it (bridge.controller_state.assess): anything but
    "move" holds the robot, an emergency stop or a fault aborts;
@@ -35,6 +37,7 @@ import cv2
 import numpy as np
 
 from cbl_core.errors import CBLError
+from cbl_core.realtime import make_realtime
 
 from . import connect_checks as checks
 from .aruco import pose_matrix, pose_vector
@@ -64,6 +67,10 @@ MISSED_DEADLINE_PERIODS = 2.0
 # a dozen servo periods, long enough for a GIL stall, short enough that a frozen bridge
 # moves the robot at most 2.5 cm at 0.25 m/s.
 WATCHDOG_FREQUENCY = 10.0        # Hz
+# ur-rtde's own receive threads at this SCHED_FIFO priority (its rt_priority argument),
+# above the servo loop's (cbl_core.realtime.PRIORITY): the state the loop reads each cycle
+# must have arrived. Without the right to real-time scheduling ur-rtde carries on without it.
+RTDE_THREAD_PRIORITY = 30
 # A blocking control call (servoStop waits for the script's answer) that takes longer
 # than this has lost the controller; the loop goes on without it.
 BLOCKING_CALL_TIMEOUT = 2.0      # s
@@ -125,6 +132,7 @@ class RTDEBackend(RobotBackend):
         self.missed_deadlines = self.protective_stops = self.servo_false = 0
         self.max_step_mm = 0.0
         self.stale_stops = 0
+        self.realtime = None                 # whether the servo thread got SCHED_FIFO
         self.error = None
 
     # ------------------------------------------------------------------ connection
@@ -159,10 +167,10 @@ class RTDEBackend(RobotBackend):
                 dashboard.disconnect()
             checks.check_frequency(self.frequency, version)
             # Receive first: the control interface uploads and starts the control script.
-            receive = receive_factory(self.host, self.frequency)
+            receive = receive_factory(self.host, self.frequency, rt_priority=RTDE_THREAD_PRIORITY)
             self._receive = receive
             checks.check_modes(receive.getRobotMode(), receive.getSafetyMode())
-            self._control = control_factory(self.host, self.frequency)
+            self._control = control_factory(self.host, self.frequency, rt_priority=RTDE_THREAD_PRIORITY)
             checks.check_tcp_offset(self._control.getTCPOffset())
             checks.check_kinematics(receive.getActualQ(), receive.getActualTCPPose())
             if not self._control.setWatchdog(self.watchdog_frequency):
@@ -275,7 +283,7 @@ class RTDEBackend(RobotBackend):
     def stats(self) -> dict:
         return {"max_step_mm": round(self.max_step_mm, 3), "servo_false": self.servo_false,
                 "missed_deadlines": self.missed_deadlines, "protective_stops": self.protective_stops,
-                "stale_stops": self.stale_stops}
+                "stale_stops": self.stale_stops, "realtime": self.realtime}
 
     # ------------------------------------------------------------------ commands
     def servo_to(self, pose) -> bool:
@@ -317,7 +325,14 @@ class RTDEBackend(RobotBackend):
                 # ur-rtde's control script ended (a protective stop, the watchdog, stopScript):
                 # send it again, then judge the controller afresh. A paused program is the
                 # operator's to play again: the bridge never presses play.
-                if not (self._control.reuploadScript() and self._control.setWatchdog(self.watchdog_frequency)):
+                try:
+                    if not (self._control.reuploadScript() and self._control.setWatchdog(self.watchdog_frequency)):
+                        return False
+                except RuntimeError as e:
+                    # ur-rtde's reuploadScript stops a program its cached state still shows as
+                    # running through the dashboard, which throws when the program has just
+                    # ended: the next resume, on fresher state, uploads it plainly.
+                    self._emit("upload_failed", _one_line(e))
                     return False
                 verdict = assess(self._read_state(time.monotonic()), self.period)
             if verdict.kind != "move":
@@ -400,9 +415,10 @@ class RTDEBackend(RobotBackend):
     def _run(self) -> None:
         control = self._control
         last_servo = last_cycle = None
+        self.realtime = make_realtime("the RTDE servo loop")
+        deadline = time.monotonic()
         try:
             while not self._closing.is_set():
-                t_start = control.initPeriod()
                 now = time.monotonic()
                 events = []
                 if last_cycle is not None and now - last_cycle > 0.5 / self.watchdog_frequency:
@@ -436,7 +452,9 @@ class RTDEBackend(RobotBackend):
                 last_servo = now if sent else None
                 for kind, detail in events:  # outside the lock: listeners may call stop()
                     self._emit(kind, detail)
-                control.waitPeriod(t_start)
+                # The next deadline; after a stall, one period from now (never a burst).
+                deadline = max(deadline + self.period, time.monotonic())
+                self._closing.wait(max(0.0, deadline - time.monotonic()))
         except BaseException as e:  # anything, even from a listener: the loop must not die quietly
             self.error = e
         finally:

@@ -51,6 +51,7 @@ class SafetyMonitor:
         self.log = RunLog(log_path)
         self._lock = threading.RLock()
         self.aborted = None                 # the reason, once aborted: everything is refused
+        self.resumes = 0                    # holds ended: each restarts the robot from where it stands
         self._fatal = False                 # aborted by the safety system: BridgeAbort is raised
         self._hold = "waiting for fresh markers"  # refused until fresh markers (stale, deadline)
         self._paused = None                 # a protective stop: refused until it clears
@@ -175,6 +176,7 @@ class SafetyMonitor:
                 if cleared and not self._paused:
                     self._last = None
                     if self.backend.resume():
+                        self.resumes += 1
                         self.log.write("resume", reason="fresh markers")
                     else:
                         self._paused = f"robot: {self.backend.hold_reason() or 'cannot resume'}"

@@ -25,6 +25,7 @@ CPU before the first batch; its time is reported per batch executed.
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import time
 
@@ -46,6 +47,11 @@ HAND_EYE_PICTURES = 3
 # s: how far behind a moving tool the filtered marker track may be: the filter's time
 # constant (bridge.perception, 0.05 s) and up to one control period of latency (0.05 s).
 HAND_EYE_LAG = 0.1
+# Flange readings kept for the hand-eye check: one per command and picture, over a second
+# at the skill's 20 Hz, longer than any picture takes to arrive.
+FLANGE_TRACK = 64
+# Holds in a row one pose may wait out, each followed by an eased return to the path.
+RESUME_DEPTH = 3
 # s: one skill step, the skill model's control period (what the mirror simulates).
 SKILL_PERIOD = 1.0 / CONTROL_FREQ
 
@@ -98,8 +104,28 @@ class BridgeSession:
         self.max_age = monitor.limits.marker_max_age
         self._reset_hand_eye()
 
+    _resumes = 0  # the monitor's resume count when this motion last started from where the robot stood
+
     def _reset_hand_eye(self) -> None:
         self._hand_eye_errors, self._hand_eye_over, self._hand_eye_fault, self._last_flange = [], 0, None, None
+        self._flange_track = collections.deque(maxlen=FLANGE_TRACK)
+
+    def _track_flange(self) -> np.ndarray:
+        """The flange from the joints now, kept with its time: pictures arrive late, and each
+        is checked against where the robot was when it was taken."""
+        now, flange = self._now(), kin.fk_matrix(self.robot.joint_positions())[:3, 3]
+        self._flange_track.append((now, flange))
+        return flange
+
+    def _flange_at(self, stamp: float):
+        """The tracked flange at `stamp`, interpolated; the oldest or newest past either end."""
+        track = self._flange_track
+        if not track:
+            return None
+        for (t0, f0), (t1, f1) in zip(list(track)[:-1], list(track)[1:]):
+            if t0 <= stamp <= t1:
+                return f0 + (f1 - f0) * ((stamp - t0) / (t1 - t0) if t1 > t0 else 0.0)
+        return track[0][1] if stamp < track[0][0] else track[-1][1]
 
     # ------------------------------------------------------------------ time and pictures
     def _now(self) -> float:
@@ -128,7 +154,7 @@ class BridgeSession:
 
     def _picture(self, errors: dict) -> None:
         image, stamp = self.camera.read()
-        self._hand_eye(self.perception.update(image, stamp))
+        self._hand_eye(self.perception.update(image, stamp), stamp)
         now = self._now()
         self.monitor.feed_markers(now, self.perception.ages(now))
         if self.world is not None:  # perception against the twin's ground truth
@@ -145,17 +171,19 @@ class BridgeSession:
                 errors[role]["xy_mm"].append(1000.0 * float(np.linalg.norm(T[:2, 3] - truth[role][:2, 3])))
                 errors[role]["deg"].append(float(np.degrees(rotation_angle(T[:3, :3], truth[role][:3, :3]))))
 
-    def _hand_eye(self, seen) -> None:
+    def _hand_eye(self, seen, stamp: float) -> None:
         """The tool marker against the robot's own reading, in every picture that shows it:
-        the flange it puts in the base frame against the flange of the joints read as the
-        picture was taken. A camera-to-base transform or a marker that moved would put every
+        the flange it puts in the base frame against the flange of the joints at the
+        picture's capture time (`_flange_at`; on a robot in wall-clock time a picture arrives
+        100 ms or more after it was taken, 2.5 cm at full speed). A camera-to-base transform or a marker that moved would put every
         perceived body off by as much. The filtered track lags a moving tool, so the limit
         grows by the tool's speed times HAND_EYE_LAG. HAND_EYE_PICTURES pictures in a row
         over it end the episode (`_command` returns the reason); the run log records it."""
         now = self._now()
-        flange = kin.fk_matrix(self.robot.joint_positions())[:3, 3]
-        last, self._last_flange = self._last_flange, (now, flange)
-        speed = 0.0 if last is None or now <= last[0] else float(np.linalg.norm(flange - last[1])) / (now - last[0])
+        self._track_flange()
+        flange = self._flange_at(stamp)
+        last, self._last_flange = self._last_flange, (stamp, flange)
+        speed = 0.0 if last is None or stamp <= last[0] else float(np.linalg.norm(flange - last[1])) / (stamp - last[0])
         ee = self.perception.bodies(now, self.max_age).get("end_effector") if "end_effector" in seen else None
         if ee is None:
             return
@@ -181,13 +209,23 @@ class BridgeSession:
             self._picture(errors)
         return None
 
-    def _command(self, pose, errors: dict, stats: dict) -> str | None:
-        """Send one pose, waiting out a hold; the reason it could not go, else None."""
+    def _command(self, pose, errors: dict, stats: dict, depth: int = 0) -> str | None:
+        """Send one pose, waiting out a hold; the reason it could not go, else None. After a
+        hold the robot stands where it stopped, short of the path: it eases back to `pose`
+        from rest (`_move_to`) instead of jumping into the path's speed."""
         if self._hand_eye_fault is not None:
             return self._hand_eye_fault
         for _ in range(self.config.hold_periods + 1):
             self.monitor.tick(self._now())
+            if self.monitor.holding is None and self.monitor.resumes != self._resumes:
+                # A hold ended since the last command (here, or in the watchdog's thread): the
+                # robot restarted from where it stopped, short of the path.
+                if depth >= RESUME_DEPTH:
+                    return f"held: {RESUME_DEPTH} holds in a row"
+                self._resumes = self.monitor.resumes
+                return self._move_to(pose, errors, stats, depth + 1)
             if self.monitor.command(pose, self.period):
+                self._track_flange()
                 if not self.robot.lock_step:
                     self.pacer.wait()  # the waypoint is the robot's target one period from now
                 return None
@@ -200,6 +238,19 @@ class BridgeSession:
             self._wait_one_period()
             self._picture(errors)
         return f"held: {self.monitor.holding}"
+
+    def _released(self, errors: dict, stats: dict) -> str | None:
+        """Wait out a hold (stale markers after the refinement, a stop) with pictures, up to
+        hold_periods; the hold's reason if it lasts, else None."""
+        for _ in range(self.config.hold_periods):
+            self.monitor.tick(self._now())
+            if self.monitor.holding is None:
+                return None
+            stats["held_periods"] += 1
+            self._wait_one_period()
+            self._picture(errors)
+        self.monitor.tick(self._now())
+        return None if self.monitor.holding is None else f"held: {self.monitor.holding}"
 
     def _within_speed(self, poses: np.ndarray) -> np.ndarray:
         """The batch's path, slowed down uniformly where the skill would go faster or
@@ -228,18 +279,19 @@ class BridgeSession:
             if (i + 1) % self.config.picture_every == 0:
                 self._picture(errors)
 
-    def _move_to(self, target, errors: dict, stats: dict) -> str | None:
-        """Ease the tool from where it is to `target` (smoothstep), slowly enough that the
-        peak speed and acceleration stay at half the limits: the skill's first pose is seldom
-        exactly where the robot stands."""
+    def _move_to(self, target, errors: dict, stats: dict, depth: int = 0) -> str | None:
+        """Ease the tool from where it is commanded to be to `target` (smoothstep), slowly
+        enough that the peak speed and acceleration stay at half the limits: the skill's
+        first pose is seldom exactly where the robot stands."""
         L, dt = self.monitor.limits, self.period
-        start = self.robot.tcp_pose()
+        self._resumes = self.monitor.resumes
+        start = self.robot.commanded_pose()
         d, angle = (float(np.ravel(x)[0]) for x in kin.pose_distance(start[None], np.asarray(target, float)[None]))
         steps = max(2, int(np.ceil(max(3.0 * d / (L.max_speed * dt), 3.0 * angle / (L.max_angular_speed * dt),
                                        np.sqrt(12.0 * d / L.max_acceleration) / dt))))
         t = np.arange(1, steps + 1) / steps
         for pose in kin.interpolate_poses(start, target, t * t * (3.0 - 2.0 * t)):
-            why = self._command(pose, errors, stats)
+            why = self._command(pose, errors, stats, depth)
             if why is not None:
                 return why
             stats["steps"] += 1
@@ -266,6 +318,8 @@ class BridgeSession:
         for _ in range(cfg.settle_pictures):
             self._wait_one_period()
             self._picture(errors)
+        if not self.robot.lock_step:
+            self.robot.sync()  # the controller's state from after the scene was put back
         env = self.mirror.env
         ic, refine, refine_s, batches = None, None, 0.0, 0
         end = None if self.monitor.holding is None else f"held: {self.monitor.holding}"
@@ -294,6 +348,9 @@ class BridgeSession:
                 before_theta = theta.theta.copy()
                 theta.apply(self.mirror.act(obs))
                 poses = self._within_speed(env.junction_poses(b, theta.theta, before_theta))
+                end = self._released(errors, stats)
+                if end is not None:
+                    break
                 allowed, reason = self.monitor.check_batch(poses, self.period)
                 batches += 1
                 t_batch, executed = self._now(), 0

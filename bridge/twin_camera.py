@@ -65,10 +65,11 @@ class TwinCamera:
                  size=IMAGE_SIZE, focal=FOCAL_PX,
                  marker_noise: float = 0.0, clock=None, seed: int = 0, fast_noise: bool = False):
         self.scene, self.size, self.marker_noise, self.clock = scene, tuple(size), float(marker_noise), clock
-        # fast_noise: the same noise drawn in float32, about 40 ms a 1280x720 picture instead
-        # of 100 (for the UR emulator's camera, which runs in wall-clock time); other values
+        # fast_noise: the same noise from OpenCV's generator, about 14 ms a 1280x720 picture
+        # instead of 100 (for the UR emulator's camera, which runs in wall-clock time); other values
         # of the seeded noise than the default's, so lock-step twin runs keep the default.
         self.fast_noise = bool(fast_noise)
+        self._noise = None
         self._rng = np.random.default_rng(seed)
         w, h = self.size
         self.K = np.array([[focal, 0.0, w / 2.0], [0.0, focal, h / 2.0], [0.0, 0.0, 1.0]])
@@ -116,10 +117,14 @@ class TwinCamera:
         rgb = rgba[..., :3] if rgba.dtype == np.uint8 else (np.clip(rgba[..., :3], 0, 1) * 255).astype(np.uint8)
         image = np.ascontiguousarray(rgb[..., ::-1])
         if self.marker_noise > 0 and self.fast_noise:
-            noise = self._rng.standard_normal(image.shape, dtype=np.float32)
-            noise *= self.marker_noise
-            noise += image
-            image = np.clip(noise, 0, 255, out=noise).astype(np.uint8)
+            # OpenCV's generator into int16, added with saturation: 14 ms a 1280x720 picture
+            # against numpy's 37 (float32) or 100 (float64).
+            if self._noise is None or self._noise.shape != image.shape:
+                self._noise = np.empty(image.shape, np.int16)
+                cv2.setRNGSeed(int(self._rng.integers(2 ** 31)))
+            sigma = (self.marker_noise,) * image.shape[2]
+            cv2.randn(self._noise, (0.0,) * image.shape[2], sigma)
+            image = cv2.convertScaleAbs(cv2.max(cv2.add(image, self._noise, dtype=cv2.CV_16S), 0))
         elif self.marker_noise > 0:
             noise = self._rng.normal(0.0, self.marker_noise, image.shape)
             image = np.clip(image.astype(float) + noise, 0, 255).astype(np.uint8)

@@ -195,6 +195,20 @@ def _run_twin(task, method, policy, episodes, refine_episodes, discrepancy, seed
                          ic_seeds=[r["ic_seed"] for r in results], **_source(policy, link))
 
 
+# s: the marker age allowed with `--camera ursim`. The emulator renders on the CPU (lavapipe,
+# about 10 pictures/s at 1280x720, each 60 to 100 ms old when it arrives), slower than the
+# 30 fps camera the default 0.2 s is set for; the run log records the override.
+URSIM_MARKER_MAX_AGE = 0.3
+
+
+def _limits(camera: str):
+    from bridge.safety import SafetyLimits
+
+    if camera == "ursim":
+        return SafetyLimits(marker_max_age=URSIM_MARKER_MAX_AGE, overrides=("marker_max_age",))
+    return SafetyLimits()
+
+
 def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes, intrinsics, markers,
                   run_dir, link=None, seed: int = IC_STREAM) -> dict:
     """A UR5 over ur-rtde (or `cbl ursim`) in wall-clock time, and a real camera (or the
@@ -213,6 +227,7 @@ def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes
     from bridge.scene_operator import PersonAtTheCell, UrsimScene
     from bridge.scenes import scene_for
     from bridge.session import SKILL_PERIOD, BridgeConfig, BridgeSession
+    from cbl_core.realtime import freeze_heap
 
     host = robot[len("ur-rtde://"):] if robot.startswith("ur-rtde://") else ""
     if not host:
@@ -245,12 +260,13 @@ def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes
     def stop_on_signal(signum, frame):  # SIGTERM or SIGINT: servoStop, then stopScript, then exit
         bot.close()
         raise SystemExit(128 + signum)
+    freeze_heap()
     try:
         with RTDEBackend(host, waypoint_period=SKILL_PERIOD) as bot:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 previous[sig] = signal.signal(sig, stop_on_signal)
             controller = dict(bot.controller)
-            monitor = SafetyMonitor(SafetyLimits(), bot, run_dir / "run.jsonl")
+            monitor = SafetyMonitor(_limits(camera), bot, run_dir / "run.jsonl")
             monitor.start_watchdog()
             key = OperatorKey(monitor)
             key.start()

@@ -32,9 +32,14 @@ import time
 import numpy as np
 
 from bridge.camera import DEFAULT_PORT, FRAME_REQUEST, encode_frame_header, encode_hello
+from bridge.twin_camera import FOCAL_PX, IMAGE_SIZE
 from cbl_core.errors import CBLError
 
 POLL_S = 0.1  # s: how often blocked threads look at the stop flag
+# The emulator's pictures: half the lock-step twin's 1280x720, the same field of view. The
+# CPU renderer (lavapipe) and the bridge's ArUco detection share this host's two cores with
+# both servo loops; at full size a picture took 90 to 140 ms to make, and arrived too old.
+CAMERA_SIZE = (640, 360)
 SEND_TIMEOUT_S = 5.0  # a client that takes no bytes for this long is dropped
 
 
@@ -187,7 +192,8 @@ class _MirroredTwin:
 
         self._conn = conn
         self.world = TwinWorld(task, TwinDiscrepancy(**discrepancy), seed=seed)
-        self.camera = self.world.camera(fast_noise=True)
+        w, h = CAMERA_SIZE
+        self.camera = self.world.camera(fast_noise=True, size=CAMERA_SIZE, focal=FOCAL_PX * w / IMAGE_SIZE[0])
         # The first picture of a camera takes seconds (lavapipe builds its pipelines): take
         # it before the server opens, so its first client waits one picture only.
         self.camera.update()
@@ -239,14 +245,15 @@ def _child_main(conn, ctrl, task, discrepancy, seed, host, port, fps, nice, rend
 
 class TwinCameraProcess:
     """A CameraServer in a child process, rendering the state of `plant` (a TwinPlant, see
-    the module docstring). `nice`: the child's niceness increment, so that on a busy host
-    the servo loop wins the CPU over the renderer; `render_threads`: lavapipe's thread count
-    in the child (LP_NUM_THREADS; default: one per core)."""
+    the module docstring). `nice`: the child's niceness increment (default 5: the bridge's
+    own threads come first, while at +10 the camera starved for seconds when the bridge
+    refined); `render_threads`: lavapipe's thread count in the child (LP_NUM_THREADS;
+    default 1, one runnable thread fewer on a small host; None: one per core)."""
 
     START_TIMEOUT_S = 120.0
 
     def __init__(self, plant, host: str = "127.0.0.1", port: int = DEFAULT_PORT, fps: float = 30.0,
-                 nice: int = 10, render_threads: int | None = None):
+                 nice: int = 5, render_threads: int | None = 1):
         ctx = multiprocessing.get_context("spawn")
         self._plant = plant
         self._conn, child_conn = ctx.Pipe()
@@ -274,6 +281,9 @@ class TwinCameraProcess:
         self.host, self.port = host, value
 
     def _serve_snapshots(self) -> None:
+        from cbl_core.realtime import make_realtime
+
+        make_realtime("ursim's camera feed")  # it takes the GIL and the plant's lock (see ursim.dashboard)
         while True:
             try:
                 self._conn.recv()

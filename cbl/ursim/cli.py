@@ -15,13 +15,18 @@ import threading
 from cbl_core.errors import CBLError
 
 START_JOINTS = [0.0, -1.57, 1.57, -1.57, -1.57, 0.0]  # rad: the arm upright, tool pointing down
+# Pictures/s of the scene's camera. The bridge looks at 10 Hz; every picture is rendered on
+# this host's CPU and its state taken under the plant's lock, which the servo period waits on.
+CAMERA_FPS = 15.0
 
 DESCRIPTION = """\
 Runs an emulated UR controller that the genuine ur-rtde client (RTDEReceiveInterface,
 RTDEControlInterface, DashboardClient) drives, on --host only (a loopback address such as
 127.0.0.2 lets several run side by side). Ports: RTDE 30004 (the binary protocol,
 protocol version 2, output recipes up to the model's frequency), dashboard 29999, script
-30003 (ur-rtde's control script is recognised and emulated; other URScript is ignored).
+30003 (ur-rtde's control script is recognised and emulated; other URScript is ignored);
+with --task, the camera 30100 (raw BGR frames with their capture times, for
+`cbl bridge --camera ursim`).
 Models: ur5 (CB-series, 125 Hz, controller 3.15.8, UR5 kinematics) and ur5e (e-Series,
 500 Hz, controller 5.11.0, UR5e kinematics). servoJ/servoL: a first-order lookahead
 smoother (tau = lookahead_time) and a tracker of bandwidth `gain`, clipped to 3.14 rad/s.
@@ -72,6 +77,9 @@ def _add_arguments(p, t) -> None:
                    help="the plant: the task's twin scene (cbl.ursim.twin_plant); default a kinematic arm at the start joints")
     p.add_argument("--discrepancy", choices=("table2", "none"), default="table2", help="the twin's discrepancies (with --task)")
     p.add_argument("--seed", type=t._seed, default=0, help="the twin's IC stream (with --task; default 0)")
+    p.add_argument("--camera-port", type=t._positive_int, default=30100,
+                   help="with --task: the port of the scene's camera (rendered in a child process; default 30100), "
+                   "which `cbl bridge --camera ursim` reads")
     p.add_argument("--tcp-offset", type=_tcp_offset, default=None, metavar="X,Y,Z,RX,RY,RZ",
                    help="the TCP offset (m, rad) getTCPOffset reports and poses include (default 0)")
     p.add_argument("--json", action="store_true", help="print the ready line and the final stats as JSON")
@@ -94,26 +102,46 @@ def cmd_ursim(args) -> int:
 
     model = MODELS[args.model]
     plant = _plant(args, model.frequency)
+    camera = None
     try:
+        if args.task is not None:
+            from .camera_server import TwinCameraProcess
+            camera = TwinCameraProcess(plant, host=args.host, port=args.camera_port, fps=CAMERA_FPS)
         sim = URSim(plant, host=args.host, model=args.model, tcp_offset=args.tcp_offset)
     except OSError as e:
+        if camera is not None:
+            camera.close()
         plant.close()
         raise CBLError(f"cannot bind {args.host}: {e.strerror or e}") from None
+    except BaseException:
+        if camera is not None:
+            camera.close()
+        plant.close()
+        raise
+    from cbl_core.realtime import freeze_heap
+
+    freeze_heap()
     done = threading.Event()
     previous = {s: signal.signal(s, lambda *_: done.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         ports = sim.ports
         if args.json:
             print(json.dumps({"ready": True, "model": model.name, "series": model.series, "frequency": model.frequency,
-                              "host": args.host, "ports": ports}), flush=True)
+                              "host": args.host, "ports": {**ports, **({"camera": camera.port} if camera else {})}}),
+                  flush=True)
         else:
             print(f"ursim {model.name} ({model.series}, {model.frequency:g} Hz) on {args.host}: RTDE {ports['rtde']}, "
-                  f"dashboard {ports['dashboard']}, script {ports['script']}", flush=True)
+                  f"dashboard {ports['dashboard']}, script {ports['script']}"
+                  + (f", camera {camera.port}" if camera else ""), flush=True)
         while not done.wait(0.2):
             pass
     finally:
         stats = sim.stats()
+        if camera is not None:
+            stats["camera"] = camera.stats()
         sim.close()
+        if camera is not None:
+            camera.close()
         plant.close()
         for s, h in previous.items():
             signal.signal(s, h)

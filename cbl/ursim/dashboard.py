@@ -65,6 +65,12 @@ class DashboardServer:
             self.threads.append(th)
 
     def _serve(self, sock) -> None:
+        from cbl_core.realtime import make_realtime
+
+        # Every thread of the emulator that takes the GIL runs at the real-time loop's
+        # priority: a normal one preempted while holding it would stall the loop (the GIL
+        # hands priority inversion to whoever holds it).
+        make_realtime("ursim's dashboard")
         buf = b""
         try:
             sock.sendall((GREETING + "\n").encode())
@@ -123,9 +129,10 @@ class DashboardServer:
             if low == "pause":
                 return "Pausing program" if c.pause("dashboard") else "Failed to execute: pause"
             if low == "stop":
-                if c.runtime_state == C.STOPPED:
-                    return "Failed to execute: stop"
-                c.stop_program("dashboard stop")
+                # "Stopped" also when the program has already ended: ur-rtde's constructor and
+                # reuploadScript send stopScript and then this, and throw on anything else.
+                if c.runtime_state != C.STOPPED:
+                    c.stop_program("dashboard stop")
                 return "Stopped"
             if low == "unlock protective stop":
                 return "Protective stop releasing" if c.unlock_protective_stop() else \

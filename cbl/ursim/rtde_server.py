@@ -10,14 +10,13 @@ another connection has claimed is IN_USE, as on the real controller.
 
 Output packages are made by the real-time loop (cbl.ursim.server): once per controller
 period it hands a snapshot to `publish`, which packs it for every started recipe whose
-frequency divides that period and queues it for the connection's sender thread, so a
-slow client never stalls the loop (packages a client cannot take are dropped and
-counted).
+frequency divides that period and sends it from the loop itself (a hand-over to a sender
+thread cost a wake-up and the GIL, and delivered 0.6% of packages over two periods late).
+A client whose socket buffer stays full for the send timeout is dropped and counted.
 """
 from __future__ import annotations
 
 import logging
-import queue
 import socket
 import struct
 import threading
@@ -27,7 +26,6 @@ from . import rtde_fields as F
 log = logging.getLogger("cbl.ursim.rtde")
 HEADER = struct.Struct(">HB")
 PROTOCOL_VERSION = 2
-QUEUE_PACKAGES = 1000  # per connection: ~8 s at 125 Hz before packages are dropped
 
 
 def recv_exact(sock: socket.socket, n: int, stop: threading.Event) -> bytes:
@@ -60,7 +58,6 @@ class _Connection:
         self.outputs: list[_Recipe] = []
         self.inputs: list[_Recipe] = []
         self.started = False
-        self.queue: queue.Queue = queue.Queue(QUEUE_PACKAGES)
         self.dropped = 0
         self.send_lock = threading.Lock()
 
@@ -142,23 +139,12 @@ class _Connection:
                 continue
             values = [_value(snapshot, n, t) for n, t in zip(r.names, r.types)]
             payload = struct.pack(">B", r.id) + r.struct.pack(*F.flatten(values, r.types))
-            try:
-                self.queue.put_nowait(payload)
-            except queue.Full:
-                self.dropped += 1
-
-    def sender(self) -> None:
-        stop = self.server.stop_event
-        while not stop.is_set():
-            try:
-                payload = self.queue.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            if payload is None:
-                return
+            # The socket's buffer holds seconds of packages: only a client gone quiet fills it.
             try:
                 self.send(b"U", payload)
-            except OSError:
+            except OSError:  # a timeout (a partial package: the stream is lost) or a closed socket
+                self.dropped += 1
+                self.server.drop(self)
                 return
 
 
@@ -203,8 +189,8 @@ class RTDEServer:
             conn = _Connection(self, sock, addr)
             with self.lock:
                 self.connections.append(conn)
-            for target in (conn.serve, conn.sender):
-                th = threading.Thread(target=target, name=f"ursim-rtde-{addr[1]}", daemon=True)
+            for target in (conn.serve,):
+                th = threading.Thread(target=_realtime(target), name=f"ursim-rtde-{addr[1]}", daemon=True)
                 th.start()
                 self.threads.append(th)
 
@@ -229,7 +215,6 @@ class RTDEServer:
                 self.connections.remove(conn)
             for n in [n for n, c in self.claimed.items() if c is conn]:
                 del self.claimed[n]
-        conn.queue.put(None) if not conn.queue.full() else None
         try:
             conn.sock.close()
         except OSError:
@@ -261,6 +246,18 @@ class RTDEServer:
             self.drop(c)
         for th in self.threads:
             th.join(timeout=0.5)
+
+
+def _realtime(target):
+    """Run `target` at the real-time loop's priority: the RTDE reader (the client's commands)
+    and sender (the output packages) are the controller's path to the client, and must not
+    wait behind the camera or the bridge for the CPU."""
+    def run():
+        from cbl_core.realtime import make_realtime
+
+        make_realtime("ursim's RTDE connection")
+        target()
+    return run
 
 
 def _listen(host: str, port: int) -> socket.socket:

@@ -38,6 +38,7 @@ class URSim:
         self.overruns = 0
         self.periods = 0
         self.max_lateness = 0.0
+        self.max_work, self.long_periods = 0.0, 0
         self._freeze_until = 0.0
         self._stop = threading.Event()
         self._servers = []
@@ -59,6 +60,9 @@ class URSim:
 
     # ------------------------------------------------------------------ real-time loop
     def _run(self) -> None:
+        from cbl_core.realtime import make_realtime
+
+        self.realtime = make_realtime("ursim's real-time loop")
         c = self.controller
         dt = c.dt
         deadline = time.monotonic() + dt
@@ -75,10 +79,14 @@ class URSim:
                     deadline = now
             deadline += dt
             try:
+                t_work = time.monotonic()
                 c.step()
                 self.periods += 1
                 if time.monotonic() >= self._freeze_until:
                     self.rtde.publish(c.snapshot(), c.tick)
+                work = time.monotonic() - t_work
+                self.max_work = max(self.max_work, work)
+                self.long_periods += work > dt  # a period whose work outlasted it: its package came late
             except Exception:  # noqa: BLE001 - the loop must survive a bad plant step; logged
                 log.exception("ursim real-time step failed")
                 self.counters["step_errors"] += 1
@@ -107,7 +115,9 @@ class URSim:
             prog = c.program
             return {
                 "model": c.model.name, "frequency": c.model.frequency, "periods": self.periods,
+                "realtime": getattr(self, "realtime", None),
                 "overruns": self.overruns, "max_lateness_ms": round(1000 * self.max_lateness, 3),
+                "max_work_ms": round(1000 * self.max_work, 3), "long_periods": self.long_periods,
                 "max_tcp_step_mm": round(c.stats["max_tcp_step_mm"], 4),
                 "servo_commands": c.stats["servo_commands"], "watchdog_expiries": c.stats["watchdog_expiries"],
                 "protective_stops": c.stats["protective_stops"], "ik_failures": c.stats["ik_failures"],

@@ -250,7 +250,7 @@ def test_a_ur5e_at_500_hz_passes_the_frequency_check():
 
 
 def test_a_failed_connection_is_one_line_and_cleans_up(ur):
-    def refuse(hostname, frequency):
+    def refuse(hostname, frequency, **kw):
         raise RuntimeError("One of the RTDE input registers are already in use!\nmore detail")
 
     backend = RTDEBackend("ur5.test", control_factory=refuse, receive_factory=ur.receive,

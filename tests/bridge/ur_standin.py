@@ -135,11 +135,11 @@ class StandInUR:
         return True
 
     # ------------------------------------------------------------------ the factories
-    def control(self, hostname, frequency=-1.0):
-        return ControlSpec(_Control(self), hostname, frequency)
+    def control(self, hostname, frequency=-1.0, **kw):
+        return ControlSpec(_Control(self), hostname, frequency, **kw)
 
-    def receive(self, hostname, frequency=-1.0):
-        return ReceiveSpec(_Receive(self), hostname, frequency)
+    def receive(self, hostname, frequency=-1.0, **kw):
+        return ReceiveSpec(_Receive(self), hostname, frequency, **kw)
 
     def dashboard(self, hostname, port=29999):
         return DashboardSpec(_Dashboard(self), hostname, port)
