@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import abc
 import math
+import threading
 
 import numpy as np
 
@@ -38,6 +39,28 @@ def _in_range(name: str, value, lo: float, hi: float, unit: str, lo_open: bool =
         unit = f" {unit}" if unit else ""
         raise CBLError(f"RTDE {name} must be in {bracket}{lo:g}, {hi:g}]{unit}, got {value!r}")
     return v
+
+
+# s: a blocking robot call (servoStop waits for the script's answer) that takes longer than
+# this has lost the controller; whoever called it goes on without it.
+BLOCKING_CALL_TIMEOUT = 2.0
+
+
+def bounded_call(call, *args):
+    """`call(*args)` in a helper thread, given BLOCKING_CALL_TIMEOUT: a frozen controller must
+    not freeze the caller (the bridge's last servoStop on the way out) with it. Its value,
+    or None when it raised or did not return."""
+    out = {}
+
+    def run():
+        try:
+            out["value"] = call(*args)
+        except Exception as e:  # noqa: BLE001 (a dead connection: the caller goes on)
+            out["error"] = e
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    t.join(BLOCKING_CALL_TIMEOUT)
+    return out.get("value")
 
 
 class RobotBackend(abc.ABC):

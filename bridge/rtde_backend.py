@@ -33,16 +33,15 @@ import threading
 import time
 import weakref
 
-import cv2
 import numpy as np
 
+from cbl_core import ur5_kinematics as kin
 from cbl_core.errors import CBLError
 from cbl_core.realtime import make_realtime
 
 from . import connect_checks as checks
-from .aruco import pose_matrix, pose_vector
 from .controller_state import RUNTIME_STOPPED, ControllerState, assess
-from .robot import RobotBackend, _as_pose, _in_range, _one_line
+from .robot import RobotBackend, _as_pose, _in_range, _one_line, bounded_call
 
 NOT_INSTALLED = "ur-rtde is not installed: pip install 'cbl[robot]' (ur-rtde)"
 # ur-rtde's own range checks (rtde_control_interface.h): servoL verifies lookahead in
@@ -71,9 +70,6 @@ WATCHDOG_FREQUENCY = 10.0        # Hz
 # above the servo loop's (cbl_core.realtime.PRIORITY): the state the loop reads each cycle
 # must have arrived. Without the right to real-time scheduling ur-rtde carries on without it.
 RTDE_THREAD_PRIORITY = 30
-# A blocking control call (servoStop waits for the script's answer) that takes longer
-# than this has lost the controller; the loop goes on without it.
-BLOCKING_CALL_TIMEOUT = 2.0      # s
 
 
 def _close_at_exit(ref) -> None:
@@ -207,7 +203,7 @@ class RTDEBackend(RobotBackend):
             self._shut, self._held, self._segment = True, True, None
             control, receive = self._control, self._receive
             if control is not None:
-                self._bounded(control.servoStop, SERVO_STOP_DECELERATION)
+                bounded_call(control.servoStop, SERVO_STOP_DECELERATION)
                 try:
                     control.stopScript()
                 except Exception:  # a dead connection: disconnecting must still be tried
@@ -218,22 +214,6 @@ class RTDEBackend(RobotBackend):
                         iface.disconnect()
                 except Exception:
                     pass
-
-    @staticmethod
-    def _bounded(call, *args):
-        """A blocking control call in a helper thread, given BLOCKING_CALL_TIMEOUT: a frozen
-        controller must not freeze the loop (or close) with it. None when it did not return."""
-        out = {}
-
-        def run():
-            try:
-                out["value"] = call(*args)
-            except Exception as e:
-                out["error"] = e
-        t = threading.Thread(target=run, daemon=True)
-        t.start()
-        t.join(BLOCKING_CALL_TIMEOUT)
-        return out.get("value")
 
     def _check_open(self) -> None:
         if self.error is not None:
@@ -302,8 +282,9 @@ class RTDEBackend(RobotBackend):
         """servoStop now, in the caller's thread; hold until `resume`."""
         with self._lock:
             self._held, self._segment = True, None
-            if self._control is not None and not self._shut and self._hold_reason is None:
-                self._bounded(self._control.servoStop, SERVO_STOP_DECELERATION)
+            if self._control is not None and not self._shut and self._hold_code != "stale":
+                # servoStop waits for the script's answer, which stale output never brings
+                self._control.servoStop(SERVO_STOP_DECELERATION)
 
     def sync(self) -> None:
         """Forget the waypoint in flight and take the actual pose as the commanded one (the
@@ -344,30 +325,18 @@ class RTDEBackend(RobotBackend):
 
     # ------------------------------------------------------------------ the servo loop
     def _next_pose(self, now: float) -> np.ndarray | None:
-        """This period's servoL pose: the waypoint segment at `now`, then at most speed and
-        angular_speed times the period from the last commanded pose along the straight SE(3) path."""
+        """This period's servoL pose: the waypoint segment at the end of this period, then at
+        most speed and angular_speed times the period from the last commanded pose along the
+        straight SE(3) path (position and rotation arrive together)."""
         if self._segment is None:
             return None
         start, end, t0, t1 = self._segment
         w = 1.0 if t1 <= t0 else min(1.0, max(0.0, (now + self.period - t0) / (t1 - t0)))
-        goal = end if w >= 1.0 else pose_vector(_interpolate(start, end, w))
-        current = self._commanded
-        dp = goal[:3] - current[:3]
-        dist = float(np.linalg.norm(dp))
-        R0 = pose_matrix(current[3:], current[:3])[:3, :3]
-        rel = cv2.Rodrigues(R0.T @ pose_matrix(goal[3:], goal[:3])[:3, :3])[0].ravel()
-        angle = float(np.linalg.norm(rel))
-        alpha = 1.0
-        if dist > 0.0:
-            alpha = min(alpha, self.speed * self.period / dist)
-        if angle > 0.0:
-            alpha = min(alpha, self.angular_speed * self.period / angle)
-        if alpha >= 1.0:
-            return goal.copy()
-        T = np.eye(4)
-        T[:3, :3] = R0 @ cv2.Rodrigues(rel * alpha)[0]
-        T[:3, 3] = current[:3] + alpha * dp
-        return pose_vector(T)
+        goal = end if w >= 1.0 else kin.interpolate_poses(start, end, w)
+        dist, angle = (float(x) for x in kin.pose_distance(self._commanded, goal))
+        alpha = min(1.0, self.speed * self.period / dist if dist > 0 else 1.0,
+                    self.angular_speed * self.period / angle if angle > 0 else 1.0)
+        return np.array(goal, float) if alpha >= 1.0 else kin.interpolate_poses(self._commanded, goal, alpha)
 
     def _read_state(self, now: float) -> ControllerState:
         r = self._receive
@@ -408,7 +377,7 @@ class RTDEBackend(RobotBackend):
             self.stale_stops += int(stale)
             self._held, self._segment = True, None
             if not stale:  # servoStop waits for the script's answer, which a stale output never brings
-                self._bounded(self._control.servoStop, SERVO_STOP_DECELERATION)
+                self._control.servoStop(SERVO_STOP_DECELERATION)
             events.append(("hold", {"reason": self._hold_reason}))
         return events
 
@@ -462,12 +431,3 @@ class RTDEBackend(RobotBackend):
         if self.error is not None:
             self._emit("fault", _one_line(self.error))
 
-
-def _interpolate(p0: np.ndarray, p1: np.ndarray, w: float) -> np.ndarray:
-    """4x4 pose the fraction w of the way from p0 to p1 (position linear, rotation geodesic)."""
-    R0 = pose_matrix(p0[3:], p0[:3])[:3, :3]
-    rel = cv2.Rodrigues(R0.T @ pose_matrix(p1[3:], p1[:3])[:3, :3])[0].ravel()
-    T = np.eye(4)
-    T[:3, :3] = R0 @ cv2.Rodrigues(rel * w)[0]
-    T[:3, 3] = p0[:3] + w * (p1[:3] - p0[:3])
-    return T
