@@ -26,7 +26,7 @@ import socket
 import threading
 
 from . import controller as C
-from .rtde_server import _listen
+from .tcp_server import LoopbackServer
 
 log = logging.getLogger("cbl.ursim.dashboard")
 GREETING = "Connected: Universal Robots Dashboard Server"
@@ -41,36 +41,14 @@ def _json(x) -> str:
     return json.dumps(x, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o), sort_keys=True)
 
 
-class DashboardServer:
+class DashboardServer(LoopbackServer):
+    name = "ursim-dashboard"
+
     def __init__(self, sim, host: str, port: int = 29999):
         self.sim, self.c = sim, sim.controller
-        self.stop_event = threading.Event()
-        self.sock = _listen(host, port)
-        self.threads = [threading.Thread(target=self._accept, name="ursim-dashboard", daemon=True)]
-        self.clients: list = []
-        self.threads[0].start()
+        super().__init__(host, port)
 
-    def _accept(self) -> None:
-        while not self.stop_event.is_set():
-            try:
-                sock, addr = self.sock.accept()
-            except socket.timeout:
-                continue
-            except OSError:
-                return
-            sock.settimeout(0.1)
-            self.clients.append(sock)
-            th = threading.Thread(target=self._serve, args=(sock,), name="ursim-dashboard-client", daemon=True)
-            th.start()
-            self.threads.append(th)
-
-    def _serve(self, sock) -> None:
-        from cbl_core.realtime import make_realtime
-
-        # Every thread of the emulator that takes the GIL runs at the real-time loop's
-        # priority: a normal one preempted while holding it would stall the loop (the GIL
-        # hands priority inversion to whoever holds it).
-        make_realtime("ursim's dashboard")
+    def _serve(self, sock, addr) -> None:
         buf = b""
         try:
             sock.sendall((GREETING + "\n").encode())
@@ -185,17 +163,3 @@ class DashboardServer:
         except (ValueError, NotImplementedError) as e:
             return _json({"error": f"{type(e).__name__}: {e}"})
         return f"could not understand: 'ursim {' '.join(args)}'"
-
-    def close(self) -> None:
-        self.stop_event.set()
-        try:
-            self.sock.close()
-        except OSError:
-            pass
-        for s in list(self.clients):
-            try:
-                s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-        for th in self.threads:
-            th.join(timeout=0.5)

@@ -22,6 +22,7 @@ import struct
 import threading
 
 from . import rtde_fields as F
+from .tcp_server import LoopbackServer
 
 log = logging.getLogger("cbl.ursim.rtde")
 HEADER = struct.Struct(">HB")
@@ -163,36 +164,33 @@ def _value(snapshot: dict, name: str, rtde_type: str):
     return v
 
 
-class RTDEServer:
+class RTDEServer(LoopbackServer):
     """Accepts RTDE clients on (host, port); `publish` is called by the real-time loop."""
+
+    name = "ursim-rtde"
 
     def __init__(self, controller, host: str, port: int = 30004):
         self.controller = controller
-        self.stop_event = threading.Event()
         self.connections: list[_Connection] = []
         self.claimed: dict = {}  # input variable -> the connection that set it up
         self.lock = threading.Lock()
-        self.sock = _listen(host, port)
-        self.threads = [threading.Thread(target=self._accept, name="ursim-rtde-accept", daemon=True)]
-        self.threads[0].start()
+        self._conn_of: dict = {}
+        super().__init__(host, port)
 
-    def _accept(self) -> None:
-        while not self.stop_event.is_set():
-            try:
-                sock, addr = self.sock.accept()
-            except socket.timeout:
-                continue
-            except OSError:
-                return
-            sock.settimeout(0.1)
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            conn = _Connection(self, sock, addr)
-            with self.lock:
-                self.connections.append(conn)
-            for target in (conn.serve,):
-                th = threading.Thread(target=_realtime(target), name=f"ursim-rtde-{addr[1]}", daemon=True)
-                th.start()
-                self.threads.append(th)
+    def _accepted(self, sock, addr) -> None:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        # Seconds of packages: a client that falls behind for a moment (its process starved)
+        # is not dropped; one that stops reading fills it, and is.
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
+        conn = _Connection(self, sock, addr)
+        with self.lock:
+            self.connections.append(conn)
+            self._conn_of[sock] = conn
+
+    def _serve(self, sock, addr) -> None:
+        with self.lock:
+            conn = self._conn_of.pop(sock)
+        conn.serve()
 
     def setup_inputs(self, conn: _Connection, names: list) -> bytes:
         with self.lock:
@@ -231,40 +229,11 @@ class RTDEServer:
             return sum(c.dropped for c in self.connections)
 
     def close(self) -> None:
-        self.stop_event.set()
-        try:
-            self.sock.close()
-        except OSError:
-            pass
         with self.lock:
             conns = list(self.connections)
+        super().close()
         for c in conns:
-            try:
-                c.sock.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
             self.drop(c)
-        for th in self.threads:
-            th.join(timeout=0.5)
 
 
-def _realtime(target):
-    """Run `target` at the real-time loop's priority: the RTDE reader (the client's commands)
-    and sender (the output packages) are the controller's path to the client, and must not
-    wait behind the camera or the bridge for the CPU."""
-    def run():
-        from cbl_core.realtime import make_realtime
-
-        make_realtime("ursim's RTDE connection")
-        target()
-    return run
-
-
-def _listen(host: str, port: int) -> socket.socket:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    # SO_REUSEADDR: a restarted emulator (or the next test) binds at once despite TIME_WAIT
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind((host, port))
-    sock.listen(8)
-    sock.settimeout(0.1)  # the accept loop checks for close() ten times a second
-    return sock
+SEND_BUFFER = 1 << 22  # bytes per client connection (the kernel may cap it at net.core.wmem_max)

@@ -15,7 +15,7 @@ import re
 import socket
 import threading
 
-from .rtde_server import _listen
+from .tcp_server import LoopbackServer
 
 log = logging.getLogger("cbl.ursim.script")
 _TOP = re.compile(r"^(def|sec)\s+(\w+)\s*\(\s*\)\s*:")
@@ -41,30 +41,14 @@ def complete_programs(buffer: str):
     return programs, "\n".join(lines[consumed:])
 
 
-class ScriptServer:
+class ScriptServer(LoopbackServer):
+    name = "ursim-script"
+
     def __init__(self, sim, host: str, port: int = 30003):
         self.sim = sim
-        self.stop_event = threading.Event()
-        self.sock = _listen(host, port)
-        self.clients: list = []
-        self.threads = [threading.Thread(target=self._accept, name=f"ursim-script-{port}", daemon=True)]
-        self.threads[0].start()
+        super().__init__(host, port)
 
-    def _accept(self) -> None:
-        while not self.stop_event.is_set():
-            try:
-                sock, addr = self.sock.accept()
-            except socket.timeout:
-                continue
-            except OSError:
-                return
-            sock.settimeout(0.1)
-            self.clients.append(sock)
-            th = threading.Thread(target=self._serve, args=(sock,), daemon=True, name="ursim-script-client")
-            th.start()
-            self.threads.append(th)
-
-    def _serve(self, sock) -> None:
+    def _serve(self, sock, addr) -> None:
         buf = ""
         try:
             while not self.stop_event.is_set():
@@ -82,17 +66,3 @@ class ScriptServer:
             pass
         finally:
             sock.close()
-
-    def close(self) -> None:
-        self.stop_event.set()
-        try:
-            self.sock.close()
-        except OSError:
-            pass
-        for s in list(self.clients):
-            try:
-                s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-        for th in self.threads:
-            th.join(timeout=0.5)

@@ -199,7 +199,10 @@ def test_cbl_bridge_refuses_bad_combinations(tmp_path):
 
     for argv, msg in ((["--robot", "twin", "--camera", "0"], "go together"),
                       (["--robot", "twin", "--camera", "twin", "--checkpoint", str(tmp_path / "none.pt")], "not found"),
-                      (["--robot", "ur-rtde://", "--camera", "0"], "ur-rtde://HOST")):
+                      (["--robot", "ur-rtde://", "--camera", "0"], "ur-rtde://HOST"),
+                      (["--robot", "twin", "--camera", "ursim"], "go together"),
+                      (["--robot", "ur-rtde://127.0.0.61", "--camera", "ursim"], "no camera server at 127.0.0.61"),
+                      (["--robot", "ur-rtde://127.0.0.61", "--camera", "front"], "a camera index, twin or ursim")):
         with pytest.raises(CBLError, match=msg):
             from cbl.bridge_command import run_bridge
             a = dict(zip(argv[::2], argv[1::2]))
