@@ -41,7 +41,7 @@ from cbl_core.realtime import make_realtime
 
 from . import connect_checks as checks
 from .controller_state import RUNTIME_STOPPED, ControllerState, assess
-from .robot import RobotBackend, _as_pose, _in_range, _one_line, bounded_call
+from .robot import BLOCKING_CALL_TIMEOUT, RobotBackend, _as_pose, _in_range, _one_line, bounded_call
 
 NOT_INSTALLED = "ur-rtde is not installed: pip install 'cbl[robot]' (ur-rtde)"
 # ur-rtde's own range checks (rtde_control_interface.h): servoL verifies lookahead in
@@ -110,6 +110,7 @@ class RTDEBackend(RobotBackend):
         self._thread = None
         self._closing = threading.Event()
         self._shut = False
+        self._shutdown_done = threading.Event()
         self._held = False                   # by stop(), or by the loop (a stop, a refusal)
         self._segment = None                 # (from pose, to pose, t from, t to): the waypoint in flight
         self._commanded = None               # the pose of the last servoL (or the actual, after a resync)
@@ -119,6 +120,8 @@ class RTDEBackend(RobotBackend):
         # or stale output, which the watchdog ends): resume() may upload it again. A stop it
         # cannot explain (the pendant's Stop) ends the run.
         self._expect_restart = False
+        self._armed = False                  # the running program's watchdog is set
+        self._last_kick = None               # when the watchdog was last kicked (monotonic)
         self._refused = None                 # servoL returned False: why, until resume()
         self._fatal_reason = None
         self._pstop = self._estop = False
@@ -171,6 +174,8 @@ class RTDEBackend(RobotBackend):
             checks.check_kinematics(receive.getActualQ(), receive.getActualTCPPose())
             if not self._control.setWatchdog(self.watchdog_frequency):
                 raise CBLError("the controller refused setWatchdog")
+            self._armed = True
+            self._kick()  # armed now: the loop's first cycle may come later than the watchdog allows
             self._commanded = _as_pose(receive.getActualTCPPose())
             self.controller = {"model": "UR5", "version": ".".join(map(str, version)),
                                "series": checks.controller_series(version), "frequency": self.frequency}
@@ -196,13 +201,27 @@ class RTDEBackend(RobotBackend):
             self._atexit = None
 
     def _shutdown(self) -> None:
-        """servoStop then stopScript, once, whoever gets here first; then disconnect."""
+        """servoStop then stopScript, once, whoever gets here first; then disconnect. Whoever
+        comes second waits until that is done: the robot is stopped when close() returns."""
         with self._lock:
-            if self._shut:
-                return
-            self._shut, self._held, self._segment = True, True, None
+            second = self._shut
+            self._shut = True
+        if second:
+            self._shutdown_done.wait(4 * BLOCKING_CALL_TIMEOUT)
+            return
+        try:
+            self._stop_and_disconnect()
+        finally:
+            self._shutdown_done.set()
+
+    def _stop_and_disconnect(self) -> None:
+        with self._lock:
+            self._held, self._segment = True, None
             control, receive = self._control, self._receive
             if control is not None:
+                # One last kick: the stop below must be this program's servoStop and stopScript,
+                # not the watchdog's (servoStop waits for the robot to stand).
+                bounded_call(control.kickWatchdog)
                 bounded_call(control.servoStop, SERVO_STOP_DECELERATION)
                 try:
                     control.stopScript()
@@ -214,6 +233,10 @@ class RTDEBackend(RobotBackend):
                         iface.disconnect()
                 except Exception:
                     pass
+            # Let ur-rtde's objects go now: their destructors disconnect again, sleeping 0.5 s
+            # each with the GIL held, which at a later garbage collection would stall every
+            # other thread of the process (another backend's servo loop among them).
+            self._control = self._receive = None
 
     def _check_open(self) -> None:
         if self.error is not None:
@@ -307,7 +330,8 @@ class RTDEBackend(RobotBackend):
                 # send it again, then judge the controller afresh. A paused program is the
                 # operator's to play again: the bridge never presses play.
                 try:
-                    if not (self._control.reuploadScript() and self._control.setWatchdog(self.watchdog_frequency)):
+                    self._armed = False
+                    if not self._control.reuploadScript():
                         return False
                 except RuntimeError as e:
                     # ur-rtde's reuploadScript stops a program its cached state still shows as
@@ -318,6 +342,11 @@ class RTDEBackend(RobotBackend):
                 verdict = assess(self._read_state(time.monotonic()), self.period)
             if verdict.kind != "move":
                 return False
+            if not self._armed:  # a new program has no watchdog until it is set again
+                if not self._control.setWatchdog(self.watchdog_frequency):
+                    return False
+                self._armed = True
+                self._kick()
             self._commanded = _as_pose(self._receive.getActualTCPPose())
             self._held, self._segment, self._refused, self._hold_reason = False, None, None, None
             self._hold_code, self._expect_restart = None, False
@@ -337,6 +366,10 @@ class RTDEBackend(RobotBackend):
         alpha = min(1.0, self.speed * self.period / dist if dist > 0 else 1.0,
                     self.angular_speed * self.period / angle if angle > 0 else 1.0)
         return np.array(goal, float) if alpha >= 1.0 else kin.interpolate_poses(self._commanded, goal, alpha)
+
+    def _kick(self) -> None:
+        self._control.kickWatchdog()
+        self._last_kick = time.monotonic()
 
     def _read_state(self, now: float) -> ControllerState:
         r = self._receive
@@ -383,16 +416,15 @@ class RTDEBackend(RobotBackend):
 
     def _run(self) -> None:
         control = self._control
-        last_servo = last_cycle = None
+        last_servo = None
         self.realtime = make_realtime("the RTDE servo loop")
         deadline = time.monotonic()
         try:
             while not self._closing.is_set():
                 now = time.monotonic()
                 events = []
-                if last_cycle is not None and now - last_cycle > 0.5 / self.watchdog_frequency:
-                    self._expect_restart = True  # this loop stalled: the watchdog may have ended the program
-                last_cycle = now
+                if self._last_kick is not None and now - self._last_kick > 0.5 / self.watchdog_frequency:
+                    self._expect_restart = True  # kicks stalled: the watchdog may have ended the program
                 if last_servo is not None and now - last_servo > MISSED_DEADLINE_PERIODS * self.period:
                     self.missed_deadlines += 1
                     events.append(("missed_deadline", {"late_s": now - last_servo - self.period,
@@ -402,7 +434,7 @@ class RTDEBackend(RobotBackend):
                     state = self._read_state(now)
                     events += self._judge(state)
                     if state.stale_s <= 2.0 * self.period:
-                        control.kickWatchdog()
+                        self._kick()
                     pose = None if (self._held or self._shut or self._closing.is_set()) else self._next_pose(now)
                     if pose is not None:
                         ok = control.servoL(pose.tolist(), self.speed, self.acceleration, self.period,

@@ -83,6 +83,9 @@ class SafetyMonitor:
 
     def _raise_if_fatal(self) -> None:
         if self._fatal:
+            # The abort may have come from the servo thread, still stopping the robot: close
+            # is idempotent and returns once servoStop and stopScript have gone out.
+            self.backend.close()
             raise BridgeAbort(f"bridge aborted: {self.aborted}")
 
     def _stop(self, kind: str, reason: str) -> None:

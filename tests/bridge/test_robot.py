@@ -35,7 +35,7 @@ def ur():
 
 def assert_ends_with_stop_then_script(robot):
     names = [n for n in robot.names() if n in ("servoL", "servoStop", "stopScript")]
-    assert names.count("stopScript") == 1, names
+    assert names.count("stopScript") == 1, robot.names()[-12:]
     i = names.index("stopScript")
     assert i > 0 and names[i - 1] == "servoStop", names[-5:]
     assert "servoL" not in names[i:]

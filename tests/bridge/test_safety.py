@@ -34,13 +34,14 @@ def rig(tmp_path):
         backend = make_backend(robot, frequency=frequency)
         backend.connect()
         monitor = SafetyMonitor(limits or SafetyLimits(), backend, tmp_path / log, **kw)
-        made.append((monitor, backend))
+        made.append((monitor, backend, robot))
         return robot, backend, monitor
 
     yield make
-    for monitor, backend in made:
+    for monitor, backend, robot in made:
         monitor.close()
         backend.close()
+        robot.close()
 
 
 def read_log(monitor):
