@@ -62,10 +62,11 @@ SERVO_STOP_DECELERATION = 10.0
 # than a whole period late, the controller has been left without a target: that cycle
 # missed its deadline. Only counted while servoing; an idle loop has no deadline.
 MISSED_DEADLINE_PERIODS = 2.0
-# The controller stops the program when no kick comes for 1/WATCHDOG_FREQUENCY s: 100 ms,
-# a dozen servo periods, long enough for a GIL stall, short enough that a frozen bridge
-# moves the robot at most 2.5 cm at 0.25 m/s.
-WATCHDOG_FREQUENCY = 10.0        # Hz
+# The controller stops the program when no kick comes for 1/WATCHDOG_FREQUENCY s: 0.5 s.
+# ur-rtde's servoStop blocks until the robot stands, with no kick going out (20 to 100 ms
+# here, seconds on a starved host); at 10 Hz the watchdog ended the program in the middle
+# of the bridge's own stops. A dead bridge's robot holds its last (checked) target until then.
+WATCHDOG_FREQUENCY = 2.0         # Hz
 # ur-rtde's own receive threads at this SCHED_FIFO priority (its rt_priority argument),
 # above the servo loop's (cbl_core.realtime.PRIORITY): the state the loop reads each cycle
 # must have arrived. Without the right to real-time scheduling ur-rtde carries on without it.
@@ -306,7 +307,9 @@ class RTDEBackend(RobotBackend):
         with self._lock:
             self._held, self._segment = True, None
             if self._control is not None and not self._shut and self._hold_code != "stale":
-                # servoStop waits for the script's answer, which stale output never brings
+                # servoStop waits for the script's answer (stale output never brings it), and
+                # no kick goes out meanwhile: kick first, so the watchdog's whole period is left
+                self._kick()
                 self._control.servoStop(SERVO_STOP_DECELERATION)
 
     def sync(self) -> None:
@@ -410,6 +413,7 @@ class RTDEBackend(RobotBackend):
             self.stale_stops += int(stale)
             self._held, self._segment = True, None
             if not stale:  # servoStop waits for the script's answer, which a stale output never brings
+                self._kick()
                 self._control.servoStop(SERVO_STOP_DECELERATION)
             events.append(("hold", {"reason": self._hold_reason}))
         return events
@@ -423,14 +427,15 @@ class RTDEBackend(RobotBackend):
             while not self._closing.is_set():
                 now = time.monotonic()
                 events = []
-                if self._last_kick is not None and now - self._last_kick > 0.5 / self.watchdog_frequency:
-                    self._expect_restart = True  # kicks stalled: the watchdog may have ended the program
                 if last_servo is not None and now - last_servo > MISSED_DEADLINE_PERIODS * self.period:
                     self.missed_deadlines += 1
                     events.append(("missed_deadline", {"late_s": now - last_servo - self.period,
                                                        "count": self.missed_deadlines}))
                 sent = False
                 with self._lock:
+                    # judged after the lock: a stop() in another thread may have held it long
+                    if self._last_kick is not None and time.monotonic() - self._last_kick > 0.5 / self.watchdog_frequency:
+                        self._expect_restart = True  # kicks stalled: the watchdog may have ended the program
                     state = self._read_state(now)
                     events += self._judge(state)
                     if state.stale_s <= 2.0 * self.period:

@@ -194,13 +194,13 @@ def test_stale_output_holds_within_two_periods_without_waiting_on_the_script(ur)
         assert ur.wait_for(lambda: len(ur.of("servoL")) > 3)
         stops = len(ur.of("servoStop"))
         t0 = time.monotonic()
-        ur.freeze(0.6)
+        ur.freeze(0.9)  # longer than the watchdog's 0.5 s
         assert ur.wait_for(lambda: backend.hold_reason() is not None, timeout=1.0)
         detected = time.monotonic() - t0
         sent_after = [c for c in ur.of("servoL") if c[0] > t0 + 3 * PERIOD + 0.01]
         assert "stale" in backend.hold_reason() and backend.stale_stops == 1
         assert len(ur.of("servoStop")) == stops
-        assert ur.wait_for(lambda: ur.ctrl.stats["watchdog_expiries"] == 1, timeout=1.0)
+        assert ur.wait_for(lambda: ur.ctrl.stats["watchdog_expiries"] == 1, timeout=1.5)
     print(f"stale output held after {1000 * detected:.0f} ms")
     assert detected < 2 * PERIOD + 2 * PERIOD + 0.05  # two periods, a cycle to read it, this host's jitter
     assert sent_after == []
@@ -208,11 +208,11 @@ def test_stale_output_holds_within_two_periods_without_waiting_on_the_script(ur)
 
 def test_a_frozen_bridge_is_stopped_by_the_controllers_watchdog(ur):
     with make_backend(ur) as backend:
-        assert ur.of("setWatchdog")[0][2] == (10.0,)
-        time.sleep(0.3)
+        assert ur.of("setWatchdog")[0][2] == (2.0,)
+        time.sleep(0.8)
         assert ur.ctrl.program_running  # kicked every cycle
-        ur.delay_on["kickWatchdog"] = 0.4  # the servo loop freezes for 0.4 s
-        assert ur.wait_for(lambda: ur.ctrl.stats["watchdog_expiries"] == 1, timeout=1.0)
+        ur.delay_on["kickWatchdog"] = 0.9  # the servo loop freezes for 0.9 s
+        assert ur.wait_for(lambda: ur.ctrl.stats["watchdog_expiries"] == 1, timeout=1.5)
         assert not ur.ctrl.program_running
         assert ur.wait_for(lambda: backend.hold_reason() is not None, timeout=1.0)
 

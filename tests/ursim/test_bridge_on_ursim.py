@@ -77,10 +77,10 @@ def children():
 
 
 def moving(backend, timeout=6.0) -> bool:
-    """True once the backend accepts waypoints. On this host the servo loop's first
-    kickWatchdog sometimes comes after the 100 ms watchdog has already ended the program
-    (see the report); the loop then holds with a resumable stop, which resume() re-uploads."""
-    time.sleep(0.3)  # past the connect window: 100 ms watchdog, + one 4 s kick timeout seen (the report)
+    """True once the backend accepts waypoints: a hold of the first cycles (stale output on
+    a loaded host, or a program the watchdog ended) is resumed, as the bridge's monitor
+    would on fresh markers."""
+    time.sleep(0.3)
     end = time.monotonic() + timeout
     tries = 0
     while time.monotonic() < end:
@@ -335,7 +335,7 @@ def test_sigkill_of_the_bridge_stops_the_program_within_the_watchdog(sims, child
         emu = sim.stats()
         print(f"SIGKILL -> program stopped after {1000 * took:.0f} ms wall ({1000 * ts_took:.0f} ms controller "
               f"time); watchdog expiries {expiries} -> {emu['watchdog_expiries']}")
-        assert took < 0.5
+        assert took < 1.0  # the watchdog's 0.5 s, a period, this host's stalls
         assert emu["watchdog_expiries"] == expiries + 1 and not emu["program_running"]
         q = r.getActualQ()
         time.sleep(0.3)
@@ -448,7 +448,7 @@ def test_sigterm_of_cbl_bridge_stops_servo_then_script(twin_sim, children, tmp_p
     assert drift < 1e-3 and qd < 1e-2  # at rest
     # Whether stopScript or the watchdog ended the program is printed, not asserted: the
     # backend does not kick the watchdog while its servoStop waits in shutdown, so on a
-    # loaded host the 100 ms watchdog can end the program before stopScript goes out (the
+    # loaded host the watchdog can end the program before stopScript goes out (the
     # report). The emulator's stats have no per-command counters to see servoStop's order by.
     ended_by = "watchdog" if emu["watchdog_expiries"] > before["watchdog_expiries"] else "stopScript"
     print(f"  program ended by {ended_by} (running at SIGTERM: {before['program_running']})")
