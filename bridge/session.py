@@ -349,6 +349,10 @@ class BridgeSession:
                 theta.apply(self.mirror.act(obs))
                 poses = self._within_speed(env.junction_poses(b, theta.theta, before_theta))
                 end = self._released(errors, stats)
+                if end is None and self.monitor.resumes != self._resumes:
+                    # The robot stopped short of the path and restarted from where it stands:
+                    # back to the batch's first pose from rest, then the batch (checked from there).
+                    end = self._move_to(poses[0], errors, stats)
                 if end is not None:
                     break
                 allowed, reason = self.monitor.check_batch(poses, self.period)
