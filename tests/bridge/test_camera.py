@@ -189,14 +189,14 @@ def plant():
     p.close()
 
 
-def _check_twin_frames(cam, frames=3):
+def _check_twin_frames(cam, frames=3, size=(1280, 720)):
     from bridge.aruco import detect_markers
 
-    assert cam.size == (1280, 720) and cam.task == "CBL-CubePushDifficult-v0"
+    assert cam.size == size and cam.task == "CBL-CubePushDifficult-v0"
     stamps = []
     for _ in range(frames):
         image, stamp = cam.read(timeout=3.0)
-        assert image is not None and image.shape == (720, 1280, 3)
+        assert image is not None and image.shape == (size[1], size[0], 3)
         # a picture takes ~0.1 s here, more on a busy host; the first one may have waited
         assert 0.0 <= time.monotonic() - stamp < 0.4 + 0.2 * (not stamps)
         stamps.append(stamp)
@@ -237,10 +237,10 @@ def test_the_twin_plant_streams_its_markers_while_it_steps(plant):
 
 @pytest.mark.slow
 def test_the_twin_camera_process_streams_the_plants_scene(plant):
-    from cbl.ursim.camera_server import TwinCameraProcess
+    from cbl.ursim.camera_server import CAMERA_SIZE, TwinCameraProcess
 
     with TwinCameraProcess(plant, HOST, 0) as proc, StreamCamera(HOST, proc.port) as cam:
-        _check_twin_frames(cam)
+        _check_twin_frames(cam, size=CAMERA_SIZE)  # the emulator's cheaper pictures
         plant.reset_scene(5)  # the picture follows the plant's scene: the cube moved
         marker_in_base = plant.world.truth()["object"] @ plant.world.mounts["object"][0]
         time.sleep(0.3)
@@ -254,4 +254,5 @@ def test_the_twin_camera_process_streams_the_plants_scene(plant):
         assert {2, 4} <= set(seen)
         T_cam_base = seen[2].T_cam_marker @ np.linalg.inv(np.asarray(spec["base"]["pose_in_base"]))
         seen_in_base = np.linalg.inv(T_cam_base) @ seen[4].T_cam_marker
-        assert np.linalg.norm(seen_in_base[:3, 3] - marker_in_base[:3, 3]) < 0.02
+        # one unfiltered 640x360 picture: 36 mm off measured (the filtered 1280x720 twin errs ~5 mm)
+        assert np.linalg.norm(seen_in_base[:3, 3] - marker_in_base[:3, 3]) < 0.06
