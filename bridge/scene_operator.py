@@ -4,8 +4,9 @@ episode ended.
 On a real cell that is a person: the bridge asks them to set the scene up and waits for
 Enter, and success is not known to it (`PersonAtTheCell`). Against `cbl ursim` the
 emulator's own scene does both, through its dashboard's emulator-only commands
-(`UrsimScene`: `ursim reset SEED` puts the task's IC of that seed with the twin's
-discrepancies and the arm at its start joints; `ursim scene` reads success and collision).
+(`UrsimScene`: `unlock protective stop`, then `ursim reset SEED` puts the task's IC of
+that seed with the twin's discrepancies and the arm at its start joints; `ursim scene`
+reads success and collision).
 """
 from __future__ import annotations
 
@@ -60,6 +61,11 @@ class UrsimScene:
                            "is this a real robot's dashboard? (--camera ursim is for cbl ursim)") from None
 
     def reset(self, ic_seed) -> dict:
+        # As the person putting a cell back does: a protective stop of the last episode is
+        # unlocked on the pendant first (the robot's program is then uploaded again).
+        self._file.write(b"unlock protective stop\n")
+        self._file.flush()
+        self._file.readline()
         answer = self._ask(f"ursim reset {int(ic_seed)}")
         if isinstance(answer, dict) and answer.get("error"):
             raise CBLError(f"cbl ursim could not reset its scene: {answer['error']}")
