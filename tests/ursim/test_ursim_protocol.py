@@ -6,7 +6,6 @@ hold the GIL while they block, so an emulator in the test's own process would st
 """
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -20,6 +19,7 @@ from cbl.ursim.control_script import ControlScript
 from cbl.ursim.kinematics import MODELS, Arm, dh_fk
 from cbl.ursim.plant import KinematicPlant
 from cbl_core import ur5_kinematics as K
+from ursim_proc import dash
 
 ROOT = Path(__file__).resolve().parents[2]
 Q0 = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
@@ -165,16 +165,7 @@ class Sim:
         self.ready = json.loads(line)
 
     def dash(self, *cmds):
-        with socket.create_connection((self.host, 29999), timeout=5) as s:
-            f = s.makefile("rw")
-            greeting = f.readline().strip()
-            assert greeting == "Connected: Universal Robots Dashboard Server"
-            out = []
-            for cmd in cmds:
-                f.write(cmd + "\n")
-                f.flush()
-                out.append(f.readline().strip())
-        return out if len(out) > 1 else out[0]
+        return dash(self.host, *cmds)
 
     def close(self):
         self.proc.terminate()

@@ -57,6 +57,19 @@ def kill_tree(proc: subprocess.Popen | None, sig=signal.SIGKILL) -> None:
         pass
 
 
+def dash(host: str, *cmds, timeout=5.0):
+    """The emulator's dashboard answers to `cmds` (one string for one command), over one connection."""
+    with socket.create_connection((host, 29999), timeout=timeout) as s:
+        f = s.makefile("rw")
+        assert f.readline().strip() == "Connected: Universal Robots Dashboard Server"
+        out = []
+        for cmd in cmds:
+            f.write(cmd + "\n")
+            f.flush()
+            out.append(f.readline().strip())
+    return out if len(out) > 1 else out[0]
+
+
 class Sim:
     """`python -m cbl.ursim.cli --host HOST --json ARGS...` in its own process group."""
 
@@ -81,15 +94,7 @@ class Sim:
             self.stderr_lines.append(line)
 
     def dash(self, *cmds, timeout=5.0):
-        with socket.create_connection((self.host, 29999), timeout=timeout) as s:
-            f = s.makefile("rw")
-            assert f.readline().strip() == "Connected: Universal Robots Dashboard Server"
-            out = []
-            for cmd in cmds:
-                f.write(cmd + "\n")
-                f.flush()
-                out.append(f.readline().strip())
-        return out if len(out) > 1 else out[0]
+        return dash(self.host, *cmds, timeout=timeout)
 
     def stats(self) -> dict:
         return json.loads(self.dash("ursim stats"))
