@@ -23,7 +23,7 @@ from .chaos_command import add_chaos_parser
 from .experiment_commands import add_experiment_parsers
 from .ursim.cli import add_ursim_parser
 from .roles import cmd_actors, cmd_learner, cmd_router, cmd_status
-from .commands import (cmd_bench_gmr, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_refine, cmd_hap_build,
+from .commands import (cmd_bench_gmr, cmd_bench_robot, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_refine, cmd_hap_build,
                        cmd_hap_audit, cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
                        cmd_ur5_fk, cmd_ur5_ik, cmd_ur5_urdf)
 
@@ -293,6 +293,13 @@ def build_parser() -> argparse.ArgumentParser:
     bpipe.add_argument("--seconds", type=_positive_float, default=15.0, help="steady-state window per phase")
     bpipe.add_argument("--json", action="store_true")
     bpipe.set_defaults(func=cmd_bench_pipeline)
+    brob = bench_sub.add_parser("robot", help="the robot path's real-time figures through ur-rtde against cbl ursim "
+                               "--model ur5 (125 Hz; the bridge refuses a UR5e at connect)")
+    brob.add_argument("--seconds", type=_positive_float, default=5.0, help="servoL window (default 5 s)")
+    brob.add_argument("--trials", type=_positive_int, default=5, help="stop and stale-marker trials (default 5)")
+    brob.add_argument("--host", default="127.0.0.91", help="the loopback address the emulator binds (default 127.0.0.91)")
+    brob.add_argument("--json", action="store_true")
+    brob.set_defaults(func=cmd_bench_robot)
     return p
 
 

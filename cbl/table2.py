@@ -8,16 +8,14 @@ the lock-step twin's, on every task: the robot path with real timing."""
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
-import sys
-import time
 from pathlib import Path
 
 from cbl_core.atomic import atomic_write_text
 from cbl_core.errors import CBLError
 
 from .bridge_command import IC_STREAM, METHODS, run_bridge
+from .ursim.process import EmulatorProcess
 
 DEFAULT_METHODS = ("gmm", "sac-gmm", "sac-gmm-hap")
 PAPER = {"gmm": "20%", "sac-gmm": "40%", "sac-gmm-hap": "70%"}  # the paper's Table II, real UR5
@@ -97,41 +95,6 @@ def _markdown(res: dict) -> str:
 
 
 # ------------------------------------------------------------------ through cbl ursim
-URSIM_READY_S = 180.0  # s for `cbl ursim --task` to build its twin scene and listen
-
-
-class _Emulator:
-    """`cbl ursim --task T --discrepancy table2` in a child process on `host`, until closed."""
-
-    def __init__(self, task: str, host: str, log_path: Path):
-        log_path.parent.mkdir(parents=True, exist_ok=True)
-        self._log = open(log_path, "w")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "cbl.ursim.cli", "--host", host, "--task", task, "--discrepancy", "table2",
-             "--seed", str(IC_STREAM), "--json"], stdout=subprocess.PIPE, stderr=self._log, text=True)
-        end = time.monotonic() + URSIM_READY_S
-        line = ""
-        while time.monotonic() < end and self.proc.poll() is None:
-            line = self.proc.stdout.readline()
-            if line.startswith("{") and json.loads(line).get("ready"):
-                return
-        self.close()
-        raise CBLError(f"cbl ursim did not start on {host} (its log: {log_path}): {line.strip()[:200]}")
-
-    def close(self) -> dict:
-        stats = {}
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                out, _ = self.proc.communicate(timeout=30)
-                last = [x for x in out.splitlines() if x.startswith("{")]
-                stats = json.loads(last[-1]) if last else {}
-            except (subprocess.TimeoutExpired, ValueError):
-                self.proc.kill()
-        self._log.close()
-        return stats
-
-
 def table2_ursim(out_dir, tasks, methods=DEFAULT_METHODS, episodes: int = 20, refine_episodes: int = 5,
                  host: str = "127.0.0.1", progress: bool = True) -> dict:
     """Each task's methods on the lock-step twin and through ur-rtde against `cbl ursim`, on
@@ -147,7 +110,8 @@ def table2_ursim(out_dir, tasks, methods=DEFAULT_METHODS, episodes: int = 20, re
             done = run_dir / "report.json"
             report = _finished(done, episodes, refine_episodes)
             if report is None:
-                emulator = _Emulator(task, host, run_dir / "ursim.log")
+                emulator = EmulatorProcess(host, "--task", task, "--discrepancy", "table2", "--seed", str(IC_STREAM),
+                                               log_path=run_dir / "ursim.log")
                 try:
                     report = run_bridge(task, f"ur-rtde://{host}", "ursim", method, episodes=episodes,
                                         refine_episodes=refine_episodes, seed=IC_STREAM, run_dir=run_dir,
