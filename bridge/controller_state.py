@@ -35,10 +35,41 @@ def _bit(value: int, bit: int) -> bool:
     return bool((int(value) >> bit) & 1)
 
 
+class OutputAge:
+    """How old the controller's newest package is, from the controller's own timestamps.
+
+    Counting from when the servo loop first *saw* a new timestamp would add the loop's
+    phase against the controller's: a package that came 1 ms after one read is seen a
+    period later, so one package a little late would read as two periods of silence. Here
+    the offset between the two clocks is the smallest (now - timestamp) seen, which is the
+    fastest delivery; a package's age is how much later than that it is now. The offset may
+    creep up by DRIFT s per s, so two clocks that drift apart are followed; a timestamp
+    that goes back (the controller restarted) starts over."""
+
+    DRIFT = 1e-4  # s/s: far above two quartz clocks' drift (tens of ppm)
+
+    def __init__(self):
+        self._ts = self._offset = self._t = None
+
+    def update(self, now: float, timestamp: float) -> float:
+        """The age (s) of the newest package at `now` (the bridge's monotonic clock)."""
+        ts = float(timestamp)
+        if self._ts is None or ts < self._ts:
+            self._ts, self._offset, self._t = ts, now - ts, now
+            return 0.0
+        self._offset += self.DRIFT * max(0.0, now - self._t)
+        self._t = now
+        if ts != self._ts:
+            self._ts = ts
+            self._offset = min(self._offset, now - ts)
+        return max(0.0, now - ts - self._offset)
+
+
 @dataclasses.dataclass(frozen=True)
 class ControllerState:
-    """One cycle's reading. `stale_s`: how long (s, the bridge's clock) the controller's
-    timestamp has not advanced; more than two periods means its output stopped."""
+    """One cycle's reading. `stale_s`: the age (s) of the controller's newest output
+    package beyond the fastest delivery seen (`OutputAge`); more than two periods means
+    its output stopped."""
     runtime_state: int
     safety_bits: int
     robot_bits: int

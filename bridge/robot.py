@@ -78,7 +78,8 @@ class RobotBackend(abc.ABC):
     period: float = 0.008            # s, one servo cycle
     lock_step = False
     on_event = None
-    missed_deadlines = 0
+    missed_deadlines = 0             # servo cycles that went out over a period late
+    stalls = 0                       # of them, gaps longer than the controller's lookahead
     protective_stops = 0
     servo_false = 0                  # waypoints the controller refused (servoL returned False)
     max_step_mm = 0.0                # the largest commanded step of one servo period
@@ -134,7 +135,8 @@ class RobotBackend(abc.ABC):
 
     def stats(self) -> dict:
         return {"max_step_mm": round(float(self.max_step_mm), 3), "servo_false": int(self.servo_false),
-                "missed_deadlines": int(self.missed_deadlines), "protective_stops": int(self.protective_stops)}
+                "missed_deadlines": int(self.missed_deadlines), "stalls": int(self.stalls),
+                "protective_stops": int(self.protective_stops)}
 
     def __enter__(self):
         try:

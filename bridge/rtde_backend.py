@@ -40,7 +40,7 @@ from cbl_core.errors import CBLError
 from cbl_core.realtime import make_realtime
 
 from . import connect_checks as checks
-from .controller_state import RUNTIME_STOPPED, ControllerState, assess
+from .controller_state import RUNTIME_STOPPED, ControllerState, OutputAge, assess
 from .robot import BLOCKING_CALL_TIMEOUT, RobotBackend, _as_pose, _in_range, _one_line, bounded_call
 
 NOT_INSTALLED = "ur-rtde is not installed: pip install 'cbl[robot]' (ur-rtde)"
@@ -60,7 +60,11 @@ ANGULAR_SPEED = 0.6              # rad/s
 SERVO_STOP_DECELERATION = 10.0
 # A servoL target lasts one period (`time` = 1/frequency). When the next one goes out more
 # than a whole period late, the controller has been left without a target: that cycle
-# missed its deadline. Only counted while servoing; an idle loop has no deadline.
+# missed its deadline (counted and reported). Only while servoing; an idle loop has none.
+# A gap shorter than the lookahead is smoothed by the controller (the robot slows toward
+# its last target) and the step clamp bounds the catch-up: no stop. A gap longer than it
+# is a stall: the robot has stood at a point of the path the skill has left, and the
+# safety monitor stops until fresh markers (a stop, a resume and an eased return).
 MISSED_DEADLINE_PERIODS = 2.0
 # The controller stops the program when no kick comes for 1/WATCHDOG_FREQUENCY s: 0.5 s.
 # ur-rtde's servoStop blocks until the robot stands, with no kick going out (20 to 100 ms
@@ -126,10 +130,10 @@ class RTDEBackend(RobotBackend):
         self._refused = None                 # servoL returned False: why, until resume()
         self._fatal_reason = None
         self._pstop = self._estop = False
-        self._ts_last, self._ts_changed = None, None
+        self._output_age = OutputAge()
         self._atexit = None
         self.controller = None
-        self.missed_deadlines = self.protective_stops = self.servo_false = 0
+        self.missed_deadlines = self.stalls = self.protective_stops = self.servo_false = 0
         self.max_step_mm = 0.0
         self.stale_stops = 0
         self.realtime = None                 # whether the servo thread got SCHED_FIFO
@@ -286,7 +290,7 @@ class RTDEBackend(RobotBackend):
 
     def stats(self) -> dict:
         return {"max_step_mm": round(self.max_step_mm, 3), "servo_false": self.servo_false,
-                "missed_deadlines": self.missed_deadlines, "protective_stops": self.protective_stops,
+                "missed_deadlines": self.missed_deadlines, "stalls": self.stalls, "protective_stops": self.protective_stops,
                 "stale_stops": self.stale_stops, "realtime": self.realtime}
 
     # ------------------------------------------------------------------ commands
@@ -326,7 +330,7 @@ class RTDEBackend(RobotBackend):
         watchdog, the pendant) is uploaded again first."""
         with self._lock:
             self._check_open()
-            state = self._read_state(time.monotonic())
+            state = self._read_state()
             verdict = assess(state, self.period)
             if verdict.code == "not_playing" and state.runtime_state == RUNTIME_STOPPED and self._expect_restart:
                 # ur-rtde's control script ended (a protective stop, the watchdog, stopScript):
@@ -342,7 +346,7 @@ class RTDEBackend(RobotBackend):
                     # ended: the next resume, on fresher state, uploads it plainly.
                     self._emit("upload_failed", _one_line(e))
                     return False
-                verdict = assess(self._read_state(time.monotonic()), self.period)
+                verdict = assess(self._read_state(), self.period)
             if verdict.kind != "move":
                 return False
             if not self._armed:  # a new program has no watchdog until it is set again
@@ -374,13 +378,15 @@ class RTDEBackend(RobotBackend):
         self._control.kickWatchdog()
         self._last_kick = time.monotonic()
 
-    def _read_state(self, now: float) -> ControllerState:
+    def _read_state(self) -> ControllerState:
         r = self._receive
         ts = float(r.getTimestamp())
-        if self._ts_last is None or ts != self._ts_last:
-            self._ts_last, self._ts_changed = ts, now
+        # The age against the time of this read, not `now`: a `now` taken before a wait for
+        # the lock would make the delivery look faster than it can be, and every later
+        # package older than it is (OutputAge keeps the fastest delivery it saw).
+        age = self._output_age.update(time.monotonic(), ts)
         return ControllerState(runtime_state=int(r.getRuntimeState()), safety_bits=int(r.getSafetyStatusBits()),
-                               robot_bits=int(r.getRobotStatus()), timestamp=ts, stale_s=now - self._ts_changed)
+                               robot_bits=int(r.getRobotStatus()), timestamp=ts, stale_s=age)
 
     def _emit(self, kind: str, detail) -> None:
         listener = self.on_event
@@ -429,14 +435,15 @@ class RTDEBackend(RobotBackend):
                 events = []
                 if last_servo is not None and now - last_servo > MISSED_DEADLINE_PERIODS * self.period:
                     self.missed_deadlines += 1
+                    self.stalls += int(now - last_servo > self.period + self.lookahead)
                     events.append(("missed_deadline", {"late_s": now - last_servo - self.period,
-                                                       "count": self.missed_deadlines}))
+                                                       "count": self.missed_deadlines, "stalls": self.stalls}))
                 sent = False
                 with self._lock:
                     # judged after the lock: a stop() in another thread may have held it long
                     if self._last_kick is not None and time.monotonic() - self._last_kick > 0.5 / self.watchdog_frequency:
                         self._expect_restart = True  # kicks stalled: the watchdog may have ended the program
-                    state = self._read_state(now)
+                    state = self._read_state()
                     events += self._judge(state)
                     if state.stale_s <= 2.0 * self.period:
                         self._kick()

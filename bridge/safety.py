@@ -61,7 +61,7 @@ class SafetyMonitor:
         self._dt = None
         self._pstop_times = collections.deque()
         self._seen_pstops = int(getattr(backend, "protective_stops", 0))
-        self._seen_misses = int(getattr(backend, "missed_deadlines", 0))
+        self._seen_stalls = int(getattr(backend, "stalls", 0))
         self._watchdog, self._watchdog_stop = None, threading.Event()
         self.log.write("limits", limits=limits.to_dict())
         for text in limits.loosened:
@@ -129,11 +129,14 @@ class SafetyMonitor:
             elif new > 0:
                 self._paused = f"protective stop ({n} within {window:g} s)"
                 self._stop("protective_stop", self._paused)
-            misses = int(getattr(b, "missed_deadlines", 0))
-            if misses > self._seen_misses:
-                self._seen_misses = misses
+            # A short miss the controller's lookahead smooths (bridge.rtde_backend); a stall
+            # left the robot standing off the path.
+            stalls = int(getattr(b, "stalls", 0))
+            if stalls > self._seen_stalls:
+                self._seen_stalls = stalls
                 if self._hold is None and self._paused is None:
-                    self._hold = f"missed servo deadline ({misses} so far)"
+                    self._hold = (f"servo stall: a gap over the lookahead ({stalls} so far, "
+                                  f"{int(getattr(b, 'missed_deadlines', 0))} missed deadlines)")
                     self._stop("stop", self._hold)
             held = b.hold_reason()
             if held is not None and self._paused is None and fatal is None:

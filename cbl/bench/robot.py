@@ -67,7 +67,7 @@ def _servo_cadence(backend, control, seconds: float) -> dict:
             "gap_p99_over_period": round(float(np.percentile(gaps, 99)) / p, 3),
             "gap_max_over_period": round(float(np.max(gaps)) / p, 3),
             "gaps_over_1.5_periods": int(np.sum(gaps > 1.5 * p)),
-            "missed_deadlines": backend.missed_deadlines, "max_step_mm": round(backend.max_step_mm, 3),
+            "missed_deadlines": backend.missed_deadlines, "stalls": backend.stalls, "max_step_mm": round(backend.max_step_mm, 3),
             "step_limit_mm": round(1000 * backend.speed * p, 3), "tcp_lag_mean_mm": round(1000 * np.mean(lags), 2)}
 
 

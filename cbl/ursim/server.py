@@ -65,7 +65,8 @@ class URSim:
         self.realtime = make_realtime("ursim's real-time loop")
         c = self.controller
         dt = c.dt
-        deadline = time.monotonic() + dt
+        self._t0 = time.monotonic()
+        deadline = self._t0 + dt
         while not self._stop.is_set():
             now = time.monotonic()
             if now < deadline:
@@ -83,7 +84,11 @@ class URSim:
                 c.step()
                 self.periods += 1
                 if time.monotonic() >= self._freeze_until:
-                    self.rtde.publish(c.snapshot(), c.tick)
+                    snapshot = c.snapshot()
+                    # A UR's timestamp is the time since its controller started, a clock: the
+                    # controller's tick count falls behind it when this loop skips periods.
+                    snapshot["timestamp"] = t_work - self._t0
+                    self.rtde.publish(snapshot, c.tick)
                 work = time.monotonic() - t_work
                 self.max_work = max(self.max_work, work)
                 self.long_periods += work > dt  # a period whose work outlasted it: its package came late

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from bridge import connect_checks as checks
-from bridge.controller_state import ControllerState, assess
+from bridge.controller_state import ControllerState, OutputAge, assess
 from bridge.session import Pacer
 from cbl_core import ur5_kinematics as kin
 from cbl_core.errors import CBLError
@@ -94,3 +94,22 @@ def test_the_pacer_keeps_deadlines_and_never_bursts_after_an_overrun():
     assert p.overruns == 1 and slept[-1] == pytest.approx(0.03)  # no sleep for the late step
     p.wait()
     assert slept[-1] == pytest.approx(0.05)  # then whole periods again, not a burst of short ones
+
+
+def test_output_age_counts_from_the_fastest_delivery_not_from_the_loops_phase():
+    P = 0.008
+    age = OutputAge()
+    # Packages every period, each seen by a loop that reads 0.5 ms before the next arrives:
+    # seen up to a period after it came, which is not silence.
+    assert age.update(100.0 + 0.0030, 0.0) == 0.0
+    ages = [age.update(100.0 + k * P + 0.0075, k * P) for k in range(1, 50)]
+    assert max(ages) <= 0.0046
+    # One package a period late, in the worst phase: still under two periods.
+    assert age.update(100.0 + 50 * P + 0.0079, 49 * P) < 2 * P
+    # Output stops: the age grows with the bridge's clock, past two periods in 2.5.
+    assert age.update(100.0 + 52.5 * P, 49 * P) > 2 * P
+    # A clock that drifts 50 ppm from the bridge's is followed, not read as ever older.
+    drift = [age.update(200.0 + k * P * (1 + 5e-5), 1000.0 + k * P) for k in range(20000)]
+    assert max(drift[100:]) < P
+    # The controller restarted its clock: start over.
+    assert age.update(500.0, 0.5) == 0.0 and age.update(500.008, 0.508) < 1e-9

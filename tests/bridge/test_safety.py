@@ -240,18 +240,40 @@ def test_stale_markers_are_stopped_by_the_watchdog_threads_first_tick_after(rig)
     assert latencies  # at least one trial of 12 that no stall of this host stopped first
 
 
-def test_a_missed_servo_deadline_stops_until_fresh_markers(rig):
+def test_a_servo_stall_stops_until_fresh_markers(rig):
+    """A gap over the controller's lookahead (0.1 s) left the robot standing off the path."""
     robot, backend, monitor = rig()
     fresh(monitor)
     assert monitor.command(steps((0.01, 0, 0))[0], DT)
     assert robot.wait_for(lambda: robot.of("servoL"))
-    robot.delay_on["servoL"] = 3.0 / SLOW  # one cycle overruns by two periods
+    robot.delay_on["servoL"] = 3.0 / SLOW  # one cycle overruns by two periods of 0.1 s
     assert robot.wait_for(lambda: robot.of("servoStop"))
-    assert backend.missed_deadlines >= 1
+    assert backend.missed_deadlines >= 1 and backend.stalls >= 1
     assert not monitor.command(robot.pose, DT)
-    assert read_log(monitor)[-1]["reason"].startswith("missed servo deadline")
+    assert read_log(monitor)[-1]["reason"].startswith("servo stall: a gap over the lookahead")
     fresh(monitor)
     assert monitor.command(robot.pose + [0, 0.005, 0, 0, 0, 0], DT)
+
+
+def test_a_missed_deadline_within_the_lookahead_is_counted_not_stopped(rig):
+    """At 125 Hz one cycle 32 ms late: the controller's lookahead smooths it and the step
+    clamp bounds the catch-up, so the robot goes on (a stop would move it more). A trial
+    in which this host stalled the loop past the lookahead (a real stall) is run again."""
+    for trial in range(5):
+        robot, backend, monitor = rig(frequency=125.0, log=f"run{trial}.jsonl")
+        fresh(monitor)
+        assert monitor.command(steps((0.01, 0, 0))[0], DT)
+        assert robot.wait_for(lambda: len(robot.of("servoL")) > 2)
+        robot.delay_on["servoL"] = 0.032
+        assert robot.wait_for(lambda: backend.missed_deadlines >= 1)
+        n = len(robot.of("servoL"))
+        assert robot.wait_for(lambda: len(robot.of("servoL")) > n + 3)
+        monitor.tick(time.monotonic())
+        if backend.stalls == 0:
+            break
+    assert backend.stalls == 0 and robot.of("servoStop") == []
+    assert monitor.holding is None and monitor.command(steps((0.01, 0, 0), (0.001, 0, 0))[1], DT)
+    assert "stop" not in [r["kind"] for r in read_log(monitor)]
 
 
 # ---------------------------------------------------------------------------- aborts
