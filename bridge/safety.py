@@ -81,7 +81,8 @@ class SafetyMonitor:
         with self._lock:
             return self._refusal()
 
-    def _raise_if_fatal(self) -> None:
+    def raise_if_aborted(self) -> None:
+        """BridgeAbort once the safety system has aborted (from any thread)."""
         if self._fatal:
             # The abort may have come from the servo thread, still stopping the robot: close
             # is idempotent and returns once servoStop and stopScript have gone out.
@@ -198,7 +199,7 @@ class SafetyMonitor:
                     self._hold = (f"markers stale: marker {self._oldest_marker} is {age:.3f} s old "
                                   f"(> {self.limits.marker_max_age:g} s)")
                     self._stop("stop", self._hold)
-        self._raise_if_fatal()
+        self.raise_if_aborted()
 
     def start_watchdog(self) -> None:
         """Tick from a thread every backend period, on the monotonic clock."""
@@ -325,7 +326,7 @@ class SafetyMonitor:
                 k, reason, _, _ = self._violation(P, float(dt))
             if reason is not None:
                 self.log.write(kind, P[min(k, len(P) - 1)], reason, index=k)
-        self._raise_if_fatal()
+        self.raise_if_aborted()
         return k, reason
 
     def command(self, pose, dt: float | None = None) -> bool:
@@ -356,5 +357,5 @@ class SafetyMonitor:
             else:
                 self.log.write(kind, pose, reason)
         self._sync_backend()
-        self._raise_if_fatal()
+        self.raise_if_aborted()
         return reason is None

@@ -304,6 +304,9 @@ class BridgeSession:
         t_start, cfg, log = time.perf_counter(), self.config, self.monitor.log
         before = {k: log.counts.get(k, 0) for k in ("refused", "stop", "protective_stop", "robot_hold")}
         servo_false_before = self.robot.servo_false
+        # An abort in the watchdog's or the servo loop's thread since the last episode ends
+        # the run with its reason (the robot it closed can no longer be synchronised).
+        self.monitor.raise_if_aborted()
         if self.world is not None:
             self.world.reset(ic_seed)
         elif self.scene is not None:

@@ -138,16 +138,37 @@ class TwinWorld:
         self.last_info = info
         return info
 
+    def step_servo(self, q_target: np.ndarray) -> bool:
+        """One period of a UR's servo rate (`cbl ursim`: 125 or 500 Hz): ManiSkill's
+        `BaseEnv.step` less its evaluation, observation and reward, which nobody reads at
+        that rate and which took 40% of the period's work; only the arm-contact check. The
+        task's `evaluate` runs when `success` or `collision` is read. True on a contact."""
+        u = self.u
+        u._step_action(np.asarray(q_target, np.float32))
+        u._elapsed_steps += 1
+        now = u._collision_now() & (u.elapsed_steps > 0)  # as the task's evaluate counts it
+        u._collided = u._collided | now
+        self.time += self.period
+        self.last_info = None
+        return bool(now[0])
+
+    def _info(self) -> dict | None:
+        if self.last_info is None and self.u.elapsed_steps[0] > 0:
+            self.last_info = self.u.evaluate()
+        return self.last_info
+
     def qpos(self) -> np.ndarray:
         return self.u.agent.robot.get_qpos()[0].cpu().numpy().astype(float)
 
     @property
     def success(self) -> bool:
-        return bool(self.last_info["success"]) if self.last_info is not None else False
+        info = self._info()
+        return bool(info["success"]) if info is not None else False
 
     @property
     def collision(self) -> bool:
-        return bool(self.last_info["collision"]) if self.last_info is not None else False
+        info = self._info()
+        return bool(info["collision"]) if info is not None else False
 
     # ------------------------------------------------------------------ ground truth
     def body_pose(self, role: str) -> np.ndarray:

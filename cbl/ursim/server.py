@@ -80,18 +80,21 @@ class URSim:
                     deadline = now
             deadline += dt
             try:
+                # The state as of the deadline (the last step's) goes out first, then the
+                # period's step: a long step delays the next package by its excess only,
+                # never this one by all of it (a UR's output keeps its period).
                 t_work = time.monotonic()
-                c.step()
-                self.periods += 1
-                if time.monotonic() >= self._freeze_until:
+                if t_work >= self._freeze_until:
                     snapshot = c.snapshot()
                     # A UR's timestamp is the time since its controller started, a clock: the
                     # controller's tick count falls behind it when this loop skips periods.
                     snapshot["timestamp"] = t_work - self._t0
                     self.rtde.publish(snapshot, c.tick)
+                c.step()
+                self.periods += 1
                 work = time.monotonic() - t_work
                 self.max_work = max(self.max_work, work)
-                self.long_periods += work > dt  # a period whose work outlasted it: its package came late
+                self.long_periods += work > dt  # outlasted its period: the next package came late
             except Exception:  # noqa: BLE001 - the loop must survive a bad plant step; logged
                 log.exception("ursim real-time step failed")
                 self.counters["step_errors"] += 1

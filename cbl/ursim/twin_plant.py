@@ -99,8 +99,7 @@ class TwinPlant(Plant):
             raise CBLError(f"joint target must be 6 finite numbers, got {q_target!r}")
         with self._lock:
             self._check_open()
-            info = self.world.step(q)
-            self._contact = bool(info["collision_now"])
+            self._contact = self.world.step_servo(q)
             self._steps += 1
             self._read_joints()
 
@@ -123,9 +122,10 @@ class TwinPlant(Plant):
     def scene_status(self) -> dict:
         """success and collision (latched for the episode, as the task counts them) of the
         scene since its reset, the IC seed, and the simulated time since the reset (s)."""
-        w = self.world
-        return {"success": w.success, "collision": w.collision, "ic_seed": self._ic_seed,
-                "time": self._steps * self.period}
+        with self._lock:  # the task's evaluation reads the physics the loop steps
+            w = self.world
+            return {"success": w.success, "collision": w.collision, "ic_seed": self._ic_seed,
+                    "time": self._steps * self.period}
 
     def close(self) -> None:
         with self._picture_lock, self._lock:

@@ -256,6 +256,8 @@ def test_protective_stop_unlock_and_reupload(ur):
     assert sim.dash("ursim protective-stop") == "protective stop"
     assert _wait(lambda: r.isProtectiveStopped())
     assert r.getSafetyMode() == 3 and r.getSafetyStatusBits() & 4
+    # The control interface reads its own RTDE connection: it may see the stop a package later.
+    assert _wait(lambda: not c.isProgramRunning())
     assert not c.servoL(pose, 0.5, 0.5, 0.008, 0.1, 300)
     assert sim.dash("safetystatus") == "Safetystatus: PROTECTIVE_STOP"
     assert sim.dash("unlock protective stop") == "Protective stop releasing"
