@@ -95,6 +95,25 @@ def _markdown(res: dict) -> str:
 
 
 # ------------------------------------------------------------------ through cbl ursim
+def _cpu_ticks() -> list | None:
+    """/proc/stat's machine-wide CPU ticks (user .. steal), or None off Linux."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(x) for x in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return None
+
+
+def _host_load(before, after) -> dict | None:
+    """The fractions of the machine's CPU time idle and stolen by its hypervisor between two
+    readings: a virtual machine's steal pauses the emulator's real-time loop too."""
+    if before is None or after is None:
+        return None
+    d = [b - a for a, b in zip(before, after)]
+    total = sum(d) or 1
+    return {"idle": round((d[3] + d[4]) / total, 3), "steal": round(d[7] / total, 3)}
+
+
 def table2_ursim(out_dir, tasks, methods=DEFAULT_METHODS, episodes: int = 20, refine_episodes: int = 5,
                  host: str = "127.0.0.1", progress: bool = True) -> dict:
     """Each task's methods on the lock-step twin and through ur-rtde against `cbl ursim`, on
@@ -112,6 +131,7 @@ def table2_ursim(out_dir, tasks, methods=DEFAULT_METHODS, episodes: int = 20, re
             if report is None:
                 emulator = EmulatorProcess(host, "--task", task, "--discrepancy", "table2", "--seed", str(IC_STREAM),
                                                log_path=run_dir / "ursim.log")
+                ticks = _cpu_ticks()
                 try:
                     report = run_bridge(task, f"ur-rtde://{host}", "ursim", method, episodes=episodes,
                                         refine_episodes=refine_episodes, seed=IC_STREAM, run_dir=run_dir,
@@ -119,6 +139,7 @@ def table2_ursim(out_dir, tasks, methods=DEFAULT_METHODS, episodes: int = 20, re
                 finally:
                     report_stats = emulator.close()
                 report["ursim"] = report_stats
+                report["host_cpu"] = _host_load(ticks, _cpu_ticks())
                 report["git_commit"] = _commit()
                 atomic_write_text(done, json.dumps(report, indent=2))
             rows[method] = report
@@ -126,6 +147,7 @@ def table2_ursim(out_dir, tasks, methods=DEFAULT_METHODS, episodes: int = 20, re
                                      "ursim": {**rows[m]["total"], "controller": rows[m].get("controller"),
                                                "robot_stats": rows[m].get("robot_stats"),
                                                "emulator": rows[m].get("ursim"),
+                                               "host_cpu": rows[m].get("host_cpu"),
                                                "git_commit": rows[m].get("git_commit")}}
                                  for m in methods}
     atomic_write_text(out_dir / "table2-ursim.json", json.dumps(result, indent=2))
@@ -140,8 +162,8 @@ def _markdown_ursim(res: dict) -> str:
              "emulator's camera. Targets: success at least the twin's minus 5 points, timing within 10% "
              "of the mirror's, 0 refusals, no servo period's step above the loop's limit.", "",
              "| task | method | success, twin | success, ursim | timing ratio | largest step (mm) / limit | "
-             "servoL refused | refusals | robot holds | collisions | commit |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "servoL refused | refusals | robot holds | collisions | emulator's late periods | host CPU stolen | commit |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for task, methods in res["tasks"].items():
         for m, r in methods.items():
             tw, us = r["twin"], r["ursim"]
@@ -149,5 +171,14 @@ def _markdown_ursim(res: dict) -> str:
             lines.append(f"| {task} | {m} | {tw['success_rate']:.0%} | {us['success_rate']:.0%} | "
                          f"{us['timing_ratio']} | {us['max_step_mm']} / {limit} | {us['servo_false']} | "
                          f"{us['refusals']} | {us.get('robot_holds', 0)} | {us['collision_rate']:.0%} | "
-                         f"{us.get('git_commit') or ''} |")
+                         f"{_late(us.get('emulator'))} | {_stolen(us.get('host_cpu'))} | {us.get('git_commit') or ''} |")
     return "\n".join(lines) + "\n"
+
+
+def _late(emulator) -> str:
+    e = emulator or {}
+    return f"{e['long_periods'] / e['periods']:.1%}" if e.get("periods") else ""
+
+
+def _stolen(host_cpu) -> str:
+    return f"{host_cpu['steal']:.0%}" if host_cpu else ""
