@@ -54,7 +54,7 @@ test-robot: setup
 # The quick loop while editing (under a minute): SAC, replay, checkpoints, wire protocol,
 # the learner over Zenoh, UR5 kinematics and collision model; no simulator, no training.
 test-fast: setup
-	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not slow and not robot"
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not slow and not robot and not chaos and not experiment"
 
 bench: setup
 	$(PY) -m pip install -q -e ".[bench]"  # stable-baselines3, the learner's reference in bench pipeline

@@ -11,6 +11,7 @@ arbitrary leading batch dimensions and compute in float64.
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -87,12 +88,21 @@ def axis_angle_to_matrix(rv):
     return np.eye(3) + a * k + b * (k @ k)
 
 
+SCALAR_BATCH = 8  # up to this many matrices, one at a time in plain floats (below)
+
+
 def matrix_to_axis_angle(R):
     """Rotation matrix (..., 3, 3) -> rotation vector (..., 3), angle in [0, pi].
 
     At exactly pi the sign of the axis is arbitrary (both vectors are the same rotation).
+    A few matrices (the servo loops' 125 Hz conversions) go through `_axis_angle_one`: the
+    array form's twenty-odd numpy calls cost 0.3 ms whatever the batch, and took a fifth
+    of the emulator's period.
     """
     R = np.asarray(R, dtype=np.float64)
+    if R.ndim >= 2 and R.shape[-2:] == (3, 3) and int(np.prod(R.shape[:-2])) <= SCALAR_BATCH:
+        flat = R.reshape(-1, 3, 3)
+        return np.array([_axis_angle_one(m) for m in flat]).reshape(R.shape[:-2] + (3,))
     v = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
                         R[..., 1, 0] - R[..., 0, 1]], -1)            # = sin(th) * n
     c = np.clip(0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0), -1.0, 1.0)
@@ -114,6 +124,25 @@ def matrix_to_axis_angle(R):
         n = np.where(np.sum(n * v, axis=-1, keepdims=True) < 0, -n, n)
         rv_large = n * th[..., None]
     return np.where((c < -0.5)[..., None], rv_large, rv_small)
+
+
+def _axis_angle_one(R: np.ndarray) -> list:
+    """`matrix_to_axis_angle` of one matrix, the same steps in Python floats."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    v = [0.5 * (r21 - r12), 0.5 * (r02 - r20), 0.5 * (r10 - r01)]
+    c = min(1.0, max(-1.0, 0.5 * (r00 + r11 + r22 - 1.0)))
+    s = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    th = math.atan2(s, c)
+    if c >= -0.5:
+        f = 1.0 + th * th / 6.0 if th < 1e-4 else th / (s if s > 0 else 1.0)
+        return [x * f for x in v]
+    B = [[0.5 * (R[i, j] + R[j, i]) - (c if i == j else 0.0) for j in range(3)] for i in range(3)]
+    k = max(range(3), key=lambda i: B[i][i])
+    scale = math.sqrt(max(B[k][k] * (1.0 - c), 1e-300))
+    n = [B[i][k] / scale for i in range(3)]
+    if n[0] * v[0] + n[1] * v[1] + n[2] * v[2] < 0:
+        n = [-x for x in n]
+    return [x * th for x in n]
 
 
 def pose_to_matrix(pose):

@@ -47,7 +47,7 @@ def test_the_delivery_audit_finds_a_lost_message_and_a_doubled_row(tmp_path):
     assert delivery_audit(tmp_path)["lost"] == 3  # another process's stream: none of its messages stored
 
 
-@pytest.mark.slow
+@pytest.mark.chaos  # 105 s: with the other cases in `make test-chaos`, which CI runs on every commit
 def test_chaos_learner_kill(tmp_path):
     row = _case(tmp_path, "learner-kill")
     assert row["learner_restarts"] == 1 and row["lost"] == 0 and row["duplicated"] == 0 and row["resent"] > 0

@@ -309,3 +309,23 @@ def test_interpolate_poses_ends_at_both_poses_and_halves_the_rotation():
     d_half, r_half = kin.pose_distance(a, P[1])
     d_all, r_all = kin.pose_distance(a, b)
     assert d_half == pytest.approx(d_all / 2) and r_half == pytest.approx(r_all / 2)
+
+
+def test_axis_angle_of_a_few_matrices_matches_the_array_form():
+    """The servo loops' path (up to SCALAR_BATCH matrices, in floats) against the array
+    form, on random rotations, rotations near 0 and near pi, and exactly pi."""
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(300, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([rng.uniform(0, np.pi, 100), rng.uniform(0, 1e-4, 50), np.pi - rng.uniform(0, 1e-6, 100),
+                             np.full(50, np.pi)])
+    R = kin.axis_angle_to_matrix(axes * angles[:, None])
+    big = kin.matrix_to_axis_angle(R)  # 300 matrices: the array form
+    assert len(R) > kin.SCALAR_BATCH
+    one = np.array([kin.matrix_to_axis_angle(m) for m in R])
+    same = np.all(np.isclose(one, big, atol=1e-9), axis=1)
+    flipped = np.all(np.isclose(one, -big, atol=1e-9), axis=1) & (angles > np.pi - 1e-6)  # the sign at pi is arbitrary
+    assert np.all(same | flipped)
+    np.testing.assert_allclose(kin.axis_angle_to_matrix(one), R, atol=1e-9)
+    four = kin.matrix_to_axis_angle(R[:4].reshape(2, 2, 3, 3))
+    assert four.shape == (2, 2, 3) and np.allclose(four.reshape(4, 3), big[:4], atol=1e-12)

@@ -130,8 +130,11 @@ def test_servol_returning_false_is_counted_held_and_resynchronised(ur):
         send(backend, line(backend.tcp_pose(), [0, 1, 0], 0.1, 4))
         standin = backend._control._standin
         standin.servo_false = True  # the controller refuses it for a reason the state does not show
-        assert backend.servo_to(backend.commanded_pose() + [0, 0.01, 0, 0, 0, 0])
+        # The loop goes on sending the last waypoint every cycle: the refusal may come before
+        # this one is handed over (then it is refused: held).
+        backend.servo_to(backend.commanded_pose() + [0, 0.01, 0, 0, 0, 0])
         assert ur.wait_for(lambda: backend.servo_false >= 1)
+        assert not backend.servo_to(backend.commanded_pose())
         assert "servoL returned False" in backend.hold_reason()
         standin.servo_false = False
         assert backend.resume() and backend.hold_reason() is None
