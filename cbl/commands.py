@@ -333,6 +333,7 @@ def cmd_bench_robot(args) -> int:
         ("servoL gap / period: median, p99, max", f"{s['gap_median_over_period']}, {s['gap_p99_over_period']}, "
                                                    f"{s['gap_max_over_period']}"),
         ("servoL gaps over 1.5 periods", f"{s['gaps_over_1.5_periods']} of {s['servo_calls'] - 1}"),
+        ("holds for late controller output (waypoints refused)", f"{s['stale_holds']} ({s['waypoints_refused']})"),
         ("missed deadlines (of them stalls, over the lookahead)", f"{s['missed_deadlines']} ({s['stalls']})"),
         ("largest step of a period / limit (mm)", f"{s['max_step_mm']} / {s['step_limit_mm']}"),
         ("TCP lag behind the commanded pose, mean (mm)", s["tcp_lag_mean_mm"]),

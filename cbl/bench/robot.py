@@ -50,20 +50,27 @@ def _ms(x) -> float:
 
 
 def _servo_cadence(backend, control, seconds: float) -> dict:
+    backend.resume()
     start = backend.tcp_pose()
-    n0, lags = len(control.servo_l), []
+    n0, lags, refused = len(control.servo_l), [], 0
+    stale0 = backend.stale_stops
     t_next = time.monotonic()
     for k in range(int(seconds / SKILL_PERIOD)):
         a = 2 * np.pi * k * SKILL_PERIOD / 3.0  # a 5 cm circle in 3 s: 0.1 m/s
         w = start.copy()
         w[:2] += 0.05 * np.array([np.cos(a) - 1.0, np.sin(a)])
-        backend.servo_to(w)
+        if not backend.servo_to(w):  # held (late output): go on as the bridge would, from where it stands
+            refused += 1
+            backend.resume()
         lags.append(float(np.linalg.norm(backend.tcp_pose()[:3] - backend.commanded_pose()[:3])))
         t_next += SKILL_PERIOD
         time.sleep(max(0.0, t_next - time.monotonic()))
     gaps = np.diff(control.servo_l[n0:])
     p = backend.period
-    return {"servo_calls": int(len(gaps) + 1), "gap_median_over_period": round(float(np.median(gaps)) / p, 3),
+    if len(gaps) == 0:
+        gaps = np.array([np.inf])
+    return {"servo_calls": int(len(gaps) + 1), "waypoints_refused": refused,
+            "stale_holds": backend.stale_stops - stale0, "gap_median_over_period": round(float(np.median(gaps)) / p, 3),
             "gap_p99_over_period": round(float(np.percentile(gaps, 99)) / p, 3),
             "gap_max_over_period": round(float(np.max(gaps)) / p, 3),
             "gaps_over_1.5_periods": int(np.sum(gaps > 1.5 * p)),

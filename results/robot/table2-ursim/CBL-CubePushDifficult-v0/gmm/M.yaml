@@ -5,11 +5,11 @@ base:
   - - 1.0
     - 0.0
     - 0.0
-    - 0.4
+    - 0.55
   - - 0.0
     - 1.0
     - 0.0
-    - -0.22
+    - 0.16
   - - 0.0
     - 0.0
     - 1.0
@@ -24,7 +24,7 @@ end_effector:
   length: 0.04
 object:
   id: 4
-  length: 0.065
+  length: 0.032
 obstacle:
   id: 3
-  length: 0.06
+  length: 0.08
