@@ -320,29 +320,10 @@ def cmd_hap_audit(args) -> int:
 
 
 def cmd_bench_robot(args) -> int:
-    from .bench.robot import bench_robot
+    from .bench.robot import bench_robot, report_lines
 
     r = bench_robot(args.seconds, args.trials, args.host, progress=not args.json)
-    if args.json:
-        print(json.dumps(r))
-        return 0
-    s, st, sm, e = r["servo"], r["stop"], r["stale_markers"], r["emulator"]
-    print(f"robot path through ur-rtde against cbl ursim --model {r['model']} ({r['frequency']:.0f} Hz, "
-          f"period {r['period_ms']} ms; servo loop SCHED_FIFO: {r['bridge_realtime']}, emulator: {e['realtime']})")
-    for name, v in [
-        ("servoL gap / period: median, p99, max", f"{s['gap_median_over_period']}, {s['gap_p99_over_period']}, "
-                                                   f"{s['gap_max_over_period']}"),
-        ("servoL gaps over 1.5 periods", f"{s['gaps_over_1.5_periods']} of {s['servo_calls'] - 1}"),
-        ("holds for late controller output (waypoints refused)", f"{s['stale_holds']} ({s['waypoints_refused']})"),
-        ("missed deadlines (of them stalls, over the lookahead)", f"{s['missed_deadlines']} ({s['stalls']})"),
-        ("largest step of a period / limit (mm)", f"{s['max_step_mm']} / {s['step_limit_mm']}"),
-        ("TCP lag behind the commanded pose, mean (mm)", s["tcp_lag_mean_mm"]),
-        ("stop() call to return / period, median", st["stop_median_over_period"]),
-        ("markers stale to servoStop / period, median", sm["stale_to_stop_median_over_period"]),
-        ("safety watchdog tick / period, median", sm["watchdog_tick_median_over_period"]),
-        ("emulator periods that outlasted their period", f"{e['long_periods']} of {e['periods']}"),
-    ]:
-        print(f"  {name:46s} {v}")
+    print(json.dumps(r) if args.json else "\n".join(report_lines(r)))
     return 0
 
 

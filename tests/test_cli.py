@@ -45,6 +45,8 @@ def test_ik_unreachable_is_empty_list(capsys):
     ["ur5", "fk", "--q", "0", "0", "inf", "0", "0", "0"],
     ["ur5", "fk", "--q", "0", "0", "4", "0", "0", "0"],  # elbow beyond +-pi
     ["ur5", "fk", "--q", "0", "0"],
+    ["bench", "robot", "--seconds", "0"],
+    ["bench", "robot", "--trials", "-1"],
     ["render", "--task", "CBL-NoSuchTask-v0", "--out", "x.png"],
     ["demos", "--task", "CBL-CubePushSimple-v0", "--seed", "-3", "--out", "d"],
     ["demos", "--task", "CBL-CubePushSimple-v0", "--seed", "abc", "--out", "d"],

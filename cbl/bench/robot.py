@@ -156,3 +156,25 @@ def bench_robot(seconds: float = 5.0, trials: int = 5, host: str = "127.0.0.91",
                          "long_period_fraction": round((emu.get("long_periods") or 0) / periods, 4),
                          "max_work_ms": emu.get("max_work_ms"), "max_lateness_ms": emu.get("max_lateness_ms"),
                          "watchdog_expiries": emu.get("watchdog_expiries")}}
+
+
+def report_lines(r: dict) -> list:
+    """`cbl bench robot`'s table, one line a figure."""
+    s, st, sm, e = r["servo"], r["stop"], r["stale_markers"], r["emulator"]
+    lines = [f"robot path through ur-rtde against cbl ursim --model {r['model']} ({r['frequency']:.0f} Hz, "
+             f"period {r['period_ms']} ms; servo loop SCHED_FIFO: {r['bridge_realtime']}, emulator: {e['realtime']})"]
+    for name, v in [
+        ("servoL gap / period: median, p99, max", f"{s['gap_median_over_period']}, {s['gap_p99_over_period']}, "
+                                                   f"{s['gap_max_over_period']}"),
+        ("servoL gaps over 1.5 periods", f"{s['gaps_over_1.5_periods']} of {s['servo_calls'] - 1}"),
+        ("holds for late controller output (waypoints refused)", f"{s['stale_holds']} ({s['waypoints_refused']})"),
+        ("missed deadlines (of them stalls, over the lookahead)", f"{s['missed_deadlines']} ({s['stalls']})"),
+        ("largest step of a period / limit (mm)", f"{s['max_step_mm']} / {s['step_limit_mm']}"),
+        ("TCP lag behind the commanded pose, mean (mm)", s["tcp_lag_mean_mm"]),
+        ("stop() call to return / period, median", st["stop_median_over_period"]),
+        ("markers stale to servoStop / period, median", sm["stale_to_stop_median_over_period"]),
+        ("safety watchdog tick / period, median", sm["watchdog_tick_median_over_period"]),
+        ("emulator periods that outlasted their period", f"{e['long_periods']} of {e['periods']}"),
+    ]:
+        lines.append(f"  {name:54s} {v}")
+    return lines

@@ -480,3 +480,15 @@ def test_two_whole_episodes_through_cbl_bridge(twin_sim, children, tmp_path):
     # episode held from its first batch on has no executed batch to time. Where one ran,
     # it cannot have run faster than the skill.
     assert tot["timing_ratio"] is None or tot["timing_ratio"] >= 0.9
+
+
+@pytest.mark.robot
+def test_bench_robot_measures_the_path_through_ur_rtde():
+    """`cbl bench robot` at a short setting: the figures are there and say the loop ran."""
+    from cbl.bench.robot import bench_robot, report_lines
+    from ursim_proc import next_host
+
+    r = bench_robot(seconds=1.0, trials=1, host=next_host(), progress=False)
+    assert r["servo"]["servo_calls"] > 10 and r["servo"]["max_step_mm"] <= r["servo"]["step_limit_mm"] + 1e-6
+    assert len(r["stop"]["stop_ms"]) == 1 and r["emulator"]["periods"] > 100
+    assert len(report_lines(r)) == 11
