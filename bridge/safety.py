@@ -3,7 +3,8 @@
 `SafetyMonitor`: the only path to `backend.servo_to`. It refuses the first pose of a batch
 that is outside the box, too fast, without an IK solution within the joint limits, or
 outside the HAP envelope; its watchdog stops the robot when the markers go stale or the
-servo loop misses a deadline; a protective stop pauses it, too many abort (`BridgeAbort`).
+servo loop stalls past the controller's lookahead; a protective stop pauses it, too many
+abort (`BridgeAbort`).
 The limits and the run log are in `bridge.safety_limits`, the operator's abort key in
 `bridge.operator_key`. Times passed in (`now`) are seconds of the monitor's clock:
 time.monotonic() on hardware, the twin's simulated time on the twin (`clock`).
