@@ -146,8 +146,7 @@ class TwinWorld:
         u = self.u
         u._step_action(np.asarray(q_target, np.float32))
         u._elapsed_steps += 1
-        now = u._collision_now() & (u.elapsed_steps > 0)  # as the task's evaluate counts it
-        u._collided = u._collided | now
+        now = u.latch_collision()
         self.time += self.period
         self.last_info = None
         return bool(now[0])

@@ -216,13 +216,19 @@ class CBLTaskEnv(BaseEnv):
     def _collision_now(self) -> torch.Tensor:
         return self.robot_obstacle_impulse() > self.collision_impulse_threshold
 
+    def latch_collision(self) -> torch.Tensor:
+        """This step's arm-obstacle contact, latched into the episode's collision flag. Right
+        after a reset PhysX still lists the previous episode's last contacts: only contacts
+        from a step of this episode count. Idempotent within a step (evaluate calls it, and
+        `cbl ursim`'s twin calls it alone at the servo rate: bridge.twin.TwinWorld.step_servo)."""
+        collision_now = self._collision_now() & (self.elapsed_steps > 0)
+        self._collided = self._collided | collision_now
+        return collision_now
+
     def evaluate(self) -> dict:
         # Everything the observation and the reward need is computed here once per step
         # (ManiSkill calls evaluate, then get_obs and get_reward with this info).
-        # Right after a reset PhysX still lists the previous episode's last contacts: only
-        # contacts from a step of this episode count.
-        collision_now = self._collision_now() & (self.elapsed_steps > 0)
-        self._collided = self._collided | collision_now
+        collision_now = self.latch_collision()
         tcp = self.agent.tcp.pose.p
         success = self._task_success() & ~self._collided
         return {"success": success, "collision": self._collided.clone(),
