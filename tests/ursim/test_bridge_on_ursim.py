@@ -96,6 +96,46 @@ def moving(backend, timeout=6.0) -> bool:
     return False
 
 
+def resumed(backend, sim, timeout=10.0, step=0.05):
+    """(True, "") once `backend.resume()` succeeds within `timeout` s, else (False, what held
+    it: the hold reasons seen, the emulator's timing, the CPU the host lost meanwhile). The
+    limit is long because resume() is a poll and this host can lose its CPU for seconds
+    (docs/results.md); an assertion on how fast it resumes belongs in `cbl bench robot`."""
+    reasons, steal0 = set(), _steal()
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if backend.resume():
+            return True, ""
+        reasons.add(backend.hold_reason() or "(no reason)")
+        time.sleep(step)
+    if backend.resume():
+        return True, ""
+    emu = sim.stats()
+    return False, (f"no resume in {timeout} s: held for {sorted(reasons)}, fatal {backend.fatal_reason()!r}; "
+                   f"ursim overruns {emu['overruns']} of {emu['periods']} periods, runtime state "
+                   f"{emu['runtime_state']}; host CPU stolen meanwhile {_steal() - steal0:.0%}")
+
+
+def settles_at(backend, goal, timeout=5.0) -> bool:
+    """The TCP comes within 1 mm of `goal`, the last waypoint streamed: a stale hold on the
+    way is resumed and the waypoint sent again, as the session would."""
+    def there():
+        if backend.held and "stale" in (backend.hold_reason() or "stale") and backend.resume():
+            backend.servo_to(goal)
+        return np.linalg.norm(backend.tcp_pose()[:3] - np.asarray(goal)[:3]) < 1e-3
+    return wait_for(there, timeout, step=0.05)
+
+
+def _steal() -> float:
+    """The fraction of this host's CPU time its hypervisor has taken since boot (/proc/stat)."""
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+        return v[7] / max(1, sum(v))
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 def line(start, direction, speed, n, dt=WAYPOINT):
     d = np.asarray(direction, float) / np.linalg.norm(direction)
     out = np.repeat(np.asarray(start, float)[None], n, 0)
@@ -116,7 +156,7 @@ def stream(backend, waypoints, dt=WAYPOINT, on_each=None, stale_ok=True, holds=N
             # None: the hold's cause has already cleared (the backend stays held until resume())
             reason = backend.hold_reason() or "cleared (stale output)"
             holds.append(reason)
-            if not (stale_ok and "stale" in reason and wait_for(backend.resume, 1.0, step=0.01)):
+            if not (stale_ok and "stale" in reason and wait_for(backend.resume, 3.0, step=0.01)):
                 print(f"  stream refused at waypoint {i}: {reason!r}")
                 break
             ok = backend.servo_to(w)
@@ -241,16 +281,17 @@ def test_protective_stop_holds_until_unlock_then_reuploads(sims, backends):
     assert b.protective_stopped() and b.stats()["protective_stops"] == 1
     assert sim.dash("unlock protective stop") == "Protective stop releasing"
     t = time.monotonic()
-    resumed = wait_for(b.resume, 5.0, step=0.05)
-    print(f"resume() True {time.monotonic() - t:.2f} s after the unlock (script re-uploaded: control_scripts "
+    ok, why = resumed(b, sim)
+    print(f"resume() {ok} {time.monotonic() - t:.2f} s after the unlock (script re-uploaded: control_scripts "
           f"{sim.stats().get('control_scripts')})")
-    assert resumed and sim.stats()["runtime_state"] == PLAYING
+    assert ok, why
+    assert sim.stats()["runtime_state"] == PLAYING
     assert sim.stats().get("control_scripts", 0) >= 2  # the script went up again
     here = b.tcp_pose()
     np.testing.assert_allclose(b.commanded_pose(), here, atol=1e-6)  # resumes from the actual pose
     again = line(here, [0, -1, 0], 0.1, 20)
     assert stream(b, again) == len(again)
-    assert wait_for(lambda: np.linalg.norm(b.tcp_pose()[:3] - again[-1, :3]) < 1e-3, 3.0)
+    assert settles_at(b, again[-1]), b.hold_reason()
     emu = sim.stats()
     print(f"after resume: backend {b.stats()}; ursim max_tcp_step_mm {emu['max_tcp_step_mm']}")
     assert b.max_step_mm <= STEP_LIMIT_MM + 1e-6 and emu["max_tcp_step_mm"] < 3.0
@@ -272,14 +313,15 @@ def test_dashboard_pause_holds_play_resumes_from_the_actual_pose(sims, backends)
     at_pause = b.tcp_pose()
     assert sim.dash("play") == "Starting program"
     t = time.monotonic()
-    assert wait_for(b.resume, 3.0, step=0.02)
+    ok, why = resumed(b, sim, step=0.02)
+    assert ok, why
     print(f"held {reason!r}; resume() True {time.monotonic() - t:.3f} s after play")
     here = b.tcp_pose()
     np.testing.assert_allclose(b.commanded_pose(), here, atol=1e-6)
     assert np.linalg.norm(here[:3] - at_pause[:3]) < 1e-3
     # the skill's path has run on 10 waypoints (5 cm) while paused: the first steps must not jump there
     assert stream(b, path[30:]) == len(path) - 30
-    assert wait_for(lambda: np.linalg.norm(b.tcp_pose()[:3] - path[-1, :3]) < 1e-3, 3.0)
+    assert settles_at(b, path[-1]), b.hold_reason()
     emu = sim.stats()
     print(f"backend {b.stats()}; ursim max_tcp_step_mm {emu['max_tcp_step_mm']}, servo_commands "
           f"{emu['servo_commands']}")
@@ -369,13 +411,14 @@ def test_frozen_rtde_output_holds_fast_and_resume_works_after(sims, backends):
     assert n_frozen - state["n"] <= 12  # at most the ~2 periods (+ the dashboard's own latency) before the hold
     assert wait_for(lambda: not sim.stats()["rtde_frozen"], 2.0, step=0.05)
     t = time.monotonic()
-    assert wait_for(b.resume, 6.0, step=0.05)
+    ok, why = resumed(b, sim)
+    assert ok, why
     emu = sim.stats()
     print(f"resume() True {time.monotonic() - t:.2f} s after the output came back; watchdog expiries "
           f"{emu['watchdog_expiries']}, control scripts {emu.get('control_scripts')}")
     again = line(b.tcp_pose(), [0, -1, 0], 0.1, 10)
     assert stream(b, again) == len(again)
-    assert wait_for(lambda: np.linalg.norm(b.tcp_pose()[:3] - again[-1, :3]) < 1e-3, 3.0)
+    assert settles_at(b, again[-1]), b.hold_reason()
     assert b.max_step_mm <= STEP_LIMIT_MM + 1e-6
 
 

@@ -239,11 +239,12 @@ def test_servol_lag_pause_and_servostop(ur):
     assert _wait(lambda: r.getRuntimeState() == C.PAUSED)
     assert not c.servoL(list(cmd), 0.5, 0.5, 0.008, 0.1, 300)
     assert sim.dash("play") == "Starting program"
-    assert _wait(lambda: r.getRuntimeState() == C.PLAYING)
+    # The control interface reads its own RTDE connection: it may see the play a package later.
+    assert _wait(lambda: r.getRuntimeState() == C.PLAYING and c.isProgramRunning())
     assert c.servoL(list(cmd), 0.5, 0.5, 0.008, 0.1, 300)
     assert c.servoStop(4.0) is True
     c.stopScript()
-    assert _wait(lambda: r.getRuntimeState() == C.STOPPED) and not c.isProgramRunning()
+    assert _wait(lambda: r.getRuntimeState() == C.STOPPED and not c.isProgramRunning())
     stats = json.loads(sim.dash("ursim stats"))
     assert stats["servo_commands"] == 251 and stats["max_tcp_step_mm"] < 1.0
     print("stats", stats)  # 250 + 1 after play; the one while paused never left the client
