@@ -119,8 +119,9 @@ class Actor:
         self._put_validation = t.publisher(wire.key(run, "validation", actor_id))
 
         task, method = run_config["task"], run_config["method"]
-        self.env = make_method_env(task, method, SkillModel.from_dict(run_config["skill_model"]),
-                                   EpisodeConfig(**run_config["episode_config"]), constraint_for(task, method))
+        cfg = EpisodeConfig(**run_config["episode_config"])
+        self.env = make_method_env(task, method, SkillModel.from_dict(run_config["skill_model"]), cfg,
+                                   constraint_for(task, method, cfg))
         self.acting_version, self.acting_taken = -1, 0
         self.episode = 0
         self.counts = {"episodes": 0, "successes": 0, "collisions": 0, "violations": 0, "steps": 0}
@@ -211,13 +212,15 @@ class Actor:
         from .episode_rollout import run_episode
 
         self.swap_in_newest()
-        train_cfg = self.env.config
+        train_cfg, train_constraint = self.env.config, self.env.constraint
         self.env.config = evaluation_config(train_cfg)
+        if not train_cfg.constrain_evaluation:  # the paper's constraint acts in training only
+            self.env.constraint = None
         try:
             ok = sum(run_episode(self.env, validation_ic_seed(int(self.run_config["seed"]), i),
                                  lambda o: self.policy.act(o, deterministic=True))["success"] for i in range(episodes))
         finally:
-            self.env.config = train_cfg
+            self.env.config, self.env.constraint = train_cfg, train_constraint
         self._put_validation(wire.encode("validation", self.actor_id, run=self.run, actor_id=self.actor_id,
                                          weights_version=self.acting_version, episodes=episodes, successes=ok))
         self.sent["validations"] += 1

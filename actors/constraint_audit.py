@@ -30,7 +30,14 @@ if any IK branch is valid; the tracking controller follows the branch continuing
 current configuration. Each batch therefore also records whether the tracked joint
 targets (`pose_controller.track_poses`, the controller's own choice) collide in the
 analytic model or jump (a joint step above HAP's epsilon between two control steps), and
-the audit counts how many admitted batches each constraint lets through that way.
+the audit counts how many admitted batches each constraint lets through that way:
+`arm_collisions` counts those whose arm links (the tool left out) collide, and
+`disagree_with_baseline` is the fraction of batches on which a constraint's verdict
+differs from the baseline's of the same mode.
+
+The default constraints are the roadmap's `baseline` and `hap` in both modes
+(`hap.roadmap.CONSTRAINT_MODES`): this project's, with the tool check, under those names,
+and the paper's as `baseline-paper` and `hap-paper`.
 """
 from __future__ import annotations
 
@@ -102,6 +109,36 @@ def tracked_bad(batches: list, name: str, epsilon: float) -> dict:
             "fraction": float(len(bad) / len(admitted)) if admitted else None}
 
 
+def arm_collisions(batches: list, name: str) -> dict:
+    """Of the batches constraint `name` admits, those whose tracked joint targets put an arm
+    link (not the tool) into an obstacle or into the arm itself, in the analytic model."""
+    admitted = [b for b in batches if not b.flagged[name]]
+    n = sum(b.tracked_arm_collides for b in admitted)
+    return {"admitted_batches": len(admitted), "batches": n,
+            "fraction": float(n / len(admitted)) if admitted else None}
+
+
+def disagree_with_baseline(batches: list, name: str, baseline: str) -> float | None:
+    """The fraction of batches on which `name` and `baseline` differ in whether they would
+    have stopped the batch (None: no batches)."""
+    if not batches:
+        return None
+    return float(np.mean([b.flagged[name] != b.flagged[baseline] for b in batches]))
+
+
+def default_constraints(roadmap) -> dict:
+    """name -> PoseConstraint: the roadmap's baseline and HAP, this project's mode and the paper's."""
+    out = {k: roadmap.constraint(k) for k in ("baseline", "hap")}
+    out.update({f"{k}-paper": roadmap.constraint(k, mode="paper") for k in ("baseline", "hap")})
+    return out
+
+
+def _baseline_of(name: str, names) -> str | None:
+    """The baseline of the same mode as constraint `name` (None where the audit has none)."""
+    other = name.replace("hap", "baseline", 1)
+    return other if other in names else None
+
+
 def _demo_poses_flagged(task: str, constraints: dict, env) -> dict:
     """Fraction of the cached demonstrations' tool0 poses each constraint flags, each
     demonstration against the obstacles of its own IC."""
@@ -153,7 +190,7 @@ def run_audit(task: str, episodes: int, seed: int, constraints: dict | None = No
         from .hap_spaces import task_space
 
         roadmap, _ = load_or_build(task_space(task))
-        constraints = constraints or {k: roadmap.constraint(k) for k in ("baseline", "hap")}
+        constraints = constraints or default_constraints(roadmap)
         epsilon = float(roadmap.meta["params"]["epsilon"]) if epsilon is None else epsilon
     model = base_skill_model(task, progress=progress)
     cfg = default_config(task)
@@ -218,7 +255,11 @@ def run_audit(task: str, episodes: int, seed: int, constraints: dict | None = No
                      allowed_poses=int(len(c.allowed)), threshold=c.threshold, tool_margin=c.tool_margin,
                      by_exploration={x: score([b for b in batches if b.exploration == x], name)
                                      for x in EXPLORATIONS},
-                     tracked=tracked_bad(batches, name, epsilon))
+                     tracked=tracked_bad(batches, name, epsilon), arm_collisions=arm_collisions(batches, name),
+                     mode=getattr(c, "mode", None))
+        base_name = _baseline_of(name, constraints)
+        entry["disagree_with_baseline"] = (disagree_with_baseline(batches, name, base_name)
+                                           if base_name is not None else None)
         out["constraints"][name] = entry
     out["outcomes"] = {x: {o: sum(b.outcome == o for b in batches if b.exploration == x) for o in OUTCOMES}
                        for x in EXPLORATIONS}

@@ -7,6 +7,8 @@ is used where it has one, else its final actor.
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from cbl_core.errors import CBLError
@@ -28,15 +30,18 @@ def load_policy(data: dict, which: str = "best") -> TanhGaussianPolicy:
 
 
 def evaluate(task: str, method: str, checkpoint=None, episodes: int = 20, seed: int = 0,
-             progress: bool = False, which: str = "best", ics: str = "eval") -> dict:
+             progress: bool = False, which: str = "best", ics: str = "eval", obs_noise: float = 0.0) -> dict:
     """`which`: the checkpoint's "best" validated actor (where it has one) or its "final" one.
     `ics`: the held-out ICs of `seed` ("eval"), or the run's validation ICs ("validation",
-    for the launcher's last validation of a run's final weights)."""
+    for the launcher's last validation of a run's final weights). `obs_noise`: Gaussian
+    noise (m) on x_o and x_g, from each IC's own seeded generator (none by default)."""
     from learner.checkpoint import load_checkpoint
 
     check_task(task), check_method(method), check_seed(seed)
     if episodes < 1:
         raise CBLError(f"--episodes must be at least 1, got {episodes}")
+    if not 0.0 <= obs_noise < 1.0:
+        raise CBLError(f"observation noise must be in [0, 1) m, got {obs_noise}")
     policy = None
     if checkpoint is not None:
         data = load_checkpoint(checkpoint, task=task, method=method)
@@ -51,8 +56,8 @@ def evaluate(task: str, method: str, checkpoint=None, episodes: int = 20, seed: 
     else:
         model = base_skill_model(task, progress=progress)
         cfg = default_config(task)
-    cfg = evaluation_config(cfg)
-    env = make_method_env(task, method, model, cfg, constraint_for(task, method))
+    cfg = replace(evaluation_config(cfg), obs_noise_std=float(obs_noise))
+    env = make_method_env(task, method, model, cfg, constraint_for(task, method, cfg, evaluation=True))
     act_dim = env.action_space.shape[0]
     if policy is not None and act_dim != policy.act_dim:
         raise CBLError(f"checkpoint policy acts in {policy.act_dim} dims, the {method} env needs {act_dim}")

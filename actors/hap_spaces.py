@@ -3,7 +3,13 @@ obstacles, handed to the pure `hap` package. The geometry is imported from the t
 so it cannot drift.
 
 Workspace boxes bound the tool0 (flange) positions that the demonstrations pass through,
-with a margin (see `cbl hap build`). The resolution is 4 cm.
+with a margin (see `cbl hap build`). The resolution is 4 cm. The pushes' lowest grid level
+is their working height: tool0 runs the push at 0.137 m (the difficult push's rolled tool)
+to 0.154 m (upright), within 1.3 cm of the level at 0.15 m. With the levels 3 cm lower
+(0.12, 0.16, ...) the grid pose nearest the demonstrated push was the one 2 cm under it,
+where a rolled tool meets the table and no IK solution is valid, so the paper's constraint
+(the nearest grid pose must be allowed, hap/roadmap.py) refused 37% of the difficult
+push's demonstrated poses; at 0.15 m it admits all of them, on both pushes.
 
 Orientations are all the tool pointing down, the demonstrator's R_DOWN, plus:
 - pushing: rolls about the push direction (world x) from +50 to -50 degrees in 10 degree
@@ -31,6 +37,7 @@ from .tasks import common, cube_push_simple as push, drawer_pull as drawer
 RESOLUTION = 0.04
 PUSH_ROLLS_DEG = (50, 40, 30, 20, 10, 0, -10, -20, -30, -40, -50)
 DRAWER_YAWS = (-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3)
+PUSH_LOWEST_LEVEL = 0.15  # m: the pushes' working height of tool0 (module docstring)
 
 
 def _table() -> Box:
@@ -59,6 +66,6 @@ def task_space(task: str) -> TaskSpace:
                          [tuple(r) for r in rots], [_table(), _cabinet_core()],
                          "tool down, yaw -0.3..0.3 rad; table and cabinet core")
     rots = [kin.matrix_to_axis_angle(rot_x(np.deg2rad(r)) @ R_DOWN) for r in PUSH_ROLLS_DEG]
-    return TaskSpace(task, (0.28, -0.04, 0.12), (0.64, 0.20, 0.48), RESOLUTION,
+    return TaskSpace(task, (0.28, -0.04, PUSH_LOWEST_LEVEL), (0.64, 0.20, PUSH_LOWEST_LEVEL + 0.36), RESOLUTION,
                      [tuple(r) for r in rots], [_table(), _wall()],
                      "tool down, roll +50..-50 deg about x; table and wall")

@@ -6,8 +6,12 @@
 - `sac-gmm-baseline-poses`: the same, ended when a predicted pose leaves the baseline pose set
   (every pose with a valid IK solution).
 - `sac-gmm-hap`: the same, ended when a predicted pose leaves the HAP roadmap (the paper's).
-The two constrained methods take their pose sets from the task's HAP roadmap, which is
-built on first use and then cached (`hap.build.load_or_build`).
+- `sac-gmm-hap-clearance`: HAP with this project's tool-clearance check at the poses the
+  arm will reach (hap/roadmap.py), whatever the settings.
+The first two constrained methods check what the episode config's `constraint_mode` says:
+the paper's membership (the paper's settings) or membership with the tool check (this
+project's). All take their pose sets from the task's HAP roadmap, which is built on first
+use and then cached (`hap.build.load_or_build`).
 """
 from __future__ import annotations
 
@@ -18,7 +22,7 @@ from cbl_core.skill_model import SkillModel
 from .ee_delta_env import EEDeltaEnv
 from .skill_episode import EpisodeConfig, SkillRefinementEnv
 
-CONSTRAINT_KIND = {"sac-gmm-baseline-poses": "baseline", "sac-gmm-hap": "hap"}
+CONSTRAINT_KIND = {"sac-gmm-baseline-poses": "baseline", "sac-gmm-hap": "hap", "sac-gmm-hap-clearance": "hap"}
 
 
 def check_method(method: str) -> str:
@@ -27,16 +31,29 @@ def check_method(method: str) -> str:
     return method
 
 
-def constraint_for(task: str, method: str, progress=None):
-    kind = CONSTRAINT_KIND.get(method)
-    if kind is None:
+def constraint_mode(method: str, config: EpisodeConfig | None) -> str | None:
+    """The mode of the method's constraint under `config` (None: unconstrained)."""
+    if method not in CONSTRAINT_KIND:
+        return None
+    if method == "sac-gmm-hap-clearance" or config is None:
+        return "clearance"
+    return config.constraint_mode
+
+
+def constraint_for(task: str, method: str, config: EpisodeConfig | None = None, progress=None,
+                   evaluation: bool = False):
+    """The method's constraint hook (None: unconstrained) under `config` (None: this
+    project's settings); `evaluation`: for an evaluation, which the paper's settings run
+    unconstrained (`config.constrain_evaluation`)."""
+    mode = constraint_mode(method, config)
+    if mode is None or (evaluation and config is not None and not config.constrain_evaluation):
         return None
     from hap.build import load_or_build
 
     from .hap_spaces import task_space
 
     roadmap, _ = load_or_build(task_space(task), progress=progress)
-    return roadmap.constraint(kind)
+    return roadmap.constraint(CONSTRAINT_KIND[method], mode=mode)
 
 
 def make_method_env(task: str, method: str, model: SkillModel, config: EpisodeConfig,

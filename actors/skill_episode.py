@@ -77,6 +77,15 @@ class EpisodeConfig:
     # 1.8 cm off its sampled place). Evaluation stays on the nominal ranges
     # (`evaluation_config`). False here so that checkpoints from before it load as trained.
     training_ics: bool = False
+    # The constraint of the paper's constrained methods (sac-gmm-baseline-poses, sac-gmm-hap),
+    # one of hap.roadmap.CONSTRAINT_MODES: "clearance", within the roadmap's threshold of an
+    # allowed pose with the tool clear of the obstacles (this project's settings), or
+    # "paper", the nearest grid pose allowed and nothing else. sac-gmm-hap-clearance always
+    # checks the tool.
+    constraint_mode: str = "clearance"
+    # Whether evaluation, validation and refinement also run under the constraint. The
+    # paper's constraint shapes exploration only (its settings: False).
+    constrain_evaluation: bool = True
     delta: DeltaThetaConfig = None
 
     def __post_init__(self):
@@ -90,6 +99,8 @@ class EpisodeConfig:
             raise ValueError("batch_steps and batches must be at least 1")
         if not 0 <= self.junction_steps <= self.batch_steps:
             raise ValueError(f"junction_steps must be in [0, batch_steps], got {self.junction_steps}")
+        if self.constraint_mode not in ("paper", "clearance"):
+            raise ValueError(f"constraint_mode must be 'paper' or 'clearance', got {self.constraint_mode!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -108,9 +119,26 @@ TASK_DEFAULTS = {
 }
 TRAIN_NOISE = 0.005  # m: observation noise while training (paper section IV-A)
 
+# The paper's settings (`--settings paper`, cbl_core.names.SETTINGS): exploration wide
+# enough for unconstrained SAC-GMM to leave the demonstrated trajectory space, as the paper
+# explains its collapse. Every mean may move 15 cm and 0.8 rad from the base model, a third
+# of that per decision (nu = 3 decisions reach the bound), with no cost on the action; a
+# violation ends the episode and costs only the reward it loses; the constraint is the
+# paper's and acts in training only. "project" is every default above.
+PAPER_DELTA = DeltaThetaConfig(mean_scale="fixed", position_step=0.05, rotation_step=0.27,
+                               position_bound=0.15, rotation_bound=0.8)
+PAPER_EPISODE = {"action_penalty": 0.0, "violation_penalty": 0.0, "constraint_mode": "paper",
+                 "constrain_evaluation": False}
 
-def default_config(task: str, training: bool = False) -> EpisodeConfig:
+
+def default_config(task: str, training: bool = False, settings: str = "project") -> EpisodeConfig:
+    """The task's episode settings under `settings` ("project" or "paper"), for training
+    (observation noise, the widened IC ranges) or evaluation."""
+    if settings not in ("project", "paper"):
+        raise ValueError(f"settings must be 'project' or 'paper', got {settings!r}")
     cfg = replace(TASK_DEFAULTS[task], delta=DeltaThetaConfig())
+    if settings == "paper":
+        cfg = replace(cfg, delta=replace(PAPER_DELTA), **PAPER_EPISODE)
     if training:
         cfg.obs_noise_std, cfg.training_ics = TRAIN_NOISE, True
     return cfg

@@ -66,7 +66,7 @@ class FewShotRefiner:
         self.method, self.batches = method, ep_cfg.batches
         self.episode_config = replace(evaluation_config(ep_cfg), **(episode_overrides or {}))
         self.env = make_method_env(task, method, model, self.episode_config,
-                                   constraint_for(task, method))
+                                   constraint_for(task, method, self.episode_config, evaluation=True))
         self.dims = (self.env.observation_space.shape[0], self.env.action_space.shape[0])
         self.set_start(self.start, checkpoint or "the run's agent")
         self.on_rollout = None  # called with each exploration rollout (run_episode's result)

@@ -11,7 +11,7 @@ import sys
 
 from cbl_core.delivery import SPOOL_MESSAGES
 from cbl_core.errors import CBLError
-from cbl_core.names import METHODS, TASK_IDS as TASKS
+from cbl_core.names import METHODS, SETTINGS, TASK_IDS as TASKS
 from cbl_core.wire import MAX_MESSAGE_BYTES
 
 # The argument types; the role modules' parsers take them from here (`t._task`, ...).
@@ -74,6 +74,13 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _add_settings(p) -> None:
+    p.add_argument("--settings", choices=SETTINGS, default="project",
+                   help="project (default): this project's exploration, its tool check in both constraints, "
+                   "constrained evaluation | paper: exploration as wide as the paper's (15 cm, 0.8 rad, no "
+                   "action cost or mean pull), the paper's constraint in training only (docs/results.md)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -144,6 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--method", type=_method, default=None, help=" | ".join(METHODS) + " (required unless --resume)")
     tr.add_argument("--episodes", type=_positive_int, default=1000, help="training episodes (default 1000)")
     tr.add_argument("--seed", type=_seed, default=0)
+    _add_settings(tr)
     tr.add_argument("--run-dir", default=None, help="output directory (required unless --resume)")
     tr.add_argument("--json", action="store_true")
     tr.set_defaults(func=cmd_train)
@@ -191,6 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     ln.add_argument("--connect", type=_endpoint, default=None, help="also connect to a router (cbl router)")
     ln.add_argument("--run", type=_key_part, default=None, help="run id in the key expressions (default: RUN_DIR's name)")
     ln.add_argument("--seed", type=_seed, default=0)
+    _add_settings(ln)
     ln.add_argument("--zenoh-config", type=_existing_file, default=None, help=ZENOH_CONFIG_HELP)
     ln.add_argument("--json", action="store_true")
     ln.set_defaults(func=cmd_learner)

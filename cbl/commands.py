@@ -133,7 +133,7 @@ def cmd_train(args) -> int:
     from .launcher import train_local
 
     res = train_local(args.task, args.method, args.episodes, args.seed, args.run_dir,
-                      progress=not args.json, replay_capacity=args.replay_capacity)
+                      progress=not args.json, replay_capacity=args.replay_capacity, settings=args.settings)
     _print(res, args.json, f"trained {res['method']} on {res['task']} for {res['episodes']} episodes "
            f"({res['transitions']} transitions, {res['updates']} updates, {res['seconds']:.0f} s); "
            f"final training success rate {res['final_success_rate']:.0%} -> {res['checkpoint']}")
@@ -148,7 +148,8 @@ def _train_distributed(args, checkpoint) -> int:
                             listen=args.listen, seed=args.seed, progress=not args.json,
                             resume=bool(args.resume), broadcast_every=args.broadcast_every,
                             checkpoint=checkpoint, replay_capacity=args.replay_capacity,
-                            spool_messages=args.spool_messages, max_message_bytes=args.max_message_mb)
+                            spool_messages=args.spool_messages, max_message_bytes=args.max_message_mb,
+                            settings=args.settings)
     return finish_distributed(res, args)
 
 
@@ -265,6 +266,8 @@ def cmd_hap_info(args) -> int:
     for k, c in info["coverage"].items():
         mark = "  <- roadmap" if k == info["roadmap_subspace"] else ""
         print(f"  subspace {k}: {c['poses']} poses ({c['fraction']:.1%}){mark}")
+    print(f"  the roadmap holds {info['roadmap_fraction']:.1%} of the baseline poses; "
+          f"{info['subspaces_over_5_percent']} subspace(s) hold over 5% each")
     return 0
 
 
@@ -292,7 +295,7 @@ def cmd_hap_coverage(args) -> int:
 
 
 def cmd_hap_audit(args) -> int:
-    from actors.constraint_audit import run_audit
+    from actors.constraint_audit import default_constraints, run_audit
     from cbl_core.atomic import atomic_write_text
 
     constraints = epsilon = None
@@ -300,7 +303,7 @@ def cmd_hap_audit(args) -> int:
         from hap.roadmap import Roadmap
 
         rm = Roadmap.load(args.roadmap, task=args.task)
-        constraints = {k: rm.constraint(k) for k in ("baseline", "hap")}
+        constraints = default_constraints(rm)
         epsilon = float(rm.meta["params"]["epsilon"])
     res = run_audit(args.task, args.episodes, args.seed, constraints, epsilon, progress=not args.json)
     if args.out:
@@ -311,10 +314,12 @@ def cmd_hap_audit(args) -> int:
     for name, c in res["constraints"].items():
         def pct(x):
             return "n/a" if x is None else f"{x:.1%}"
-        lines.append(f"  {name:8s} recall {pct(c['recall'])} of {c['colliding_batches']}, false alarms "
+        lines.append(f"  {name:14s} recall {pct(c['recall'])} of {c['colliding_batches']}, false alarms "
                      f"{pct(c['false_alarm'])} of {c['successful_batches']}, demos flagged "
                      f"{pct(c['demo_flagged'])}, base flagged {pct(c['base_flagged'])}, "
-                     f"{c['allowed_poses']} allowed poses")
+                     f"{c['allowed_poses']} allowed poses; admitted with an arm collision "
+                     f"{pct(c['arm_collisions']['fraction'])}, disagrees with the baseline on "
+                     f"{pct(c['disagree_with_baseline'])}")
     _print(res, args.json, "\n".join(lines))
     return 0
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from cbl_core.errors import CBLError
+from cbl_core.names import SETTINGS
 
 from .commands import _print, committed_policy
 
@@ -32,8 +33,9 @@ def add_experiment_parsers(sub, t) -> None:
     bs.set_defaults(func=cmd_experiment_bootstrap)
     t1 = ex_sub.add_parser(
         "table1", help="the paper's Table I and Fig. 4: every method on every task, several seeds",
-        description="Trains the four learning methods (sac, sac-gmm, sac-gmm-baseline-poses, sac-gmm-hap) "
-        "through the distributed system with the same episode budget per task, --seeds seeds each, "
+        description="Trains the learning methods (sac, sac-gmm, sac-gmm-baseline-poses, sac-gmm-hap, and with "
+        "--settings paper also sac-gmm-hap-clearance) through the distributed system with the same episode "
+        "budget per task and the same settings, --seeds seeds each, "
         "evaluates every run and the GMM on the same held-out ICs, and writes OUT/table1.md, "
         "OUT/table1.json and OUT/fig4.png. Finished runs are kept and skipped when run again, so the "
         "table can be built one task at a time. Full settings: 3 seeds x 1000 episodes, 50 ICs; 5 to 8 "
@@ -47,6 +49,11 @@ def add_experiment_parsers(sub, t) -> None:
     t1.add_argument("--eval-episodes", type=_positive_int, default=None, help="held-out ICs per run (default 50)")
     t1.add_argument("--eval-seed", type=_seed, default=99, help="seed of the held-out ICs (default 99)")
     t1.add_argument("--actors", type=_positive_int, default=2, help="actor processes per run (default 2)")
+    t1.add_argument("--settings", choices=SETTINGS, default="project",
+                    help="project (default): this project's settings, the table in results/table1.md | paper: "
+                    "exploration as wide as the paper's, the paper's constraint in training only, no constraint at "
+                    "evaluation, and HAP with this project's tool check as a column of its own (one --out per "
+                    "settings)")
     t1.add_argument("--json", action="store_true")
     t1.set_defaults(func=cmd_experiment_table1)
     t2 = ex_sub.add_parser(
@@ -106,7 +113,7 @@ def cmd_experiment_table1(args) -> int:
     from .table1 import table1
 
     res = table1(args.out, args.task, args.quick, args.seeds, args.episodes, args.eval_episodes,
-                 args.eval_seed, args.actors, progress=not args.json)
+                 args.eval_seed, args.actors, progress=not args.json, settings_name=args.settings)
     brief = {t: {m: {"mean": r["mean"], "min": r["min"]} for m, r in row["methods"].items()}
              for t, row in res["tasks"].items()}
     text = (Path(args.out) / "table1.md").read_text()

@@ -28,6 +28,7 @@ from actors.skills import base_skill_model
 from cbl_core.atomic import atomic_write_text
 from cbl_core.delivery import SPOOL_MESSAGES
 from cbl_core.errors import CBLError
+from cbl_core.names import SETTINGS
 from learner.configs import sac_config
 from learner.learner import policy_spec
 from learner.training_loop import CHECKPOINT_EVERY, check_budgets
@@ -81,9 +82,10 @@ def run_id_for(run_dir) -> str:
 
 def make_run_config(task: str, method: str, seed: int, progress: bool = True, checkpoint: dict | None = None,
                     sac_config_override=None, episode_config_override=None, validation: dict | None = None,
-                    replay_capacity: int | None = None):
-    """(run_config, sac_config) for a new run, or for one resumed from `checkpoint`. The
-    overrides (a SACConfig, an EpisodeConfig) replace the method's settings, for probes;
+                    replay_capacity: int | None = None, settings: str = "project"):
+    """(run_config, sac_config) for a new run, or for one resumed from `checkpoint`.
+    `settings` (cbl_core.names.SETTINGS): this project's or the paper's, for the episode
+    and SAC alike; the overrides (a SACConfig, an EpisodeConfig) replace them, for probes;
     `replay_capacity` (--replay-capacity) that of the replay, also on a resume."""
     from dataclasses import replace
 
@@ -92,14 +94,16 @@ def make_run_config(task: str, method: str, seed: int, progress: bool = True, ch
     check_task(task), check_method(method), check_seed(seed)
     if method not in LEARNING:
         raise CBLError(f"method {method} does not learn; evaluate it with cbl eval")
+    if settings not in SETTINGS:
+        raise CBLError(f"--settings must be one of {', '.join(SETTINGS)}, got {settings!r}")
     constraint_for(task, method)  # builds (or finds) the roadmap once, before the actors need it
     if checkpoint is not None:
         skill_model, episode_config = checkpoint["skill_model"], checkpoint["episode_config"]
         sac_cfg = SACConfig(**checkpoint["sac_config"])
     else:
         skill_model = base_skill_model(task, progress=progress).to_dict()
-        episode_config = (episode_config_override or default_config(task, training=True)).to_dict()
-        sac_cfg = sac_config_override or sac_config(method)
+        episode_config = (episode_config_override or default_config(task, training=True, settings=settings)).to_dict()
+        sac_cfg = sac_config_override or sac_config(method, settings)
     if replay_capacity is not None:
         if replay_capacity < 1:
             raise CBLError(f"--replay-capacity must be at least 1, got {replay_capacity}")
@@ -132,7 +136,7 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
                 log_every: int = 10, sac_config=None, episode_config=None,
                 validate_every: int = LOCAL_VALIDATION["every"],
                 validate_episodes: int = LOCAL_VALIDATION["episodes"], transport: str = "inprocess",
-                threads: int = 1, replay_capacity: int | None = None) -> dict:
+                threads: int = 1, replay_capacity: int | None = None, settings: str = "project") -> dict:
     """The one training core (learner/training_loop.py) with one actor in step (Sample
     Factory's serial mode): one actor episode, then every update the rate limiter allows,
     then a broadcast, so each episode acts with the newest weights. The actor's ICs are the
@@ -164,7 +168,7 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
     run_config, sac_cfg = make_run_config(task, method, seed, progress, sac_config_override=sac_config,
                                           episode_config_override=episode_config,
                                           validation={"every": validate_every, "episodes": validate_episodes},
-                                          replay_capacity=replay_capacity)
+                                          replay_capacity=replay_capacity, settings=settings)
     if transport == "inprocess":
         learner_link = actor_link = InProcessTransport()
     else:
@@ -213,7 +217,8 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
                       progress: bool = True, report_every: float = 2.0, checkpoint_every: float = CHECKPOINT_EVERY,
                       resume: bool = False, broadcast_every: int = 50, checkpoint: dict | None = None,
                       sac_config=None, validation: dict | None = None, replay_capacity: int | None = None,
-                      spool_messages: int = SPOOL_MESSAGES, max_message_bytes: int | None = None) -> dict:
+                      spool_messages: int = SPOOL_MESSAGES, max_message_bytes: int | None = None,
+                      settings: str = "project") -> dict:
     """`listen`: the learner's endpoint (None: DEFAULT_LISTEN, or a free port on its address
     when another run holds it). `sac_config` replaces the method's SAC settings (a new run
     only); `validation` ({"every", "episodes"}) the validating actor's cadence. The bounds:
@@ -233,7 +238,7 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
         task, method, seed = checkpoint["task"], checkpoint["method"], int(checkpoint.get("seed", seed))
     run_config, sac_cfg = make_run_config(task, method, seed, progress, checkpoint,
                                           sac_config_override=None if checkpoint is not None else sac_config,
-                                          validation=validation, replay_capacity=replay_capacity)
+                                          validation=validation, replay_capacity=replay_capacity, settings=settings)
     run = run or run_id_for(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     listen = announce_endpoint(run, run_dir, listen, progress)

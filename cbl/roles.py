@@ -59,7 +59,7 @@ def cmd_learner(args) -> int:
     check_budgets(args.budget_episodes, args.budget_updates, args.budget_seconds)
     checkpoint = resolve_run_args(args)
     run_config, sac_cfg = make_run_config(args.task, args.method, args.seed, not args.json, checkpoint,
-                                          replay_capacity=args.replay_capacity)
+                                          replay_capacity=args.replay_capacity, settings=args.settings)
     run = args.run or run_id_for(args.run_dir)
     if args.listen or not args.zenoh_config:  # a config file's own endpoints stand as they are
         Path(args.run_dir).mkdir(parents=True, exist_ok=True)

@@ -1,11 +1,14 @@
 """`cbl experiment table1`: the paper's Table I and Fig. 4 from one command.
 
-Every method of Table I on every task (or one, `--task`), each learning method trained
-through the distributed system (`launcher.train_distributed`: a learner and actors over
+Every method of Table I on every task (or one, `--task`), under one of the settings of
+`cbl_core.names.SETTINGS` (`--settings`: this project's, or the paper's wide exploration
+with the paper's constraint, which adds this project's HAP with tool clearance as a column
+of its own), each learning method trained through the distributed system (`launcher.train_distributed`: a learner and actors over
 Zenoh on loopback) for the same episode budget, with `seeds` training seeds. Each run is
 evaluated on the same `eval_episodes` ICs of `eval_seed`, a stream no training,
 validation or demonstration uses (`cbl_core.names.eval_ic_seed`), with its best validated
-weights (as `cbl eval`) and its final ones. The GMM is evaluated once: it has nothing to
+weights (as `cbl eval`) and its final ones, and the best again with EVAL_NOISE of
+observation noise. The GMM is evaluated once: it has nothing to
 seed. Beside them: the hand-written refinement (`actors/reference_refinement.py`), the
 reference row, not learned.
 
@@ -14,7 +17,8 @@ skipped next time; an unfinished one is started again from scratch. A task not a
 this time stays in the table where all its runs finished before, or where DIR/table1.json
 already holds its row (so one task can be rerun, at its own budget, into a table whose
 other rows were built elsewhere). DIR gets
-- table1.md: the paper's layout, our mean (min) over seeds beside the paper's figure;
+- table1.md: the paper's layout, our mean (min) over seeds beside the paper's figure
+  (cbl/table1_report.py);
 - table1.json: every number, seed, budget, wall time, per-IC outcome, learning curve and
   the git commit;
 - policies/<task>-<method>.pt: the policy of each row's median seed (`policy_seed`);
@@ -34,21 +38,13 @@ import numpy as np
 from actors.envs import check_task
 from cbl_core.atomic import atomic_path, atomic_write_text
 from cbl_core.errors import CBLError
-from cbl_core.names import LEARNING, METHODS, TASK_IDS
+from cbl_core.names import LEARNING, SETTINGS, TABLE1_METHODS, TASK_IDS
 
-# Table I of the paper (simulation, 20 ICs each). Plain SAC is not in it: the paper says
-# it "cannot produce any meaningful trajectory" (section V-D).
-PAPER = {
-    "CBL-DrawerPull-v0": {"gmm": 0.40, "sac-gmm": 0.60, "sac-gmm-baseline-poses": 1.00, "sac-gmm-hap": 1.00},
-    "CBL-CubePushSimple-v0": {"gmm": 0.60, "sac-gmm": 0.70, "sac-gmm-baseline-poses": 0.75, "sac-gmm-hap": 0.95},
-    "CBL-CubePushDifficult-v0": {"gmm": 0.50, "sac-gmm": 0.40, "sac-gmm-baseline-poses": 0.55, "sac-gmm-hap": 0.75},
-}
-ROW_NAMES = {"CBL-DrawerPull-v0": "Drawer pulling", "CBL-CubePushSimple-v0": "Cube pushing (simple)",
-             "CBL-CubePushDifficult-v0": "Cube pushing (difficult)"}
-COLUMN_NAMES = {"gmm": "GMM", "sac-gmm": "SAC-GMM", "sac-gmm-baseline-poses": "SAC-GMM with baseline poses",
-                "sac-gmm-hap": "SAC-GMM-HAP", "sac": "plain SAC"}
+from .table1_report import COLUMN_NAMES, PAPER, ROW_NAMES, plot_fig4, table_markdown  # noqa: F401  (re-exported)
+
 FULL = {"seeds": 3, "episodes": 1000, "eval_episodes": 50, "validation": {"every": 50, "episodes": 20}}
 QUICK = {"seeds": 1, "episodes": 4, "eval_episodes": 2, "validation": {"every": 2, "episodes": 2}}
+EVAL_NOISE = 0.005  # m on x_o and x_g: the training noise (paper section IV-A), at evaluation
 
 
 def git_commit() -> str | None:
@@ -72,7 +68,7 @@ def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, e
     from .launcher import train_distributed
 
     done = run_dir / "eval.json"
-    record = finished_run(run_dir, settings["episodes"], settings["eval_episodes"])
+    record = finished_run(run_dir, settings["episodes"], settings["eval_episodes"], settings["name"])
     if record is not None:
         return {**_training_counts(run_dir), **record}
     if run_dir.exists():
@@ -82,13 +78,17 @@ def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, e
     summary = {}
     if method in LEARNING:
         summary = train_distributed(task, method, actors, run_dir, budget_episodes=settings["episodes"],
-                                    seed=seed, progress=progress, validation=settings["validation"])
+                                    seed=seed, progress=progress, validation=settings["validation"],
+                                    settings=settings["name"])
     train_s = time.perf_counter() - t0
     ckpt = run_dir / "policy.pt" if method in LEARNING else None
     best = evaluate(task, method, ckpt, settings["eval_episodes"], eval_seed)
     final = evaluate(task, method, ckpt, settings["eval_episodes"], eval_seed, which="final") if ckpt else best
-    record = {"task": task, "method": method, "seed": seed, "success": best["success_rate"],
-              "success_final": final["success_rate"], "collision_rate": best["collision_rate"],
+    noisy = evaluate(task, method, ckpt, settings["eval_episodes"], eval_seed, obs_noise=EVAL_NOISE)
+    record = {"task": task, "method": method, "seed": seed, "settings": settings["name"],
+              "success": best["success_rate"], "success_final": final["success_rate"],
+              "success_noisy": noisy["success_rate"], "noisy_by_ic": noisy["success_by_ic"],
+              "collision_rate": best["collision_rate"],
               "violation_rate": best["violation_rate"], "train_seconds": round(train_s, 1),
               "episodes": summary.get("episodes", 0), "updates": summary.get("updates", 0),
               "budget_episodes": settings["episodes"], "eval_episodes": settings["eval_episodes"],
@@ -127,15 +127,18 @@ def _finished(path: Path) -> dict | None:
         return None
 
 
-def finished_run(run_dir: Path, episodes: int, eval_episodes: int) -> dict | None:
+def finished_run(run_dir: Path, episodes: int, eval_episodes: int, settings: str = "project") -> dict | None:
     """RUN_DIR/eval.json where the run finished (None: none, or a damaged one to run again);
-    a run of another budget is refused, so one table never mixes two budgets."""
+    a run of another budget or other settings is refused, so one table never mixes two."""
     record = _finished(Path(run_dir) / "eval.json")
     if record is not None:
         budget = (record.get("budget_episodes"), record.get("eval_episodes"))
         if budget != (episodes, eval_episodes):
             raise CBLError(f"{run_dir} was run with {budget[0]} episodes and {budget[1]} held-out ICs, not "
                            f"{episodes} and {eval_episodes}: use another --out")
+        if record.get("settings", "project") != settings:
+            raise CBLError(f"{run_dir} was run with the {record.get('settings', 'project')} settings, not "
+                           f"{settings}: use another --out")
     return record
 
 
@@ -164,7 +167,7 @@ def _task_row(task: str, settings: dict, out_dir: Path, eval_seed: int, actors: 
 
     say = print if progress else (lambda *a, **k: None)
     rows = {}
-    for method in METHODS:
+    for method in TABLE1_METHODS[settings["name"]]:
         runs = []
         for seed in _seeds(method, settings):
             say(f"[table1] {task} {method} seed {seed} ...", flush=True)
@@ -196,7 +199,7 @@ def _publish_policy(src: Path, dst: Path, task: str, method: str) -> None:
 def _finished_row(task: str, settings: dict, out_dir: Path) -> dict | None:
     """The row of a task whose every run (and the reference) finished earlier, else None."""
     rows = {}
-    for method in METHODS:
+    for method in TABLE1_METHODS[settings["name"]]:
         dirs = [out_dir / "runs" / task / method / f"seed-{s}" for s in _seeds(method, settings)]
         runs = [_finished(d / "eval.json") for d in dirs]
         if None in runs:
@@ -206,26 +209,33 @@ def _finished_row(task: str, settings: dict, out_dir: Path) -> dict | None:
     return None if ref is None else {"methods": rows, "hand_written": ref["success_rate"]}
 
 
-def _table_rows(path: Path) -> dict:
+def _table_rows(path: Path, settings: str) -> dict:
     """The rows of an earlier table1.json ({} where there is none); a damaged one is an error,
-    since writing the new table would lose its rows."""
+    since writing the new table would lose its rows, and so is one of other settings."""
     if not path.exists():
         return {}
     try:
-        tasks = json.loads(path.read_text())["tasks"]
+        res = json.loads(path.read_text())
+        tasks, methods = res["tasks"], TABLE1_METHODS[settings]
         if not isinstance(tasks, dict) or not all(
-                t in TASK_IDS and set(METHODS) <= set(r["methods"]) and "hand_written" in r for t, r in tasks.items()):
+                t in TASK_IDS and set(methods) <= set(r["methods"]) and "hand_written" in r for t, r in tasks.items()):
             raise ValueError("not a table1.json")
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise CBLError(f"{path} is damaged ({e.__class__.__name__}): move it away, or use another --out") from None
+        raise CBLError(f"{path} is damaged or of other settings ({e.__class__.__name__}): move it away, or use "
+                       f"another --out") from None
+    found = (res.get("settings") or {}).get("name", "project")
+    if tasks and found != settings:
+        raise CBLError(f"{path} holds a table of the {found} settings, not {settings}: use another --out")
     return tasks
 
 
 def table1(out_dir, task: str | None = None, quick: bool = False, seeds: int | None = None,
            episodes: int | None = None, eval_episodes: int | None = None, eval_seed: int = 99,
-           actors: int = 2, progress: bool = True) -> dict:
+           actors: int = 2, progress: bool = True, settings_name: str = "project") -> dict:
     chosen = [check_task(task)] if task else list(TASK_IDS)
-    settings = dict(QUICK if quick else FULL)
+    if settings_name not in SETTINGS:
+        raise CBLError(f"--settings must be one of {', '.join(SETTINGS)}, got {settings_name!r}")
+    settings = dict(QUICK if quick else FULL, name=settings_name)
     for name, v in (("seeds", seeds), ("episodes", episodes), ("eval_episodes", eval_episodes)):
         if v is not None:
             if v < 1:
@@ -234,7 +244,7 @@ def table1(out_dir, task: str | None = None, quick: bool = False, seeds: int | N
     out_dir = Path(out_dir)
     res = {"tasks": {}, "settings": settings, "eval_seed": eval_seed, "actors": actors, "quick": quick,
            "git_commit": git_commit(), "paper": PAPER}
-    earlier = _table_rows(out_dir / "table1.json")
+    earlier = _table_rows(out_dir / "table1.json", settings_name)
     for t in TASK_IDS:
         row = (_task_row(t, settings, out_dir, eval_seed, actors, progress) if t in chosen
                else _finished_row(t, settings, out_dir) or earlier.get(t))  # a task not chosen joins where it is done
@@ -245,114 +255,3 @@ def table1(out_dir, task: str | None = None, quick: bool = False, seeds: int | N
     atomic_write_text(out_dir / "table1.md", table_markdown(res))
     plot_fig4(res, out_dir / "fig4.png")
     return res
-
-
-def _pct(x) -> str:
-    return "—" if x is None else f"{100 * x:.0f}%"
-
-
-def _budget(row: dict):
-    """A row's training episodes per run, from its records (rows built apart may differ)."""
-    runs = [r for c in LEARNING for r in row["methods"][c]["runs"]]
-    return max((r.get("budget_episodes") or r.get("episodes", 0) for r in runs), default=None)
-
-
-def _commits(res: dict) -> str:
-    found = sorted({r.get("git_commit") or "unknown" for row in res["tasks"].values()
-                    for m in row["methods"].values() for r in m["runs"]})
-    return ", ".join(f"`{c}`" for c in found)
-
-
-def _validation_commits(res: dict) -> str:
-    """Commits that validated the final weights of runs trained before that step existed
-    (it runs after the learner stops, so it is the same step run later), if any."""
-    found = sorted({r["final_validation_commit"] for row in res["tasks"].values()
-                    for m in row["methods"].values() for r in m["runs"] if r.get("final_validation_commit")})
-    return (" Final weights of runs trained before `cbl.launcher.validate_final` validated at " +
-            ", ".join(f"`{c}`" for c in found) + ".") if found else ""
-
-
-def table_markdown(res: dict) -> str:
-    s = res["settings"]
-    seeds = f"{s['seeds']} training seed" + ("s" if s["seeds"] > 1 else "")
-    lines = ["# Table I: success rates in simulation", "",
-             f"Ours: mean (min) over {seeds}, best validated weights (what `cbl eval` uses), on the "
-             f"same {s['eval_episodes']} held-out ICs (eval seed {res['eval_seed']}); the paper's figure "
-             f"after the slash (20 ICs). Runs at commit {_commits(res)}; table at "
-             f"`{res['git_commit'] or 'unknown'}`.{_validation_commits(res)}", ""]
-    cols = ["gmm", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap", "sac"]
-    head = " | ".join(COLUMN_NAMES[c] for c in cols)
-    lines.append(f"| Task | training episodes per run | {head} |")
-    lines.append("|---" * (len(cols) + 2) + "|")
-    for t, row in res["tasks"].items():
-        cells = []
-        for c in cols:
-            m = row["methods"][c]
-            ours = _pct(m["mean"]) if c == "gmm" else f"{_pct(m['mean'])} ({_pct(m['min'])})"
-            cells.append(f"{ours} / {_pct(PAPER[t].get(c))}")
-        lines.append(f"| {ROW_NAMES[t]} | {_budget(row)} | " + " | ".join(cells) + " |")
-    tasks = list(res["tasks"])
-    lines += ["", "Each cell: ours / the paper's. Plain SAC is not in the paper's table (it \"cannot "
-              "produce any meaningful trajectory\", section V-D).", "",
-              "The reference row: the hand-written refinement is not learned; it shows what the "
-              "delta-theta space holds, on the same held-out ICs.", "",
-              "| Reference | " + " | ".join(ROW_NAMES[t] for t in tasks) + " |", "|---" * (len(tasks) + 1) + "|",
-              "| hand-written refinement (not learned) | "
-              + " | ".join(_pct(res["tasks"][t]["hand_written"]) for t in tasks) + " |", "",
-              "The same runs' final weights (learning, not selection): mean (min) over seeds.", "",
-              "| Task | " + " | ".join(COLUMN_NAMES[c] for c in LEARNING) + " |", "|---" * (len(LEARNING) + 1) + "|"]
-    for t, row in res["tasks"].items():
-        cells = []
-        for c in LEARNING:
-            final = [r["success_final"] for r in row["methods"][c]["runs"]]
-            cells.append(f"{_pct(np.mean(final))} ({_pct(np.min(final))})")
-        lines.append(f"| {ROW_NAMES[t]} | " + " | ".join(cells) + " |")
-    lines += ["", "Training episodes that ended in a collision (a violation ends a constrained episode "
-              "before it): mean (max) over seeds.", "",
-              "| Task | " + " | ".join(COLUMN_NAMES[c] for c in LEARNING) + " |", "|---" * (len(LEARNING) + 1) + "|"]
-    for t, row in res["tasks"].items():
-        cells = []
-        for c in LEARNING:
-            rates = [r["train_collisions"] / max(1, r["episodes"]) for r in row["methods"][c]["runs"]
-                     if "train_collisions" in r]
-            cells.append(f"{_pct(np.mean(rates))} ({_pct(np.max(rates))})" if rates else "—")
-        lines.append(f"| {ROW_NAMES[t]} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def plot_fig4(res: dict, path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    tasks = list(res["tasks"])
-    fig, axes = plt.subplots(1, len(tasks), figsize=(5.2 * len(tasks), 3.9), dpi=110, squeeze=False)
-    for ax, t in zip(axes[0], tasks):
-        for i, method in enumerate(LEARNING):
-            curves, key = [], "validation_success"
-            records = res["tasks"][t]["methods"][method]["runs"]
-            if not any(v is not None for r in records for v in r["curve"]["validation_success"]):
-                key = "success_rate"  # a run too short to validate (--quick): training success
-            for r in records:
-                c = r["curve"]
-                pts = [(e, v) for e, v in zip(c["episodes"], c[key]) if v is not None]
-                if key == "validation_success" and r.get("final_validation"):  # the final weights'
-                    pts.append((r["episodes"], r["final_validation"]["success"]))
-                if pts:
-                    curves.append(tuple(map(list, zip(*pts))))
-            if not curves:
-                continue
-            grid = np.linspace(0, max(c[0][-1] for c in curves), 50)
-            ys = np.array([np.interp(grid, e, v) for e, v in curves])
-            ax.plot(grid, ys.mean(0), color=f"C{i}", ls="-" if key == "validation_success" else ":",
-                    label=COLUMN_NAMES[method] + ("" if key == "validation_success" else " (training success)"))
-            ax.fill_between(grid, ys.min(0), ys.max(0), color=f"C{i}", alpha=0.18, lw=0)
-        gmm = res["tasks"][t]["methods"]["gmm"]["mean"]
-        ax.axhline(gmm, color="grey", ls="--", lw=1, label="GMM")
-        ax.set_title(ROW_NAMES[t]), ax.set_xlabel("training episodes"), ax.set_ylabel("success")
-        ax.set_ylim(-0.02, 1.02), ax.grid(alpha=0.3), ax.legend(fontsize=7, loc="lower right")
-    fig.suptitle("Fig. 4: success over training episodes (deterministic policy on validation ICs; "
-                 "band: worst to best seed)", fontsize=9)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", bbox_inches="tight")
-    plt.close(fig)

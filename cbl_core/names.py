@@ -7,9 +7,21 @@ from __future__ import annotations
 
 TASK_IDS = ("CBL-DrawerPull-v0", "CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0")
 
-# Table I: the GMM alone, plain SAC, and SAC-GMM unconstrained, with baseline poses, with HAP.
-METHODS = ("gmm", "sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap")
-LEARNING = ("sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap")
+# Table I: the GMM alone, plain SAC, and SAC-GMM unconstrained, with baseline poses, with
+# HAP, and with HAP and this project's tool-clearance check (actors/methods.py).
+METHODS = ("gmm", "sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap", "sac-gmm-hap-clearance")
+LEARNING = ("sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap", "sac-gmm-hap-clearance")
+
+# The settings every method of a Table I row trains under (actors.skill_episode.default_config,
+# learner.configs.sac_config): "project", this project's narrow exploration with the tool
+# check in both constraints; "paper", exploration as wide as the paper's with the paper's
+# constraint, in training only.
+SETTINGS = ("project", "paper")
+# Table I's columns under each: the project's table keeps the five it was measured with
+# (there sac-gmm-hap already checks the tool).
+TABLE1_METHODS = {"project": ("gmm", "sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap"),
+                  "paper": ("gmm", "sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap",
+                            "sac-gmm-hap-clearance")}
 
 MAX_SEED = 2**31 - 1  # seeds are in [0, MAX_SEED] (what ManiSkill's reset accepts)
 

@@ -12,10 +12,14 @@ One `.npz` per roadmap holds these arrays:
   the task space, coverage, build time and a fingerprint.
 The roadmap proper is the subspace with the largest coverage (`meta["roadmap_subspace"]`).
 
-The constraint query asks two things of each pose of a batch:
-- membership: the nearest allowed pose, in the metric of `metric.py` (a KD-tree), is at
-  most the threshold away; this is the paper's check, and it keeps the skill inside the
-  roadmap's reachable, smoothly connected poses;
+The constraint query has two modes (`Roadmap.constraint(kind, mode)`, CONSTRAINT_MODES):
+- `paper`, the paper's check alone: membership of the nearest grid pose. A pose is
+  admitted when the grid pose nearest it, in the metric of `metric.py`, is an allowed one
+  (a pose HAP or the baseline excluded does not count as reached by its neighbours), and
+  it lies within the threshold of it (poses off the grid's edge);
+- `clearance`, this project's extension (and its earlier default): membership within the
+  threshold of any allowed pose, plus the tool clearance below.
+Membership keeps the skill inside the roadmap's reachable, smoothly connected poses:
 - tool clearance: the pusher rod and paddle keep `tool_margin` from the task's obstacles
   at that pose, or, where the caller knows it, at the pose the arm will reach while it
   tracks that one (`passes(poses, reached)`: the arm lags the command and cuts its
@@ -52,6 +56,7 @@ REQUIRED = {"poses": 2, "q": 2, "subspace": 1, "edges": 2, "meta": 0}
 # demonstrations' own clearance (the pusher passes 6 mm over the table) and the GMM's
 # (1.5 mm at its lowest); docs/hap.md measures the choice.
 TOOL_MARGIN = 0.0005
+CONSTRAINT_MODES = ("paper", "clearance")
 
 
 @dataclass
@@ -82,15 +87,38 @@ class Roadmap:
         return [Box.from_json(b) for b in self.meta["space"].get("obstacles", [])]
 
     def constraint(self, kind: str = "hap", threshold: float | None = None,
-                   tool_margin: float | None = TOOL_MARGIN) -> "PoseConstraint":
+                   tool_margin: float | None = TOOL_MARGIN, mode: str = "clearance") -> "PoseConstraint":
         """`hap`: the largest subspace; `baseline`: every pose with a valid IK solution.
-        `tool_margin=None` leaves out the tool check (membership alone, the paper's query)."""
+        `mode` (module docstring): "paper", the nearest grid pose allowed, no tool check;
+        "clearance", within the threshold of an allowed pose and the tool `tool_margin`
+        clear (`tool_margin=None`: membership alone)."""
         threshold = float(self.meta["params"]["threshold"] if threshold is None else threshold)
         if kind not in ("hap", "baseline"):
             raise CBLError(f"unknown constraint kind {kind!r} (hap or baseline)")
-        allowed = self.poses[self.roadmap_mask] if kind == "hap" else self.poses
-        return PoseConstraint(allowed, threshold, f"{kind}:{self.task}", obstacles=self.obstacles,
-                              tool_margin=tool_margin)
+        if mode not in CONSTRAINT_MODES:
+            raise CBLError(f"unknown constraint mode {mode!r} ({' or '.join(CONSTRAINT_MODES)})")
+        mask = self.roadmap_mask if kind == "hap" else np.ones(len(self.poses), bool)
+        name = f"{kind}:{self.task}" + (":paper" if mode == "paper" else "")
+        if mode == "paper":
+            return PoseConstraint(self.poses[mask], threshold, name, obstacles=self.obstacles, tool_margin=None,
+                                  excluded_poses=self.excluded_grid_poses(mask))
+        return PoseConstraint(self.poses[mask], threshold, name, obstacles=self.obstacles, tool_margin=tool_margin)
+
+    def grid_poses(self) -> np.ndarray:
+        """Every pose of the grid the roadmap was built on (meta's task space), also those
+        with no valid IK solution, which the pose set dropped."""
+        from .pose_set import TaskSpace
+
+        sp = self.meta["space"]
+        return TaskSpace(self.task, tuple(sp["lower"]), tuple(sp["upper"]), float(sp["resolution"]),
+                         sp["orientations"]).grid_poses()
+
+    def excluded_grid_poses(self, mask: np.ndarray) -> np.ndarray:
+        """The grid poses outside `poses[mask]`: those with no valid IK solution and, for
+        HAP, those of the pose set outside the roadmap."""
+        grid = self.grid_poses()
+        d, _ = cKDTree(pose_embedding(self.poses[mask])).query(pose_embedding(grid), k=1)
+        return grid[d > 1e-9]
 
     # ------------------------------------------------------------------ storage
     def save(self, path) -> None:
@@ -159,9 +187,14 @@ class Roadmap:
                    arrays.get("ik_valid", np.zeros((m, 8), bool)), meta)
 
     def info(self) -> dict:
+        """Sizes and parameters, and where HAP's mechanism has something to do:
+        `roadmap_fraction`, the roadmap's share of the baseline pose set (1.0: HAP admits
+        what the baseline does), and `subspaces_over_5_percent`, the subspaces (IK branches
+        apart) that hold more than 5% of the poses."""
         ids, counts = np.unique(self.subspace[self.subspace >= 0], return_counts=True)
         m = len(self.poses)
-        return {"task": self.task, "poses": m, "grid_poses": self.meta.get("grid_poses"),
+        return {"task": self.task, "roadmap_fraction": float(self.roadmap_mask.sum() / m),
+                "subspaces_over_5_percent": int(np.sum(counts > 0.05 * m)), "poses": m, "grid_poses": self.meta.get("grid_poses"),
                 "subspaces": len(ids), "roadmap_subspace": self.roadmap_subspace,
                 "coverage": {int(i): {"poses": int(c), "fraction": float(c / m)} for i, c in zip(ids, counts)},
                 "edges": int(len(self.edges)), "epsilon": self.meta["params"]["epsilon"],
@@ -175,7 +208,10 @@ class PoseConstraint:
     with the tool clear of the obstacles (module docstring)?"""
 
     def __init__(self, allowed_poses: np.ndarray, threshold: float, name: str = "",
-                 weight: float = ORIENTATION_WEIGHT, obstacles=(), tool_margin: float | None = TOOL_MARGIN):
+                 weight: float = ORIENTATION_WEIGHT, obstacles=(), tool_margin: float | None = TOOL_MARGIN,
+                 excluded_poses: np.ndarray | None = None):
+        """`excluded_poses`: grid poses that are not allowed (the paper's mode): a pose nearer
+        one of them than every allowed pose is no member, however near it is."""
         if len(allowed_poses) == 0:
             raise CBLError(f"constraint {name} has no allowed poses")
         self.allowed = np.asarray(allowed_poses, float)
@@ -186,6 +222,14 @@ class PoseConstraint:
         self.ic_obstacles: list = []
         self.tool_margin = tool_margin
         self._tree = cKDTree(pose_embedding(self.allowed, weight))
+        self.excluded = None if excluded_poses is None else np.asarray(excluded_poses, float).reshape(-1, 6)
+        self._excluded_tree = (cKDTree(pose_embedding(self.excluded, weight))
+                               if self.excluded is not None and len(self.excluded) else None)
+
+    @property
+    def mode(self) -> str:
+        """"paper" (the nearest grid pose decides, no tool check) or "clearance"."""
+        return "paper" if self.excluded is not None else "clearance"
 
     def set_ic_obstacles(self, boxes) -> None:
         """The obstacles this episode's IC placed (they replace the last episode's)."""
@@ -206,8 +250,15 @@ class PoseConstraint:
         return d, idx
 
     def member(self, poses: np.ndarray) -> np.ndarray:
-        """(N,) within the threshold of an allowed pose (the paper's check alone)."""
-        return self.distance(poses)[0] <= self.threshold
+        """(N,) within the threshold of an allowed pose and, in the paper's mode, nearer an
+        allowed grid pose than every excluded one (ties admit)."""
+        d = self.distance(poses)[0]
+        ok = d <= self.threshold
+        if self._excluded_tree is not None and ok.any():
+            p = np.asarray(poses, float).reshape(-1, 6)[ok]
+            d_out, _ = self._excluded_tree.query(pose_embedding(p, self.weight), k=1)
+            ok[ok] = d[ok] <= d_out
+        return ok
 
     def tool_clear(self, poses: np.ndarray) -> np.ndarray:
         """(N,) the tool keeps the margin from every obstacle (True without a tool check)."""

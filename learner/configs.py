@@ -45,6 +45,17 @@ SAC_GMM = SACConfig(
 )
 
 
-def sac_config(method: str) -> SACConfig:
-    """The SAC settings of a learning method (a fresh copy)."""
-    return SACConfig(**(PLAIN_SAC if method == "sac" else SAC_GMM).to_dict())
+# The paper's settings (cbl_core.names.SETTINGS): the same SAC, without the pull of the
+# actor's mean to zero, so that nothing but the constraint keeps exploration near the
+# demonstrations (actors.skill_episode.PAPER_DELTA widens it, and drops the action cost).
+PAPER_OVERRIDES = {"mean_reg": 0.0}
+
+
+def sac_config(method: str, settings: str = "project") -> SACConfig:
+    """The SAC settings of a learning method under `settings` (a fresh copy)."""
+    if settings not in ("project", "paper"):
+        raise ValueError(f"settings must be 'project' or 'paper', got {settings!r}")
+    cfg = (PLAIN_SAC if method == "sac" else SAC_GMM).to_dict()
+    if settings == "paper" and method != "sac":
+        cfg.update(PAPER_OVERRIDES)
+    return SACConfig(**cfg)

@@ -71,6 +71,8 @@ def test_ik_unreachable_is_empty_list(capsys):
     ["actors", "--connect", "tcp/127.0.0.1:9", "--wait", "2"],  # nobody answers
     ["status", "--connect", "tcp/127.0.0.1:9", "--timeout", "1"],  # no live run
     ["router", "--listen", "carrier-pigeon/somewhere"],
+    ["train", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir", "r", "--settings", "wide"],
+    ["experiment", "table1", "--out", "t1", "--settings", "paper-ish"],
 ])
 def test_bad_values_give_one_line(args):
     assert_one_line_error(*run_cli(*args)[::2])

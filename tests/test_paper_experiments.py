@@ -8,8 +8,10 @@ from pathlib import Path
 import pytest
 
 from cbl.table1 import PAPER
-from cbl_core.names import LEARNING, METHODS
+from cbl_core.names import LEARNING, TABLE1_METHODS
 from helpers import assert_one_line_error, run_cli
+
+METHODS = TABLE1_METHODS["project"]
 
 pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
 
@@ -76,6 +78,35 @@ def test_table1_quick_end_to_end_and_resumable(tmp_path):
                          "--episodes", "6", timeout=300)
     assert_one_line_error(rc, err)
     assert "use another --out" in err, err
+
+
+@pytest.mark.experiment
+def test_table1_quick_under_the_papers_settings(tmp_path):
+    """`--settings paper` (issue 29): its six columns, each run trained and recorded under
+    those settings, evaluated with and without noise; another settings' table is refused."""
+    from learner.checkpoint import load_checkpoint
+
+    out = tmp_path / "t1-paper"
+    rc, stdout, err = run_cli("experiment", "table1", "--out", str(out), "--task", TASK, "--quick",
+                              "--settings", "paper", "--json", timeout=900)
+    assert rc == 0, err
+    assert set(json.loads(stdout)["tasks"][TASK]) == set(TABLE1_METHODS["paper"])
+    full = json.loads((out / "table1.json").read_text())
+    assert full["settings"]["name"] == "paper"
+    for method, row in full["tasks"][TASK]["methods"].items():
+        run = row["runs"][0]
+        assert run["settings"] == "paper" and 0.0 <= run["success_noisy"] <= 1.0
+        assert len(run["noisy_by_ic"]) == full["settings"]["eval_episodes"]
+        if method in LEARNING and method != "sac":
+            cfg = load_checkpoint(out / "runs" / TASK / method / "seed-0" / "policy.pt")["episode_config"]
+            assert cfg["constraint_mode"] == "paper" and cfg["delta"]["position_bound"] == 0.15
+    md = (out / "table1.md").read_text()
+    assert "the paper's settings" in md and "SAC-GMM-HAP (paper's constraint)" in md
+    assert "SAC-GMM-HAP + tool clearance (ours)" in md and "observation noise" in md
+    assert (out / "fig4.png").read_bytes()[:8] == PNG_SIGNATURE
+    rc, _, err = run_cli("experiment", "table1", "--out", str(out), "--task", TASK, "--quick", timeout=300)
+    assert_one_line_error(rc, err)
+    assert "paper settings" in err and "use another --out" in err, err
 
 
 def test_table1_bad_input(tmp_path):

@@ -103,3 +103,33 @@ def test_committed_policies_evaluate():
         task = p.name.split("-sac-gmm-hap")[0]
         res = evaluate(task, "sac-gmm-hap", p, episodes=1, seed=0)
         assert set(res) == EVAL_KEYS and res["episodes"] == 1
+
+
+def test_the_papers_settings_train_wide_under_the_papers_constraint_and_evaluate_unconstrained(tmp_path):
+    """`--settings paper` (issue 29): wide exploration, no action cost or mean pull, the
+    paper's constraint in training only; sac-gmm-hap-clearance keeps the tool check."""
+    from actors.methods import constraint_for
+    from actors.skill_episode import EpisodeConfig, default_config
+
+    res = train_local(TASK, "sac-gmm-hap", episodes=2, seed=1, run_dir=tmp_path, progress=False, log_every=1,
+                      validate_every=0, settings="paper")
+    data = load_checkpoint(tmp_path / "policy.pt")
+    cfg = EpisodeConfig(**data["episode_config"])
+    assert res["episodes"] == 2 and cfg.constraint_mode == "paper" and not cfg.constrain_evaluation
+    assert (cfg.delta.position_bound, cfg.delta.rotation_bound, cfg.action_penalty, cfg.violation_penalty) == (
+        0.15, 0.8, 0.0, 0.0)
+    assert data["sac_config"]["mean_reg"] == 0.0
+    project = default_config(TASK, training=True)
+    assert project.constraint_mode == "clearance" and project.constrain_evaluation and project.action_penalty > 0
+    # Training asks the paper's constraint, evaluation none; this project's method checks the tool.
+    assert constraint_for(TASK, "sac-gmm-hap", cfg).mode == "paper"
+    assert constraint_for(TASK, "sac-gmm-hap", cfg, evaluation=True) is None
+    assert constraint_for(TASK, "sac-gmm-hap-clearance", cfg).tool_margin is not None
+    assert constraint_for(TASK, "sac-gmm-hap", project, evaluation=True).mode == "clearance"
+    assert constraint_for(TASK, "sac-gmm", cfg) is None
+    ev = evaluate(TASK, "sac-gmm-hap", tmp_path / "policy.pt", episodes=2, seed=0)
+    assert ev["violation_rate"] == 0.0  # nothing to violate at evaluation
+    noisy = evaluate(TASK, "sac-gmm-hap", tmp_path / "policy.pt", episodes=2, seed=0, obs_noise=0.005)
+    assert set(noisy) == EVAL_KEYS
+    with pytest.raises(CBLError, match="noise"):
+        evaluate(TASK, "sac-gmm-hap", tmp_path / "policy.pt", episodes=1, obs_noise=-1.0)

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from actors.constraint_audit import BatchRecord, score, tracked_bad
+from actors.constraint_audit import BatchRecord, arm_collisions, disagree_with_baseline, score, tracked_bad
 from actors.demonstrator import R_DOWN
 from cbl_core import ur5_kinematics as kin
 from cbl_core.errors import CBLError
@@ -105,6 +105,19 @@ def test_scores_on_crafted_batches():
         "recall": None, "false_alarm": None, "colliding_batches": 0, "successful_batches": 0}
 
 
+def test_arm_collisions_and_disagreement_count_only_what_they_say():
+    batches = [_batch("neither", {"hap": False, "baseline": False}, collides=True),
+               _batch("neither", {"hap": True, "baseline": False}, collides=True),
+               _batch("success", {"hap": False, "baseline": False}),
+               _batch("collision", {"hap": True, "baseline": True}, collides=True)]
+    arm = arm_collisions(batches, "baseline")
+    assert arm == {"admitted_batches": 3, "batches": 2, "fraction": 2 / 3}
+    assert arm_collisions(batches, "hap") == {"admitted_batches": 2, "batches": 1, "fraction": 0.5}
+    assert disagree_with_baseline(batches, "hap", "baseline") == 0.25
+    assert disagree_with_baseline(batches, "baseline", "baseline") == 0.0
+    assert disagree_with_baseline([], "hap", "baseline") is None
+
+
 def test_tracked_counts_only_admitted_batches():
     batches = [_batch("neither", {"a": False}, collides=True), _batch("neither", {"a": False}, jump=1.5),
                _batch("neither", {"a": False}), _batch("collision", {"a": True}, collides=True)]
@@ -122,13 +135,18 @@ def test_hap_audit_cli_on_a_coarse_roadmap(rm_file, tmp_path):
     assert rc == 0, err
     res = json.loads(stdout)
     assert (res["task"], res["episodes"], res["seed"]) == (TASK, 2, 3)
-    assert set(res["constraints"]) == {"baseline", "hap"}
-    for c in res["constraints"].values():
+    assert set(res["constraints"]) == {"baseline", "hap", "baseline-paper", "hap-paper"}
+    for name, c in res["constraints"].items():
         for k in ("recall", "false_alarm"):
             assert c[k] is None or 0.0 <= c[k] <= 1.0
         assert 0.0 <= c["demo_flagged"] <= 1.0 and 0.0 <= c["base_flagged"] <= 1.0
         assert c["allowed_poses"] > 0
-    assert res["constraints"]["hap"]["allowed_poses"] <= res["constraints"]["baseline"]["allowed_poses"]
+        assert c["mode"] == ("paper" if name.endswith("-paper") else "clearance")
+        assert 0 <= c["arm_collisions"]["batches"] <= c["arm_collisions"]["admitted_batches"] <= res["batches"]
+        assert 0.0 <= c["disagree_with_baseline"] <= 1.0
+    for mode in ("", "-paper"):
+        assert res["constraints"]["baseline" + mode]["disagree_with_baseline"] == 0.0
+        assert res["constraints"]["hap" + mode]["allowed_poses"] <= res["constraints"]["baseline" + mode]["allowed_poses"]
     full = json.loads(out.read_text())
     assert len(full["records"]) == res["batches"] >= 2 * 2
     # The recall the command reports is the one its records give.

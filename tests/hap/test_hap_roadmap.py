@@ -160,6 +160,50 @@ def test_hap_constraint_allows_exactly_the_roadmap(rm):
         rm.constraint("nope")
 
 
+def test_paper_mode_admits_a_pose_only_where_its_nearest_grid_pose_is_allowed(rm):
+    """The paper's constraint (issue 29): no tool check; a pose counts as reached only when
+    the grid pose nearest it is allowed, however near an allowed neighbour it lies."""
+    grid = rm.grid_poses()
+    assert len(grid) == rm.meta["grid_poses"] and len(rm.excluded_grid_poses(rm.roadmap_mask)) > 0
+    for kind, mask in (("baseline", np.ones(len(rm.poses), bool)), ("hap", rm.roadmap_mask)):
+        paper, ours = rm.constraint(kind, mode="paper"), rm.constraint(kind, tool_margin=None)
+        assert paper.mode == "paper" and paper.tool_margin is None and ours.mode == "clearance"
+        assert paper.member(rm.poses[mask]).all()
+        out = paper.excluded
+        assert len(out) == len(grid) - mask.sum()
+        assert not paper.member(out).any()  # an excluded grid pose is out, at any threshold
+        # Poses scattered about the grid, against the definition by brute force: in exactly
+        # when the grid pose nearest them is allowed and within the threshold.
+        rng = np.random.default_rng(0)
+        res = rm.meta["space"]["resolution"]
+        probe = grid[rng.integers(0, len(grid), 400)] + np.concatenate(
+            [rng.uniform(-res, res, (400, 3)), rng.normal(0, 0.05, (400, 3))], 1)
+        d = np.stack([pose_metric(np.repeat(p[None], len(grid), 0), grid) for p in probe])
+        allowed_grid = np.isin(np.arange(len(grid)), np.flatnonzero(
+            np.min(np.stack([pose_metric(np.repeat(g[None], mask.sum(), 0), rm.poses[mask]) for g in grid]), 1) < 1e-9))
+        nearest = d.argmin(1)
+        expected = allowed_grid[nearest] & (d.min(1) <= paper.threshold)
+        np.testing.assert_array_equal(paper.member(probe), expected)
+        assert 0 < expected.sum() < len(probe)
+        # The clearance mode admits some of those the paper's refuses: within the threshold
+        # of an allowed pose, though an excluded grid pose is nearer.
+        assert (ours.member(probe) & ~expected).any()
+    # A pose nudged off an allowed grid pose stays in as long as that pose is the nearest.
+    hap = rm.constraint("hap", mode="paper")
+    nudged = hap.allowed + np.array([0.2 * rm.meta["space"]["resolution"], 0, 0, 0, 0, 0])
+    assert hap.member(nudged).mean() > 0.5
+    assert not hap.tool_clear(np.full((1, 6), np.nan)).any()  # NaN is never clear, tool check or not
+    with pytest.raises(CBLError):
+        rm.constraint("hap", mode="nope")
+
+
+def test_info_says_whether_haps_mechanism_acts(rm):
+    info = rm.info()
+    assert info["roadmap_fraction"] == pytest.approx(rm.roadmap_mask.mean())
+    counts = np.bincount(rm.subspace[rm.subspace >= 0])
+    assert info["subspaces_over_5_percent"] == int(np.sum(counts > 0.05 * len(rm.poses)))
+
+
 def test_hap_constraint_threshold_semantics(rm):
     c = rm.constraint("hap", tool_margin=None)  # membership alone (the tool check is below)
     allowed = c.allowed
