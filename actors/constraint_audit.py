@@ -175,9 +175,10 @@ def _explore(exploration: str, env, seed: int):
 
 
 def run_audit(task: str, episodes: int, seed: int, constraints: dict | None = None,
-              epsilon: float | None = None, progress: bool = False) -> dict:
-    """The audit of `constraints` (name -> PoseConstraint; default: the task roadmap's
-    baseline and hap constraints) over `episodes` episodes per exploration."""
+              epsilon: float | None = None, progress: bool = False, settings: str = "project") -> dict:
+    """The audit of `constraints` (name -> PoseConstraint; default: `default_constraints`)
+    over `episodes` episodes per exploration, in the delta-theta scale of `settings`
+    (cbl_core.names.SETTINGS: the paper's lets uniform exploration leave the demonstrations)."""
     from tqdm import tqdm
 
     check_task(task), check_seed(seed)
@@ -193,7 +194,7 @@ def run_audit(task: str, episodes: int, seed: int, constraints: dict | None = No
         constraints = constraints or default_constraints(roadmap)
         epsilon = float(roadmap.meta["params"]["epsilon"]) if epsilon is None else epsilon
     model = base_skill_model(task, progress=progress)
-    cfg = default_config(task)
+    cfg = default_config(task, settings=settings)
     env = SkillRefinementEnv(task, model, None, cfg)  # no constraint: every batch runs
     collision_model = UR5CollisionModel()
     arm_model = UR5CollisionModel([c for c in CAPSULES if c.link != "pusher_link"])
@@ -246,7 +247,7 @@ def run_audit(task: str, episodes: int, seed: int, constraints: dict | None = No
     bar.close()
     demo = _demo_poses_flagged(task, constraints, env)
     env.close()
-    out = {"task": task, "episodes": episodes, "seed": seed, "explorations": list(EXPLORATIONS),
+    out = {"task": task, "episodes": episodes, "seed": seed, "settings": settings, "explorations": list(EXPLORATIONS),
            "batches": len(batches), "epsilon": epsilon, "constraints": {}}
     for name, c in constraints.items():
         entry = score(batches, name)

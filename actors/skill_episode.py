@@ -123,12 +123,14 @@ TRAIN_NOISE = 0.005  # m: observation noise while training (paper section IV-A)
 # enough for unconstrained SAC-GMM to leave the demonstrated trajectory space, as the paper
 # explains its collapse. Every mean may move 15 cm and 0.8 rad from the base model, a third
 # of that per decision (nu = 3 decisions reach the bound), with no cost on the action; a
-# violation ends the episode and costs only the reward it loses; the constraint is the
-# paper's and acts in training only. "project" is every default above.
+# violation or a collision ends the episode and costs only the reward it loses (the paper
+# names no penalty for either; with a collision at -2 and a violation at 0, the baseline
+# constraint's policy learned to end 95% of its episodes on a violation, docs/results.md);
+# the constraint is the paper's and acts in training only. "project" is every default above.
 PAPER_DELTA = DeltaThetaConfig(mean_scale="fixed", position_step=0.05, rotation_step=0.27,
                                position_bound=0.15, rotation_bound=0.8)
-PAPER_EPISODE = {"action_penalty": 0.0, "violation_penalty": 0.0, "constraint_mode": "paper",
-                 "constrain_evaluation": False}
+PAPER_EPISODE = {"action_penalty": 0.0, "violation_penalty": 0.0, "collision_penalty": 0.0,
+                 "constraint_mode": "paper", "constrain_evaluation": False}
 
 
 def default_config(task: str, training: bool = False, settings: str = "project") -> EpisodeConfig:

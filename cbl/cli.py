@@ -274,6 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
     ha.add_argument("--seed", type=_seed, default=0, help="IC and exploration seed (default 0)")
     ha.add_argument("--roadmap", default=None, help="a roadmap .npz of the task (default: the cached one, built if needed)")
     ha.add_argument("--out", default=None, help="also write the audit with every batch's record to this .json")
+    ha.add_argument("--settings", choices=SETTINGS, default="project",
+                    help="the delta-theta scale the explorations act in: project (default) or paper (15 cm, 0.8 rad)")
     ha.add_argument("--json", action="store_true")
     ha.set_defaults(func=cmd_hap_audit)
 

@@ -305,7 +305,8 @@ def cmd_hap_audit(args) -> int:
         rm = Roadmap.load(args.roadmap, task=args.task)
         constraints = default_constraints(rm)
         epsilon = float(rm.meta["params"]["epsilon"])
-    res = run_audit(args.task, args.episodes, args.seed, constraints, epsilon, progress=not args.json)
+    res = run_audit(args.task, args.episodes, args.seed, constraints, epsilon, progress=not args.json,
+                    settings=args.settings)
     if args.out:
         atomic_write_text(args.out, json.dumps(res, indent=1))
     res.pop("records")

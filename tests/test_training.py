@@ -116,8 +116,8 @@ def test_the_papers_settings_train_wide_under_the_papers_constraint_and_evaluate
     data = load_checkpoint(tmp_path / "policy.pt")
     cfg = EpisodeConfig(**data["episode_config"])
     assert res["episodes"] == 2 and cfg.constraint_mode == "paper" and not cfg.constrain_evaluation
-    assert (cfg.delta.position_bound, cfg.delta.rotation_bound, cfg.action_penalty, cfg.violation_penalty) == (
-        0.15, 0.8, 0.0, 0.0)
+    assert (cfg.delta.position_bound, cfg.delta.rotation_bound, cfg.action_penalty, cfg.violation_penalty,
+            cfg.collision_penalty) == (0.15, 0.8, 0.0, 0.0, 0.0)
     assert data["sac_config"]["mean_reg"] == 0.0
     project = default_config(TASK, training=True)
     assert project.constraint_mode == "clearance" and project.constrain_evaluation and project.action_penalty > 0
