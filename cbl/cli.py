@@ -77,7 +77,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _add_settings(p) -> None:
-    p.add_argument("--settings", choices=SETTINGS, default="project",
+    p.add_argument("--settings", choices=SETTINGS, default=None,
                    help="project (default): this project's exploration, its tool check in both constraints, "
                    "constrained evaluation | paper: exploration as wide as the paper's (15 cm, 0.8 rad, no "
                    "action cost or mean pull), the paper's constraint in training only (docs/results.md)")

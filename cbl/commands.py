@@ -103,6 +103,9 @@ def resolve_run_args(args):
     """--resume RUN_DIR fills --task, --method and --run-dir from its checkpoint (returned,
     else None); then all three must be there. For cbl train and cbl learner."""
     checkpoint = None
+    if args.resume and args.settings is not None:
+        raise CBLError("--settings does not combine with --resume: a resumed run keeps the settings it started with")
+    args.settings = args.settings or "project"
     if args.resume:
         from .launcher import resume_checkpoint
 

@@ -73,6 +73,7 @@ def test_ik_unreachable_is_empty_list(capsys):
     ["router", "--listen", "carrier-pigeon/somewhere"],
     ["train", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir", "r", "--settings", "wide"],
     ["experiment", "table1", "--out", "t1", "--settings", "paper-ish"],
+    ["train", "--resume", "r", "--settings", "paper"],  # a resumed run keeps its own settings
 ])
 def test_bad_values_give_one_line(args):
     assert_one_line_error(*run_cli(*args)[::2])
