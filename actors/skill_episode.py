@@ -42,6 +42,7 @@ import gymnasium as gym
 import numpy as np
 
 from cbl_core import ur5_kinematics as kin
+from cbl_core.names import CONSTRAINT_MODES, SETTINGS
 from cbl_core.refinement import SCENE_OBS_DIM, DeltaThetaConfig, ThetaRefinement
 from cbl_core.skill_model import SkillModel
 
@@ -99,8 +100,8 @@ class EpisodeConfig:
             raise ValueError("batch_steps and batches must be at least 1")
         if not 0 <= self.junction_steps <= self.batch_steps:
             raise ValueError(f"junction_steps must be in [0, batch_steps], got {self.junction_steps}")
-        if self.constraint_mode not in ("paper", "clearance"):
-            raise ValueError(f"constraint_mode must be 'paper' or 'clearance', got {self.constraint_mode!r}")
+        if self.constraint_mode not in CONSTRAINT_MODES:
+            raise ValueError(f"constraint_mode must be one of {CONSTRAINT_MODES}, got {self.constraint_mode!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -136,8 +137,8 @@ PAPER_EPISODE = {"action_penalty": 0.0, "violation_penalty": 0.0, "collision_pen
 def default_config(task: str, training: bool = False, settings: str = "project") -> EpisodeConfig:
     """The task's episode settings under `settings` ("project" or "paper"), for training
     (observation noise, the widened IC ranges) or evaluation."""
-    if settings not in ("project", "paper"):
-        raise ValueError(f"settings must be 'project' or 'paper', got {settings!r}")
+    if settings not in SETTINGS:
+        raise ValueError(f"settings must be one of {SETTINGS}, got {settings!r}")
     cfg = replace(TASK_DEFAULTS[task], delta=DeltaThetaConfig())
     if settings == "paper":
         cfg = replace(cfg, delta=replace(PAPER_DELTA), **PAPER_EPISODE)

@@ -28,7 +28,6 @@ from actors.skills import base_skill_model
 from cbl_core.atomic import atomic_write_text
 from cbl_core.delivery import SPOOL_MESSAGES
 from cbl_core.errors import CBLError
-from cbl_core.names import SETTINGS
 from learner.configs import sac_config
 from learner.learner import policy_spec
 from learner.training_loop import CHECKPOINT_EVERY, check_budgets
@@ -94,8 +93,6 @@ def make_run_config(task: str, method: str, seed: int, progress: bool = True, ch
     check_task(task), check_method(method), check_seed(seed)
     if method not in LEARNING:
         raise CBLError(f"method {method} does not learn; evaluate it with cbl eval")
-    if settings not in SETTINGS:
-        raise CBLError(f"--settings must be one of {', '.join(SETTINGS)}, got {settings!r}")
     constraint_for(task, method)  # builds (or finds) the roadmap once, before the actors need it
     if checkpoint is not None:
         skill_model, episode_config = checkpoint["skill_model"], checkpoint["episode_config"]

@@ -3,8 +3,9 @@
 Every method of Table I on every task (or one, `--task`), under one of the settings of
 `cbl_core.names.SETTINGS` (`--settings`: this project's, or the paper's wide exploration
 with the paper's constraint, which adds this project's HAP with tool clearance as a column
-of its own), each learning method trained through the distributed system (`launcher.train_distributed`: a learner and actors over
-Zenoh on loopback) for the same episode budget, with `seeds` training seeds. Each run is
+of its own), each learning method trained through the distributed system
+(`launcher.train_distributed`: a learner and actors over Zenoh on loopback) for the same
+episode budget, with `seeds` training seeds. Each run is
 evaluated on the same `eval_episodes` ICs of `eval_seed`, a stream no training,
 validation or demonstration uses (`cbl_core.names.eval_ic_seed`), with its best validated
 weights (as `cbl eval`) and its final ones, and the best again with EVAL_NOISE of
@@ -216,16 +217,14 @@ def _table_rows(path: Path, settings: str) -> dict:
         return {}
     try:
         res = json.loads(path.read_text())
-        tasks, methods = res["tasks"], TABLE1_METHODS[settings]
-        if not isinstance(tasks, dict) or not all(
-                t in TASK_IDS and set(methods) <= set(r["methods"]) and "hand_written" in r for t, r in tasks.items()):
+        tasks, found = res["tasks"], (res.get("settings") or {}).get("name", "project")
+        if tasks and found != settings:
+            raise CBLError(f"{path} holds a table of the {found} settings, not {settings}: use another --out")
+        if not isinstance(tasks, dict) or not all(t in TASK_IDS and set(TABLE1_METHODS[settings]) <= set(r["methods"])
+                                                  and "hand_written" in r for t, r in tasks.items()):
             raise ValueError("not a table1.json")
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise CBLError(f"{path} is damaged or of other settings ({e.__class__.__name__}): move it away, or use "
-                       f"another --out") from None
-    found = (res.get("settings") or {}).get("name", "project")
-    if tasks and found != settings:
-        raise CBLError(f"{path} holds a table of the {found} settings, not {settings}: use another --out")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        raise CBLError(f"{path} is damaged ({e.__class__.__name__}): move it away, or use another --out") from None
     return tasks
 
 

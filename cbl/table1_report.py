@@ -107,9 +107,14 @@ def episodes_to(curve: dict | None, target: float = TRAINING_TARGET) -> int | No
     return None
 
 
+def _mean_min_interval(values: list, runs: list, key: str) -> str:
+    """"mean (min) [95% interval]" of per-seed `values`, the interval from the runs' per-IC `key`."""
+    ci = bootstrap_interval(runs, key)
+    return f"{_pct(np.mean(values))} ({_pct(np.min(values))})" + (f" [{_pct(ci[0])}, {_pct(ci[1])}]" if ci else "")
+
+
 def _cell(m: dict) -> str:
-    ci = bootstrap_interval(m["runs"])
-    return f"{_pct(m['mean'])} ({_pct(m['min'])})" + (f" [{_pct(ci[0])}, {_pct(ci[1])}]" if ci else "")
+    return _mean_min_interval([r["success"] for r in m["runs"]], m["runs"], "success_by_ic")
 
 
 def _learning_table(res: dict, title: str, cell) -> list:
@@ -127,10 +132,7 @@ def _final(runs: list) -> str:
 
 def _noisy(runs: list) -> str:
     noisy = [r["success_noisy"] for r in runs if r.get("success_noisy") is not None]
-    if len(noisy) != len(runs):
-        return "—"
-    ci = bootstrap_interval(runs, "noisy_by_ic")
-    return f"{_pct(np.mean(noisy))} ({_pct(np.min(noisy))})" + (f" [{_pct(ci[0])}, {_pct(ci[1])}]" if ci else "")
+    return _mean_min_interval(noisy, runs, "noisy_by_ic") if len(noisy) == len(runs) else "—"
 
 
 def _collisions(runs: list) -> str:

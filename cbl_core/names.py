@@ -17,6 +17,9 @@ LEARNING = ("sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap", "sac-gmm-
 # check in both constraints; "paper", exploration as wide as the paper's with the paper's
 # constraint, in training only.
 SETTINGS = ("project", "paper")
+# The constraint's modes (hap/roadmap.py): the paper's membership of the nearest grid pose,
+# or this project's membership within the threshold with the tool-clearance check.
+CONSTRAINT_MODES = ("paper", "clearance")
 # Table I's columns under each: the project's table keeps the five it was measured with
 # (there sac-gmm-hap already checks the tool).
 TABLE1_METHODS = {"project": ("gmm", "sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap"),

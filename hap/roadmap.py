@@ -43,6 +43,7 @@ from scipy.spatial import cKDTree
 
 from cbl_core.atomic import atomic_path
 from cbl_core.errors import CBLError
+from cbl_core.names import CONSTRAINT_MODES
 from cbl_core.ur5_collision import Box, tool_clear
 
 from .metric import ORIENTATION_WEIGHT, pose_embedding
@@ -56,7 +57,6 @@ REQUIRED = {"poses": 2, "q": 2, "subspace": 1, "edges": 2, "meta": 0}
 # demonstrations' own clearance (the pusher passes 6 mm over the table) and the GMM's
 # (1.5 mm at its lowest); docs/hap.md measures the choice.
 TOOL_MARGIN = 0.0005
-CONSTRAINT_MODES = ("paper", "clearance")
 
 
 @dataclass

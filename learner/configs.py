@@ -5,6 +5,7 @@ public settings) is listed with its reason; docs/results.md holds the measuremen
 """
 from __future__ import annotations
 
+from cbl_core.names import SETTINGS
 from cbl_core.refinement import SCENE_OBS_DIM
 
 from .sac import SACConfig
@@ -53,8 +54,8 @@ PAPER_OVERRIDES = {"mean_reg": 0.0}
 
 def sac_config(method: str, settings: str = "project") -> SACConfig:
     """The SAC settings of a learning method under `settings` (a fresh copy)."""
-    if settings not in ("project", "paper"):
-        raise ValueError(f"settings must be 'project' or 'paper', got {settings!r}")
+    if settings not in SETTINGS:
+        raise ValueError(f"settings must be one of {SETTINGS}, got {settings!r}")
     cfg = (PLAIN_SAC if method == "sac" else SAC_GMM).to_dict()
     if settings == "paper" and method != "sac":
         cfg.update(PAPER_OVERRIDES)
