@@ -16,6 +16,10 @@ Waypoints (TCP, UR base frame):
 - cube push: above and behind the cube -> down to cube height -> push along +x until the
   cube sits on the goal -> lift. The difficult task rolls the tool by DIFFICULT_TILT about
   the push direction, away from the wall, so the wrist clears it.
+- shelf push: the push frame turned by the IC's direction; the tool leans SHELF_PITCH
+  forward (tip ahead of the flange, so the tip goes under the board while the wrist stays
+  in front of it); above and behind the cube -> down -> push to the goal -> back out along
+  the push (a lift under the board would strike it) -> lift.
 - drawer: above the gap between handle bar and drawer front -> down into it -> pull along
   the drawer's axis by PULL_DISTANCE -> lift.
 """
@@ -30,6 +34,7 @@ from cbl_core.ur5_model import PADDLE_HALF_WIDTH, PADDLE_RADIUS, TCP_OFFSET
 
 from .tasks import cube_push_simple as push
 from .tasks import drawer_pull as drawer
+from .tasks import cube_push_shelf as shelf
 from .tasks.cube_push_difficult import CubePushDifficultEnv
 from .tasks.drawer_pull import DrawerPullEnv
 
@@ -37,6 +42,7 @@ CONTROL_DT = 0.05  # s, the tasks' 20 Hz control
 SETTLE_STEPS = 6  # control steps held at the end so the scene comes to rest
 DIFFICULT_TILT = np.deg2rad(35.0)
 PULL_DISTANCE = 0.20
+SHELF_PITCH = np.deg2rad(40.0)
 # Tool pointing straight down (tool z = -world z), tool x along world +x.
 R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
 
@@ -44,6 +50,11 @@ R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
 def rot_x(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
     return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def rot_y(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
 
 
 def rot_z(a: float) -> np.ndarray:
@@ -104,6 +115,28 @@ def plan_cube_push(env) -> list[Waypoint]:
     ]
 
 
+def plan_shelf_push(env) -> list[Waypoint]:
+    start, goal = env.push_plan()
+    d = goal - start
+    yaw = float(np.arctan2(d[1], d[0]))
+    u = np.array([np.cos(yaw), np.sin(yaw), 0.0])  # the push direction
+    # Leaning forward by the pitch about the push frame's y: the tool's z (flange to tip)
+    # gains a component along the push.
+    rot = rot_z(yaw) @ rot_y(-SHELF_PITCH) @ R_DOWN
+    h, r = shelf.CUBE_HALF, PADDLE_RADIUS
+    standoff, contact = h + r + 0.012, h + r - 0.002
+    z_push = PADDLE_RADIUS + 0.008
+    s3, g3 = np.array([*start, 0.0]), np.array([*goal, 0.0])
+    z = np.array([0.0, 0.0, 1.0])
+    return [
+        Waypoint(s3 - standoff * u + 0.14 * z, rot, 30),
+        Waypoint(s3 - standoff * u + z_push * z, rot, 16),
+        Waypoint(g3 - contact * u + z_push * z, rot, 40),
+        Waypoint(s3 - standoff * u + (z_push + 0.01) * z, rot, 12),
+        Waypoint(s3 - standoff * u + 0.14 * z, rot, 8),
+    ]
+
+
 def plan_drawer_pull(env) -> list[Waypoint]:
     origin, yaw = env.cabinet_frame()
     origin = origin[0].cpu().numpy().astype(float)
@@ -133,7 +166,12 @@ def plan(env) -> np.ndarray:
     q = env.agent.robot.get_qpos()[0].cpu().numpy().astype(float)
     start_t = kin.fk_matrix(q)
     start = Waypoint(start_t[:3, :3] @ TCP_OFFSET + start_t[:3, 3], start_t[:3, :3], 0)
-    waypoints = plan_drawer_pull(env) if isinstance(env, DrawerPullEnv) else plan_cube_push(env)
+    if isinstance(env, DrawerPullEnv):
+        waypoints = plan_drawer_pull(env)
+    elif isinstance(env, shelf.CubePushShelfEnv):
+        waypoints = plan_shelf_push(env)
+    else:
+        waypoints = plan_cube_push(env)
     return interpolate(start, waypoints)
 
 

@@ -4,7 +4,8 @@ control step, observing the end-effector position, x_o and x_g (paper section V-
 Action a in [-1, 1]^6: the tool0 target moves by a[:3] * POSITION_STEP (m) and turns by
 a[3:] * ROTATION_STEP (rad, a rotation vector in the base frame) per control step,
 tracked through the closed-form IK. Observation (10,): tool0 position, x_o, x_g and the
-fraction of the horizon left (times 0.1, the metre scale of the rest).
+fraction of the horizon left (times 0.1, the metre scale of the rest); with the episode
+config's `goal_obs` (the shelf push) x_goal follows x_g (13,).
 Reward per step: ManiSkill's normalised dense reward, plus `success_reward` on success and
 minus `collision_penalty` on collision. The episode lasts the skill's N x nu steps, and
 its end is terminal, as the skill episode's is (paper eq. 2 sums over a finite horizon):
@@ -27,21 +28,26 @@ ROTATION_STEP = 0.05
 OBS_DIM, ACT_DIM = 10, 6
 
 
+def obs_dim(config: EpisodeConfig) -> int:
+    return OBS_DIM + (3 if config.goal_obs else 0)
+
+
 class EEDeltaEnv(gym.Env):
     def __init__(self, task: str, config: EpisodeConfig, env=None):
         self.task, self.config = task, config
         self.env = env or make_env(task, control_mode="pd_joint_pos", obs_mode="none")
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim(config),), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)
         self.max_steps = config.batch_steps * config.batches
         self._noise = np.random.default_rng(0)
 
     def _obs(self, info) -> np.ndarray:
-        xo, xg = info["x_o"][0].cpu().numpy(), info["x_g"][0].cpu().numpy()
-        left = 0.1 * (1.0 - self.steps / self.max_steps)
-        s = np.concatenate([self._pose[:3], xo, xg, [left]]).astype(np.float64)
+        scene = [info["x_o"], info["x_g"]] + ([info["x_goal"]] if self.config.goal_obs else [])
+        scene = np.concatenate([p[0].cpu().numpy() for p in scene])
         if self.config.obs_noise_std > 0:
-            s[3:9] += self._noise.normal(0.0, self.config.obs_noise_std, size=6)
+            scene = scene + self._noise.normal(0.0, self.config.obs_noise_std, size=len(scene))
+        left = 0.1 * (1.0 - self.steps / self.max_steps)
+        s = np.concatenate([self._pose[:3], scene, [left]]).astype(np.float64)
         return s.astype(np.float32)
 
     def reset(self, *, seed=None, options=None):

@@ -17,6 +17,14 @@ Orientations are all the tool pointing down, the demonstrator's R_DOWN, plus:
 - drawer: yaws about world z from -0.3 to +0.3 rad in 0.1 rad steps. The cabinet's yaw
   varies by +-0.2 rad.
 
+The shelf push (CBL-CubePushShelf-v0) is the task whose space is as wide as a user would
+give a skill near an obstacle: roll -90..90, pitch -45..45 and yaw -90..90 degrees, in 30
+degree steps (pitch at +-15 and +-45), on a 6 cm grid. 30 degrees is 6.7 cm in the pose
+metric (hap/metric.py), inside the 9 cm neighbour radius, so neighbouring orientations
+are joined; at 45 degree steps (10.2 cm) every orientation was an island of its own, and
+the roadmap a twentieth of the baseline poses for the metric's sake, not the robot's.
+Its obstacles are the table, the shelf's board and its back.
+
 Obstacles are the table and the wall for pushing. The cube is not an obstacle: it is
 pushed. The cabinet moves between initial conditions, so the drawer's roadmap treats as
 an obstacle only the part of the cabinet body that every initial condition occupies: the
@@ -30,13 +38,17 @@ from cbl_core import ur5_kinematics as kin
 from cbl_core.ur5_collision import Box
 from hap.pose_set import TaskSpace
 
-from .demonstrator import R_DOWN, rot_x, rot_z
+from .demonstrator import R_DOWN, rot_x, rot_y, rot_z
 from .envs import check_task
-from .tasks import common, cube_push_simple as push, drawer_pull as drawer
+from .tasks import common, cube_push_shelf as shelf, cube_push_simple as push, drawer_pull as drawer
 
 RESOLUTION = 0.04
 PUSH_ROLLS_DEG = (50, 40, 30, 20, 10, 0, -10, -20, -30, -40, -50)
 DRAWER_YAWS = (-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3)
+SHELF_RESOLUTION = 0.06
+SHELF_ROLLS_DEG = (-90, -60, -30, 0, 30, 60, 90)
+SHELF_PITCHES_DEG = (-45, -15, 15, 45)
+SHELF_YAWS_DEG = (-90, -60, -30, 0, 30, 60, 90)
 PUSH_LOWEST_LEVEL = 0.15  # m: the pushes' working height of tool0 (module docstring)
 
 
@@ -58,8 +70,20 @@ def _cabinet_core() -> Box:
                ((x1 - x0) / 2, 0.07, drawer.BODY_HEIGHT / 2))
 
 
+def _shelf_space(task: str) -> TaskSpace:
+    rots = [kin.matrix_to_axis_angle(rot_z(np.deg2rad(y)) @ rot_y(np.deg2rad(p)) @ rot_x(np.deg2rad(r)) @ R_DOWN)
+            for y in SHELF_YAWS_DEG for p in SHELF_PITCHES_DEG for r in SHELF_ROLLS_DEG]
+    obstacles = [_table(), Box("shelf_board", shelf.BOARD_CENTRE, shelf.BOARD_HALF),
+                 Box("shelf_back", shelf.BACK_CENTRE, shelf.BACK_HALF)]
+    return TaskSpace(task, (0.26, -0.24, 0.08), (0.62, 0.24, 0.32), SHELF_RESOLUTION,
+                     [tuple(r) for r in rots], obstacles,
+                     "tool down, roll +-90, pitch +-45, yaw +-90 deg; table and shelf")
+
+
 def task_space(task: str) -> TaskSpace:
     check_task(task)
+    if task == "CBL-CubePushShelf-v0":
+        return _shelf_space(task)
     if task == "CBL-DrawerPull-v0":
         rots = [kin.matrix_to_axis_angle(rot_z(y) @ R_DOWN) for y in DRAWER_YAWS]
         return TaskSpace(task, (0.24, -0.16, 0.24), (0.60, 0.16, 0.52), RESOLUTION,

@@ -67,6 +67,11 @@ class EpisodeConfig:
     # x_g. Without them the value of s depends on what s does not show. Every task's
     # default (TASK_DEFAULTS); False here so that checkpoints from before it load as trained.
     progress_obs: bool = False
+    # s also holds x_goal, the goal from the target (3), after x_o and x_g, with their noise:
+    # for a task whose goal is not fixed relative to its target (the shelf push draws the
+    # push's direction and distance apart from the cube's start), without it no s could
+    # tell where to push. False for the other tasks: their goal lies a fixed offset away.
+    goal_obs: bool = False
     # Control steps over which a batch eases from the skill before this decision's delta
     # theta to the skill after it (smoothstep in position and rotation); 0: the new skill
     # from the batch's first step. A real arm cannot jump where delta theta moves the
@@ -117,6 +122,7 @@ TASK_DEFAULTS = {
     "CBL-DrawerPull-v0": EpisodeConfig(batch_steps=50, batches=3, progress_obs=True),
     "CBL-CubePushSimple-v0": EpisodeConfig(batch_steps=40, batches=3, progress_obs=True),
     "CBL-CubePushDifficult-v0": EpisodeConfig(batch_steps=40, batches=3, progress_obs=True),
+    "CBL-CubePushShelf-v0": EpisodeConfig(batch_steps=40, batches=3, progress_obs=True, goal_obs=True),
 }
 TRAIN_NOISE = 0.005  # m: observation noise while training (paper section IV-A)
 
@@ -161,9 +167,14 @@ def task_reset_options(config: EpisodeConfig, options: dict | None) -> dict | No
     return {**(options or {}), "training_ics": True}
 
 
+def scene_dim(config: EpisodeConfig) -> int:
+    """The scene part of s: x_o and x_g, and x_goal with `goal_obs`."""
+    return SCENE_OBS_DIM + (3 if config.goal_obs else 0)
+
+
 def observation_dim(config: EpisodeConfig, theta_dim: int) -> int:
-    """|s|: x_o and x_g, plus the batch index and theta's change with `progress_obs`."""
-    return SCENE_OBS_DIM + (1 + theta_dim if config.progress_obs else 0)
+    """|s|: the scene part, plus the batch index and theta's change with `progress_obs`."""
+    return scene_dim(config) + (1 + theta_dim if config.progress_obs else 0)
 
 
 Constraint = Callable[[np.ndarray], bool]
@@ -193,9 +204,10 @@ class SkillRefinementEnv(gym.Env):
 
     # ------------------------------------------------------------------ helpers
     def _obs(self, info) -> np.ndarray:
-        s = np.concatenate([info["x_o"][0].cpu().numpy(), info["x_g"][0].cpu().numpy()]).astype(np.float64)
+        parts = [info["x_o"], info["x_g"]] + ([info["x_goal"]] if self.config.goal_obs else [])
+        s = np.concatenate([p[0].cpu().numpy() for p in parts]).astype(np.float64)
         if self.config.obs_noise_std > 0:
-            s = s + self._noise.normal(0.0, self.config.obs_noise_std, size=SCENE_OBS_DIM)
+            s = s + self._noise.normal(0.0, self.config.obs_noise_std, size=len(s))
         if self.config.progress_obs:
             s = np.concatenate([s, self.progress_features(self.batch, self.refinement.progress())])
         return s.astype(np.float32)

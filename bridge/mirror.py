@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from actors.skill_episode import scene_dim
 from cbl_core.errors import CBLError
-from cbl_core.refinement import SCENE_OBS_DIM
 
 from .few_shot import FewShotConfig, FewShotRefiner
 from .scenes import scene_for
@@ -100,7 +100,7 @@ class SimMirror:
         if self.env.config.progress_obs:
             if theta_progress is None:
                 theta_progress = np.zeros(self.env.action_space.shape)
-            obs = np.concatenate([obs[:SCENE_OBS_DIM], self.env.progress_features(batch, theta_progress)]).astype(np.float32)
+            obs = np.concatenate([obs[:scene_dim(self.env.config)], self.env.progress_features(batch, theta_progress)]).astype(np.float32)
         return obs
 
     # ------------------------------------------------------------------ the refinement

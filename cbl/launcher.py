@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from actors.ee_delta_env import ACT_DIM as EE_ACT_DIM, OBS_DIM as EE_OBS_DIM
+from actors.ee_delta_env import ACT_DIM as EE_ACT_DIM, obs_dim as ee_obs_dim
 from actors.envs import check_seed, check_task
 from actors.methods import LEARNING, check_method, constraint_for
 from actors.skill_episode import EpisodeConfig, default_config, observation_dim
@@ -106,7 +106,7 @@ def make_run_config(task: str, method: str, seed: int, progress: bool = True, ch
             raise CBLError(f"--replay-capacity must be at least 1, got {replay_capacity}")
         sac_cfg = replace(sac_cfg, replay_capacity=int(replay_capacity))
     if method == "sac":
-        obs_dim, act_dim = EE_OBS_DIM, EE_ACT_DIM
+        obs_dim, act_dim = ee_obs_dim(EpisodeConfig(**episode_config)), EE_ACT_DIM
     else:
         act_dim = _theta_dim(skill_model)
         obs_dim = observation_dim(EpisodeConfig(**episode_config), act_dim)

@@ -5,7 +5,7 @@ bootstrapping study from ever sharing an initial condition.
 """
 from __future__ import annotations
 
-TASK_IDS = ("CBL-DrawerPull-v0", "CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0")
+TASK_IDS = ("CBL-DrawerPull-v0", "CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0", "CBL-CubePushShelf-v0")
 
 # Table I: the GMM alone, plain SAC, and SAC-GMM unconstrained, with baseline poses, with
 # HAP, and with HAP and this project's tool-clearance check (actors/methods.py).

@@ -17,7 +17,8 @@ from cbl_core.ur5_model import TCP_OFFSET
 pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
 
 SIMPLE, DIFFICULT, DRAWER = "CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0", "CBL-DrawerPull-v0"
-ALL_TASKS = [DRAWER, SIMPLE, DIFFICULT]
+SHELF = "CBL-CubePushShelf-v0"
+ALL_TASKS = [DRAWER, SIMPLE, DIFFICULT, SHELF]
 R_DOWN = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # tool pointing down
 
 

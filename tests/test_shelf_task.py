@@ -1,0 +1,64 @@
+"""CBL-CubePushShelf-v0: its initial conditions vary start, direction and distance
+independently, its demonstrations push the cube under the board, and only a leaning tool
+gets there (the shelf's geometry is what the HAP checks of tests/hap rely on)."""
+import numpy as np
+import pytest
+
+import actors.demonstrator as demo
+from actors.tasks import cube_push_shelf as shelf
+
+pytestmark = pytest.mark.slow  # simulator episodes
+
+SHELF = "CBL-CubePushShelf-v0"
+
+
+@pytest.fixture(scope="module")
+def env(make_cbl_env):
+    return make_cbl_env(SHELF, "pd_joint_pos")
+
+
+def test_start_direction_and_distance_vary_independently(env):
+    rows = []
+    for seed in range(40):
+        obs, _ = env.reset(seed=seed)
+        cube = obs["extra"]["cube_pose"][0, :3].numpy().astype(float)
+        goal = obs["extra"]["goal_pos"][0, :2].numpy().astype(float)
+        d = goal - cube[:2]
+        rows.append([cube[0], cube[1], np.arctan2(d[1], d[0]), np.linalg.norm(d)])
+        assert cube[2] == pytest.approx(shelf.CUBE_HALF, abs=1e-4)
+    rows = np.asarray(rows)
+    ranges = [shelf.CUBE_X_RANGE, shelf.CUBE_Y_RANGE, shelf.PUSH_YAW_RANGE, shelf.PUSH_DISTANCE_RANGE]
+    for col, (lo, hi) in zip(rows.T, ranges):
+        assert lo - 1e-5 <= col.min() and col.max() <= hi + 1e-5
+        assert col.max() - col.min() > 0.7 * (hi - lo), "an IC entry hardly varies"
+    corr = np.corrcoef(rows.T)
+    assert np.max(np.abs(corr - np.eye(4))) < 0.45, f"IC entries move together: {np.round(corr, 2)}"
+    assert (rows[:, 0] + rows[:, 3] * np.cos(rows[:, 2]) > shelf.SHELF_FRONT_X).any(), \
+        "no IC puts the goal under the board"
+
+
+def test_explicit_ic_entries_override_the_sampled_ones(env):
+    ic = {"cube_xy": [0.42, 0.03], "push_yaw": [0.3], "push_distance": [0.12]}
+    obs, _ = env.reset(seed=0, options={"initial_condition": ic})
+    goal = obs["extra"]["goal_pos"][0, :2].numpy().astype(float)
+    np.testing.assert_allclose(goal, [0.42 + 0.12 * np.cos(0.3), 0.03 + 0.12 * np.sin(0.3)], atol=1e-5)
+
+
+def _under_the_board(env, seed):
+    ic = {"cube_xy": [0.44, 0.0], "push_yaw": [0.0], "push_distance": [0.2]}
+    env.reset(seed=seed, options={"initial_condition": ic})
+    targets, reachable = demo.joint_targets(env, demo.plan(env))
+    info = {}
+    for q in targets:
+        _, _, _, _, info = env.step(q.astype(np.float32))
+    return reachable, info
+
+
+def test_a_leaning_tool_pushes_the_cube_under_the_board_and_an_upright_one_strikes_it(env, monkeypatch):
+    reachable, info = _under_the_board(env, 0)
+    cube = env.unwrapped.cube.pose.p[0].numpy()
+    assert reachable and bool(info["success"][0]) and not bool(info["collision"][0])
+    assert cube[0] > shelf.SHELF_FRONT_X + 0.05, "the goal is not under the board"
+    monkeypatch.setattr(demo, "SHELF_PITCH", 0.0)
+    _, info = _under_the_board(env, 0)
+    assert bool(info["collision"][0]) and not bool(info["success"][0])
