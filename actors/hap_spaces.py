@@ -23,7 +23,9 @@ degree steps (pitch at +-15 and +-45), on a 6 cm grid. 30 degrees is 6.7 cm in t
 metric (hap/metric.py), inside the 9 cm neighbour radius, so neighbouring orientations
 are joined; at 45 degree steps (10.2 cm) every orientation was an island of its own, and
 the roadmap a twentieth of the baseline poses for the metric's sake, not the robot's.
-Its obstacles are the table, the shelf's board and its back.
+Its obstacles are the table, the shelf's board, its back and the beam over the robot.
+The grid reaches from near the base (x 0.26, where only the elbow-behind posture
+reaches) to under the board (x 0.80).
 
 Obstacles are the table and the wall for pushing. The cube is not an obstacle: it is
 pushed. The cabinet moves between initial conditions, so the drawer's roadmap treats as
@@ -74,10 +76,10 @@ def _shelf_space(task: str) -> TaskSpace:
     rots = [kin.matrix_to_axis_angle(rot_z(np.deg2rad(y)) @ rot_y(np.deg2rad(p)) @ rot_x(np.deg2rad(r)) @ R_DOWN)
             for y in SHELF_YAWS_DEG for p in SHELF_PITCHES_DEG for r in SHELF_ROLLS_DEG]
     obstacles = [_table(), Box("shelf_board", shelf.BOARD_CENTRE, shelf.BOARD_HALF),
-                 Box("shelf_back", shelf.BACK_CENTRE, shelf.BACK_HALF)]
-    return TaskSpace(task, (0.26, -0.24, 0.08), (0.62, 0.24, 0.32), SHELF_RESOLUTION,
+                 Box("shelf_back", shelf.BACK_CENTRE, shelf.BACK_HALF), Box("beam", shelf.BEAM_CENTRE, shelf.BEAM_HALF)]
+    return TaskSpace(task, (0.26, -0.24, 0.08), (0.80, 0.24, 0.32), SHELF_RESOLUTION,
                      [tuple(r) for r in rots], obstacles,
-                     "tool down, roll +-90, pitch +-45, yaw +-90 deg; table and shelf")
+                     "tool down, roll +-90, pitch +-45, yaw +-90 deg; table, shelf and the beam over the robot")
 
 
 def task_space(task: str) -> TaskSpace:

@@ -27,6 +27,7 @@ from cbl_core.errors import CBLError
 
 PUSH_TASKS = ("CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0")
 DRAWER_TASK = "CBL-DrawerPull-v0"
+SCENE_TASKS = PUSH_TASKS + (DRAWER_TASK,)  # the tasks whose marker layout the bridge knows
 
 
 def _rotation(x, y, z) -> np.ndarray:
@@ -152,4 +153,4 @@ def scene_for(task: str):
         return PushScene(task)
     if task == DRAWER_TASK:
         return DrawerScene(task)
-    raise CBLError(f"the bridge knows the scenes of {', '.join(PUSH_TASKS + (DRAWER_TASK,))}, not {task!r}")
+    raise CBLError(f"the bridge knows the scenes of {', '.join(SCENE_TASKS)}, not {task!r}")

@@ -141,10 +141,11 @@ def cmd_experiment_table2(args) -> int:
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     from actors.envs import check_task
-    from cbl_core.names import TASK_IDS
+    from bridge.scenes import SCENE_TASKS
 
-    default = ",".join(TASK_IDS) if args.robot == "ursim" else "CBL-CubePushDifficult-v0"
-    tasks = [check_task(x.strip()) for x in (args.task or default).replace("all", ",".join(TASK_IDS)).split(",") if x.strip()]
+    # "all": every task the bridge has a scene for (the shelf has none yet)
+    default = ",".join(SCENE_TASKS) if args.robot == "ursim" else "CBL-CubePushDifficult-v0"
+    tasks = [check_task(x.strip()) for x in (args.task or default).replace("all", ",".join(SCENE_TASKS)).split(",") if x.strip()]
     if args.robot == "ursim":
         from .table2 import table2_ursim
 

@@ -25,7 +25,8 @@ PAPER = {
     "CBL-CubePushDifficult-v0": {"gmm": 0.50, "sac-gmm": 0.40, "sac-gmm-baseline-poses": 0.55, "sac-gmm-hap": 0.75},
 }
 ROW_NAMES = {"CBL-DrawerPull-v0": "Drawer pulling", "CBL-CubePushSimple-v0": "Cube pushing (simple)",
-             "CBL-CubePushDifficult-v0": "Cube pushing (difficult)"}
+             "CBL-CubePushDifficult-v0": "Cube pushing (difficult)",
+             "CBL-CubePushShelf-v0": "Cube pushing under a shelf (not in the paper)"}
 COLUMN_NAMES = {"gmm": "GMM", "sac-gmm": "SAC-GMM", "sac-gmm-baseline-poses": "SAC-GMM with baseline poses",
                 "sac-gmm-hap": "SAC-GMM-HAP", "sac-gmm-hap-clearance": "SAC-GMM-HAP + tool clearance (ours)",
                 "sac": "plain SAC"}
@@ -164,7 +165,7 @@ def table_markdown(res: dict) -> str:
         for c in cols:
             m = row["methods"][c]
             ours = _pct(m["mean"]) if c == "gmm" else _cell(m)
-            cells.append(f"{ours} / {_pct(PAPER[t].get(c))}")
+            cells.append(f"{ours} / {_pct(PAPER.get(t, {}).get(c))}")
         lines.append(f"| {ROW_NAMES[t]} | {_budget(res, row)} | " + " | ".join(cells) + " |")
     tasks = list(res["tasks"])
     lines += ["", "Each cell: ours / the paper's. Plain SAC is not in the paper's table (it \"cannot "

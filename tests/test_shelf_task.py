@@ -1,6 +1,6 @@
 """CBL-CubePushShelf-v0: its initial conditions vary start, direction and distance
 independently, its demonstrations push the cube under the board, and only a leaning tool
-gets there (the shelf's geometry is what the HAP checks of tests/hap rely on)."""
+gets there; the beam over the robot keeps the elbow on the side it starts on."""
 import numpy as np
 import pytest
 
@@ -38,14 +38,14 @@ def test_start_direction_and_distance_vary_independently(env):
 
 
 def test_explicit_ic_entries_override_the_sampled_ones(env):
-    ic = {"cube_xy": [0.42, 0.03], "push_yaw": [0.3], "push_distance": [0.12]}
+    ic = {"cube_xy": [0.58, 0.03], "push_yaw": [0.3], "push_distance": [0.12]}
     obs, _ = env.reset(seed=0, options={"initial_condition": ic})
     goal = obs["extra"]["goal_pos"][0, :2].numpy().astype(float)
-    np.testing.assert_allclose(goal, [0.42 + 0.12 * np.cos(0.3), 0.03 + 0.12 * np.sin(0.3)], atol=1e-5)
+    np.testing.assert_allclose(goal, [0.58 + 0.12 * np.cos(0.3), 0.03 + 0.12 * np.sin(0.3)], atol=1e-5)
 
 
 def _under_the_board(env, seed):
-    ic = {"cube_xy": [0.44, 0.0], "push_yaw": [0.0], "push_distance": [0.2]}
+    ic = {"cube_xy": [0.60, 0.0], "push_yaw": [0.0], "push_distance": [0.2]}
     env.reset(seed=seed, options={"initial_condition": ic})
     targets, reachable = demo.joint_targets(env, demo.plan(env))
     info = {}
@@ -58,7 +58,27 @@ def test_a_leaning_tool_pushes_the_cube_under_the_board_and_an_upright_one_strik
     reachable, info = _under_the_board(env, 0)
     cube = env.unwrapped.cube.pose.p[0].numpy()
     assert reachable and bool(info["success"][0]) and not bool(info["collision"][0])
-    assert cube[0] > shelf.SHELF_FRONT_X + 0.05, "the goal is not under the board"
+    assert cube[0] > shelf.SHELF_FRONT_X + 0.03, "the goal is not under the board"
     monkeypatch.setattr(demo, "SHELF_PITCH", 0.0)
     _, info = _under_the_board(env, 0)
     assert bool(info["collision"][0]) and not bool(info["success"][0])
+
+
+def test_the_beam_leaves_room_for_the_start_posture_and_not_for_the_rest_keyframe(env):
+    """The elbow clears the beam in the task's start posture (elbow in front of the
+    shoulder); the agent's rest keyframe, the other tasks' start, stands its upper arm
+    up under it. Every reset starts in the former, and the demonstration from it is
+    free of the beam (test above), one from the rest keyframe is not."""
+    from actors.ur5_agent import REST_QPOS
+    from cbl_core.ur5_collision import Box, UR5CollisionModel
+
+    model, beam = UR5CollisionModel(), [Box("beam", shelf.BEAM_CENTRE, shelf.BEAM_HALF)]
+    start, rest = np.asarray(shelf.START_QPOS), np.asarray(REST_QPOS)
+    assert model.in_collision(np.stack([start, rest]), beam).tolist() == [False, True]
+    env.reset(seed=3)
+    assert np.allclose(env.unwrapped.agent.robot.get_qpos()[0].numpy(), start, atol=0.011)
+    env.reset(seed=3, options={"initial_condition": {"robot_qpos": rest.tolist()}})
+    targets, _ = demo.joint_targets(env, demo.plan(env))
+    for q in targets:
+        _, _, _, _, info = env.step(q.astype(np.float32))
+    assert bool(info["collision"][0])

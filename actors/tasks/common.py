@@ -83,6 +83,9 @@ class CBLTaskEnv(BaseEnv):
     # How far training's ICs reach past the task's ranges (skill_episode.EpisodeConfig's
     # `training_ics`), per entry of the task's sampled IC; None: training uses the ranges.
     training_margin = None
+    # The start configuration; None: the UR5 agent's rest keyframe (a task whose scene
+    # leaves no room for that posture gives its own).
+    rest_qpos = None
     # Render camera looking at the workspace from the front-left, above the table.
     render_eye = (0.75, 1.15, 0.85)
     render_target = (0.3, -0.05, 0.12)
@@ -155,7 +158,8 @@ class CBLTaskEnv(BaseEnv):
     def _initialize_robot(self, env_idx, options: dict):
         b = len(env_idx)
         ic = (options or {}).get("initial_condition", {})
-        rest = torch.as_tensor(self.agent.keyframes["rest"].qpos, dtype=torch.float32, device=self.device)
+        rest = torch.as_tensor(self.agent.keyframes["rest"].qpos if self.rest_qpos is None else self.rest_qpos,
+                               dtype=torch.float32, device=self.device)
         if "robot_qpos" in ic:
             qpos = torch.as_tensor(np.asarray(ic["robot_qpos"], float), dtype=torch.float32,
                                    device=self.device).reshape(-1, 6).expand(b, 6)

@@ -7,9 +7,19 @@ and the tool, not only the tool, can strike the board's front edge. Its HAP task
 spans the orientations a user would give such a skill (roll +-90, pitch +-45, yaw +-90
 degrees, actors/hap_spaces.py), wide enough for several IK branches.
 
+The shelf unit's frame also runs a beam over the robot, at the height the elbow reaches
+when the upper arm stands upright. The arm works with its elbow in front of the beam (the
+posture this task starts in, START_QPOS, and its demonstrations keep), and cannot swing
+it over to the other side: the UR5 agent's rest keyframe, the other tasks' start, stands
+its upper arm up under the beam. Tool poses near the base are then reached only in
+other postures (the other shoulder, or the elbow down by the table), which HAP puts in
+subspaces of their own; every such pose still has a valid IK solution, so the baseline
+admits it, and a skill that explores toward the base from the front posture strikes the
+beam with its upper arm or jumps posture (docs/hap.md measures the split).
+
 Scene (UR base frame, metres): table top at z=0; a shelf: a board (bottom at BOARD_Z,
-x SHELF_FRONT_X..+0.24, y +-0.22) on a back panel; a 4 cm cube; a flat green goal disc
-(visual only).
+x SHELF_FRONT_X..+0.24, y +-0.22) on a back panel; the overhead beam (BEAM_CENTRE,
+BEAM_HALF); a 4 cm cube; a flat green goal disc (visual only).
 
 Initial condition (uniform, by seed; each drawn independently; override any entry with
 `reset(options={"initial_condition": {...}})`):
@@ -17,9 +27,9 @@ Initial condition (uniform, by seed; each drawn independently; override any entr
 - `push_yaw`: the push direction, -30..+30 degrees about z from +x,
 - `push_distance`: 0.10..0.20 m; `goal_xy` = the cube's start plus the distance along
   the direction (given explicitly, it overrides both),
-- `robot_qpos`: the rest configuration plus U(+-0.01) rad on every joint.
+- `robot_qpos`: START_QPOS (elbow in front of the beam) plus U(+-0.01) rad on every joint.
 
-The longer pushes end with the cube under the board (its front edge at x = 0.58).
+The longer pushes end with the cube under the board (its front edge at x = SHELF_FRONT_X, 0.74).
 
 Success: cube centre within GOAL_TOLERANCE (2.5 cm, in xy) of the goal, with no robot
 contact with the shelf or the table during the episode. Target for x_g: the cube centre;
@@ -38,21 +48,31 @@ from .common import CBLTaskEnv
 from .cube_push_simple import CUBE_HALF, GOAL_TOLERANCE
 
 BOARD_Z = 0.14  # the board's underside: 10 cm of room over the cube's top
-SHELF_FRONT_X = 0.58
+SHELF_FRONT_X = 0.74
 BOARD_HALF = (0.12, 0.22, 0.01)
 BOARD_CENTRE = (SHELF_FRONT_X + BOARD_HALF[0], 0.0, BOARD_Z + BOARD_HALF[2])
 BACK_HALF = (0.01, 0.22, (BOARD_Z + 2 * BOARD_HALF[2]) / 2)
 BACK_CENTRE = (SHELF_FRONT_X + 2 * BOARD_HALF[0] + BACK_HALF[0], 0.0, BACK_HALF[2])
-CUBE_X_RANGE = (0.40, 0.46)
+CUBE_X_RANGE = (0.56, 0.62)
 CUBE_Y_RANGE = (-0.10, 0.10)
 PUSH_YAW_RANGE = (-np.pi / 6, np.pi / 6)
 PUSH_DISTANCE_RANGE = (0.10, 0.20)
+# The beam over the robot: its underside 45 cm above the base, 5 cm deep in x, directly
+# over the shoulder, where the elbow passes (at about 0.51 m) when the upper arm stands
+# upright. The demonstrations' elbow clears it by 1 to 6 cm.
+BEAM_CENTRE = (0.0, 0.0, 0.55)
+BEAM_HALF = (0.025, 0.30, 0.10)
+# tool0 at (0.46, 0, 0.30) pointing down, the elbow in front of the beam (the IK
+# solution of that pose in the HAP roadmap's posture); the agent's rest keyframe has its
+# elbow behind the beam.
+START_QPOS = (0.2396, -1.9622, -1.4364, 1.8278, -1.5708, 1.8104)
 
 
 @register_env("CBL-CubePushShelf-v0", max_episode_steps=150)
 class CubePushShelfEnv(CBLTaskEnv):
-    render_eye = (0.2, 1.1, 0.7)
-    render_target = (0.55, 0.0, 0.08)
+    render_eye = (0.45, 1.25, 0.95)
+    render_target = (0.40, 0.0, 0.18)
+    rest_qpos = START_QPOS
 
     # ----------------------------------------------------------------- scene
     def _load_scene(self, options: dict):
@@ -60,15 +80,16 @@ class CubePushShelfEnv(CBLTaskEnv):
         wood = (0.62, 0.48, 0.33, 1)
         self.board = self._build_box("shelf_board", BOARD_HALF, wood, sapien.Pose(p=list(BOARD_CENTRE)))
         self.back = self._build_box("shelf_back", BACK_HALF, wood, sapien.Pose(p=list(BACK_CENTRE)))
+        self.beam = self._build_box("beam", BEAM_HALF, wood, sapien.Pose(p=list(BEAM_CENTRE)))
         self.cube = self._build_box("cube", [CUBE_HALF] * 3, (0.1, 0.25, 0.8, 1),
-                                    sapien.Pose(p=[0.43, 0.0, CUBE_HALF]), body_type="dynamic")
+                                    sapien.Pose(p=[0.59, 0.0, CUBE_HALF]), body_type="dynamic")
         builder = self.scene.create_actor_builder()
         builder.add_cylinder_visual(radius=GOAL_TOLERANCE + CUBE_HALF, half_length=5e-4,
                                     material=sapien.render.RenderMaterial(base_color=[0.1, 0.8, 0.2, 1]),
                                     pose=sapien.Pose(q=[0.7071068, 0, 0.7071068, 0]))
-        builder.initial_pose = sapien.Pose(p=[0.5, 0, 5e-4])
+        builder.initial_pose = sapien.Pose(p=[0.68, 0, 5e-4])
         self.goal_region = builder.build_kinematic(name="goal_region")
-        self._register_obstacles([self.board, self.back, self.table])
+        self._register_obstacles([self.board, self.back, self.beam, self.table])
 
     # ----------------------------------------------------------------- episodes
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
