@@ -24,8 +24,8 @@ metric (hap/metric.py), inside the 9 cm neighbour radius, so neighbouring orient
 are joined; at 45 degree steps (10.2 cm) every orientation was an island of its own, and
 the roadmap a twentieth of the baseline poses for the metric's sake, not the robot's.
 Its obstacles are the table, the shelf's board, its back and the beam over the robot.
-The grid reaches from near the base (x 0.26, where only the elbow-behind posture
-reaches) to under the board (x 0.80).
+The grid reaches from near the base (x 0.14, where the elbow-forward posture
+cannot reach) to under the board (x 0.74).
 
 Obstacles are the table and the wall for pushing. The cube is not an obstacle: it is
 pushed. The cabinet moves between initial conditions, so the drawer's roadmap treats as
@@ -77,7 +77,7 @@ def _shelf_space(task: str) -> TaskSpace:
             for y in SHELF_YAWS_DEG for p in SHELF_PITCHES_DEG for r in SHELF_ROLLS_DEG]
     obstacles = [_table(), Box("shelf_board", shelf.BOARD_CENTRE, shelf.BOARD_HALF),
                  Box("shelf_back", shelf.BACK_CENTRE, shelf.BACK_HALF), Box("beam", shelf.BEAM_CENTRE, shelf.BEAM_HALF)]
-    return TaskSpace(task, (0.26, -0.24, 0.08), (0.80, 0.24, 0.32), SHELF_RESOLUTION,
+    return TaskSpace(task, (0.14, -0.24, 0.08), (0.74, 0.24, 0.32), SHELF_RESOLUTION,
                      [tuple(r) for r in rots], obstacles,
                      "tool down, roll +-90, pitch +-45, yaw +-90 deg; table, shelf and the beam over the robot")
 
