@@ -59,13 +59,14 @@ PUSH_YAW_RANGE = (-np.pi / 6, np.pi / 6)
 PUSH_DISTANCE_RANGE = (0.10, 0.20)
 # The beam over the robot: its underside 45 cm above the base, 5 cm deep in x, directly
 # over the shoulder, where the elbow passes (at about 0.51 m) when the upper arm stands
-# upright. The demonstrations' elbow clears it by 1 to 6 cm.
+# upright. The demonstrations' elbow clears it by 1 mm to 6 cm (20 ICs).
 BEAM_CENTRE = (0.0, 0.0, 0.55)
 BEAM_HALF = (0.025, 0.30, 0.10)
-# tool0 at (0.46, 0, 0.30) pointing down, the elbow in front of the beam (the IK
-# solution of that pose in the HAP roadmap's posture); the agent's rest keyframe has its
-# elbow behind the beam.
-START_QPOS = (0.2396, -1.9622, -1.4364, 1.8278, -1.5708, 1.8104)
+# tool0 at (0.46, 0, 0.30) pointing down, the elbow in front of the beam: the IK solution
+# of that pose nearest the configuration the HAP roadmap locks to its neighbour (the
+# roadmap's posture, docs/hap.md; its mirror image through the shoulder, q1 = 0.24, is a
+# subspace of its own). The agent's rest keyframe stands the upper arm up under the beam.
+START_QPOS = (2.902, -1.1794, 1.4364, 1.3138, 1.5708, 1.3312)
 
 
 @register_env("CBL-CubePushShelf-v0", max_episode_steps=150)
