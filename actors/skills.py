@@ -21,7 +21,7 @@ SKILL_K = 5
 DEMOS = 30
 # Bump when the demonstrator or a task changes what demonstrations look like (waypoints,
 # timing, tool, start noise): cached demonstrations and models are then made afresh.
-CACHE_VERSION = 2
+CACHE_VERSION = 3  # 3: the shelf push (its beam, its start posture)
 
 
 def cache_root() -> Path:
