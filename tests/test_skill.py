@@ -302,3 +302,27 @@ def test_plain_sac_episode_ends_terminal_at_its_horizon():
         assert np.all(np.diff(lefts) < 0) and lefts[-1] == pytest.approx(0.1 * (1 - n / 8))
     finally:
         env.close()
+
+
+def test_the_demonstration_cache_is_keyed_by_the_sources_that_shape_it(monkeypatch, tmp_path):
+    """A task's cached demonstrations and skill model are found again only while its
+    module, the robot and the demonstrator are unchanged (a stale cache once kept the
+    shelf's demonstrations from before its beam)."""
+    from pathlib import Path
+
+    import actors.skills as skills
+
+    monkeypatch.setenv("CBL_CACHE", str(tmp_path))
+    shelf, simple = skills.demos_dir("CBL-CubePushShelf-v0"), skills.demos_dir(TASK)
+    assert shelf.parent == simple.parent == tmp_path / "demos" and shelf.name != simple.name
+    assert skills.demos_dir(TASK) == simple  # stable while nothing changes
+    real = Path.read_bytes
+    skills._source_key.cache_clear()
+    monkeypatch.setattr(Path, "read_bytes", lambda p: real(p) + (b"#" if p.name == "demonstrator.py" else b""))
+    try:
+        assert skills.demos_dir(TASK) != simple
+    finally:
+        monkeypatch.undo()
+        skills._source_key.cache_clear()
+    with pytest.raises(CBLError):
+        skills.demos_dir("CBL-NoSuchTask-v0")
