@@ -21,7 +21,7 @@ from cbl_core import ur5_kinematics as kin
 
 from .envs import make_env
 from .pose_controller import track_poses
-from .skill_episode import EpisodeConfig, task_reset_options
+from .skill_episode import EpisodeConfig, scene_dim, scene_obs, task_reset_options
 
 POSITION_STEP = 0.01
 ROTATION_STEP = 0.05
@@ -29,7 +29,7 @@ OBS_DIM, ACT_DIM = 10, 6
 
 
 def obs_dim(config: EpisodeConfig) -> int:
-    return OBS_DIM + (3 if config.goal_obs else 0)
+    return OBS_DIM - scene_dim(EpisodeConfig()) + scene_dim(config)
 
 
 class EEDeltaEnv(gym.Env):
@@ -42,8 +42,7 @@ class EEDeltaEnv(gym.Env):
         self._noise = np.random.default_rng(0)
 
     def _obs(self, info) -> np.ndarray:
-        scene = [info["x_o"], info["x_g"]] + ([info["x_goal"]] if self.config.goal_obs else [])
-        scene = np.concatenate([p[0].cpu().numpy() for p in scene])
+        scene = scene_obs(info, self.config)
         if self.config.obs_noise_std > 0:
             scene = scene + self._noise.normal(0.0, self.config.obs_noise_std, size=len(scene))
         left = 0.1 * (1.0 - self.steps / self.max_steps)

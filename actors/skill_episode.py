@@ -172,6 +172,12 @@ def scene_dim(config: EpisodeConfig) -> int:
     return SCENE_OBS_DIM + (3 if config.goal_obs else 0)
 
 
+def scene_obs(info: dict, config: EpisodeConfig) -> np.ndarray:
+    """The scene part of s from the task's info, first env, before observation noise."""
+    parts = [info["x_o"], info["x_g"]] + ([info["x_goal"]] if config.goal_obs else [])
+    return np.concatenate([p[0].cpu().numpy() for p in parts]).astype(np.float64)
+
+
 def observation_dim(config: EpisodeConfig, theta_dim: int) -> int:
     """|s|: the scene part, plus the batch index and theta's change with `progress_obs`."""
     return scene_dim(config) + (1 + theta_dim if config.progress_obs else 0)
@@ -204,8 +210,7 @@ class SkillRefinementEnv(gym.Env):
 
     # ------------------------------------------------------------------ helpers
     def _obs(self, info) -> np.ndarray:
-        parts = [info["x_o"], info["x_g"]] + ([info["x_goal"]] if self.config.goal_obs else [])
-        s = np.concatenate([p[0].cpu().numpy() for p in parts]).astype(np.float64)
+        s = scene_obs(info, self.config)
         if self.config.obs_noise_std > 0:
             s = s + self._noise.normal(0.0, self.config.obs_noise_std, size=len(s))
         if self.config.progress_obs:
