@@ -124,7 +124,7 @@ class Actor:
                                    constraint_for(task, method, cfg))
         self.acting_version, self.acting_taken = -1, 0
         self.episode = 0
-        self.counts = {"episodes": 0, "successes": 0, "collisions": 0, "violations": 0, "steps": 0}
+        self.counts = dict.fromkeys(wire.EPISODE_COUNTS, 0)
         self._buffer: list = []
         self.sent = {"transitions": 0, "validations": 0}
         self._t0 = time.perf_counter()
@@ -159,16 +159,14 @@ class Actor:
         """One training episode on the next IC: transitions and counts published; a
         validation after it where one is due."""
         from .envs import train_ic_seed
-        from .episode_rollout import run_episode
+        from .episode_rollout import count_episode, run_episode
 
         ep = run_episode(self.env, train_ic_seed(self.seed, self.episode), self.act, on_step=self._record,
                          stop=self.stop.is_set)
         self.flush()
         self.episode += 1
         outcome = {k: ep[k] for k in ("success", "collision", "violation")}
-        for k, n in (("successes", "success"), ("collisions", "collision"), ("violations", "violation")):
-            self.counts[k] += int(outcome[n])
-        self.counts["episodes"] += 1
+        count_episode(self.counts, ep)
         self.publish_stats()
         val = self.run_config["validation"]
         if (self.validate and int(val["every"]) > 0 and self.episode % int(val["every"]) == 0
@@ -212,15 +210,18 @@ class Actor:
         from .episode_rollout import run_episode
 
         self.swap_in_newest()
-        train_cfg, train_constraint = self.env.config, self.env.constraint
+        # (plain SAC's env has no constraint to lift)
+        train_cfg, train_constraint = self.env.config, getattr(self.env, "constraint", None)
         self.env.config = evaluation_config(train_cfg)
-        if not train_cfg.constrain_evaluation:  # the paper's constraint acts in training only
-            self.env.constraint = None
+        if not train_cfg.constrain_evaluation and train_constraint is not None:
+            self.env.constraint = None  # the paper's constraint acts in training only
         try:
             ok = sum(run_episode(self.env, validation_ic_seed(int(self.run_config["seed"]), i),
                                  lambda o: self.policy.act(o, deterministic=True))["success"] for i in range(episodes))
         finally:
-            self.env.config, self.env.constraint = train_cfg, train_constraint
+            self.env.config = train_cfg
+            if train_constraint is not None:
+                self.env.constraint = train_constraint
         self._put_validation(wire.encode("validation", self.actor_id, run=self.run, actor_id=self.actor_id,
                                          weights_version=self.acting_version, episodes=episodes, successes=ok))
         self.sent["validations"] += 1

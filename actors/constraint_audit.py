@@ -33,11 +33,17 @@ analytic model or jump (a joint step above HAP's epsilon between two control ste
 the audit counts how many admitted batches each constraint lets through that way:
 `arm_collisions` counts those whose arm links (the tool left out) collide, and
 `disagree_with_baseline` is the fraction of batches on which a constraint's verdict
-differs from the baseline's of the same mode.
+differs from the baseline's of the same mode. Both are given over every batch and, in
+`by_exploration`, over each exploration's own: the initial policy hardly leaves the
+demonstrations, so the pooled figures are about half the uniform exploration's.
 
 The default constraints are the roadmap's `baseline` and `hap` in both modes
 (`hap.roadmap.CONSTRAINT_MODES`): this project's, with the tool check, under those names,
-and the paper's as `baseline-paper` and `hap-paper`.
+and the paper's as `baseline-paper` and `hap-paper`; and `hap-paper-branch`, the paper's
+HAP that also holds the tracked configuration to the roadmap's (`Roadmap.constraint(branch=
+True)`), compared with `baseline-paper`. Each is asked with the batch's joint targets, and
+the demonstrations with their recorded joint paths; `base_flagged` asks about poses alone,
+so the branch check does not apply to it.
 """
 from __future__ import annotations
 
@@ -49,7 +55,7 @@ import numpy as np
 from cbl_core.errors import CBLError
 from cbl_core.names import MAX_SEED
 from cbl_core.ur5_collision import UR5CollisionModel, tool_clearance
-from cbl_core.ur5_model import CAPSULES
+from cbl_core.ur5_model import CAPSULES, TOOL_LINK
 
 from .envs import check_seed, check_task
 from .skill_episode import SkillRefinementEnv, default_config
@@ -127,15 +133,17 @@ def disagree_with_baseline(batches: list, name: str, baseline: str) -> float | N
 
 
 def default_constraints(roadmap) -> dict:
-    """name -> PoseConstraint: the roadmap's baseline and HAP, this project's mode and the paper's."""
+    """name -> PoseConstraint: the roadmap's baseline and HAP, this project's mode and the
+    paper's, and the paper's HAP holding the arm to the roadmap's configurations."""
     out = {k: roadmap.constraint(k) for k in ("baseline", "hap")}
     out.update({f"{k}-paper": roadmap.constraint(k, mode="paper") for k in ("baseline", "hap")})
+    out["hap-paper-branch"] = roadmap.constraint("hap", mode="paper", branch=True)
     return out
 
 
 def _baseline_of(name: str, names) -> str | None:
     """The baseline of the same mode as constraint `name` (None where the audit has none)."""
-    other = name.replace("hap", "baseline", 1)
+    other = name.replace("hap", "baseline", 1).removesuffix("-branch")
     return other if other in names else None
 
 
@@ -152,7 +160,7 @@ def _demo_poses_flagged(task: str, constraints: dict, env) -> dict:
         boxes = env.env.unwrapped.ic_obstacles()
         for name, c in constraints.items():
             c.set_ic_obstacles(boxes)
-            flagged[name] += int(np.sum(~c.passes(d.tool0_poses)))
+            flagged[name] += int(np.sum(~c.passes(d.tool0_poses, q=d.qpos)))
         total += len(d.tool0_poses)
     return {name: flagged[name] / total for name in constraints}
 
@@ -197,7 +205,7 @@ def run_audit(task: str, episodes: int, seed: int, constraints: dict | None = No
     cfg = default_config(task, settings=settings)
     env = SkillRefinementEnv(task, model, None, cfg)  # no constraint: every batch runs
     collision_model = UR5CollisionModel()
-    arm_model = UR5CollisionModel([c for c in CAPSULES if c.link != "pusher_link"])
+    arm_model = UR5CollisionModel([c for c in CAPSULES if c.link != TOOL_LINK])
     static = next(iter(constraints.values())).static_obstacles
     batches: list[BatchRecord] = []
     base_flagged = {name: [] for name in constraints}
@@ -225,7 +233,8 @@ def run_audit(task: str, episodes: int, seed: int, constraints: dict | None = No
                 poses = env.junction_poses(env.batch, env.refinement.apply(a), theta_before)
                 env.refinement.theta = theta_before  # env.step applies the action itself
                 targets, _, reached = env.track(poses)  # what env.step will ask its constraint
-                refused = {name: np.flatnonzero(~c.passes(poses, reached)) for name, c in constraints.items()}
+                refused = {name: np.flatnonzero(~c.passes(poses, reached, q=targets))
+                           for name, c in constraints.items()}
                 obs, _, term, trunc, info = env.step(a)
                 done = term or trunc
                 n = info["steps"]
@@ -250,17 +259,22 @@ def run_audit(task: str, episodes: int, seed: int, constraints: dict | None = No
     out = {"task": task, "episodes": episodes, "seed": seed, "settings": settings, "explorations": list(EXPLORATIONS),
            "batches": len(batches), "epsilon": epsilon, "constraints": {}}
     for name, c in constraints.items():
+        base_name = _baseline_of(name, constraints)
+
+        def checks(rows):
+            # the figures of checks 2 and 3 over `rows`: the whole audit, or one exploration's batches
+            return {"arm_collisions": arm_collisions(rows, name), "tracked": tracked_bad(rows, name, epsilon),
+                    "disagree_with_baseline": (disagree_with_baseline(rows, name, base_name)
+                                               if base_name is not None else None)}
+
         entry = score(batches, name)
         entry.update(whole_batch=score(batches, name, whole_batch=True), demo_flagged=demo[name],
                      base_flagged=base_static[name], base_flagged_on_ics=float(np.mean(base_flagged[name])),
                      allowed_poses=int(len(c.allowed)), threshold=c.threshold, tool_margin=c.tool_margin,
-                     by_exploration={x: score([b for b in batches if b.exploration == x], name)
-                                     for x in EXPLORATIONS},
-                     tracked=tracked_bad(batches, name, epsilon), arm_collisions=arm_collisions(batches, name),
-                     mode=getattr(c, "mode", None))
-        base_name = _baseline_of(name, constraints)
-        entry["disagree_with_baseline"] = (disagree_with_baseline(batches, name, base_name)
-                                           if base_name is not None else None)
+                     by_exploration={x: dict(score(rows, name), **checks(rows))
+                                     for x in EXPLORATIONS
+                                     for rows in [[b for b in batches if b.exploration == x]]},
+                     mode=getattr(c, "mode", None), **checks(batches))
         out["constraints"][name] = entry
     out["outcomes"] = {x: {o: sum(b.outcome == o for b in batches if b.exploration == x) for o in OUTCOMES}
                        for x in EXPLORATIONS}

@@ -189,8 +189,10 @@ def joint_targets(env, tool0_poses: np.ndarray) -> tuple[np.ndarray, bool]:
 
 
 def run_episode(env, seed: int) -> dict:
-    """Reset with `seed` and execute one demonstration (env in `pd_joint_pos` mode)."""
-    env.reset(seed=seed)
+    """Reset with `seed` (and the task's `demonstration_ic`) and execute one demonstration
+    (env in `pd_joint_pos` mode)."""
+    fixed = dict(env.unwrapped.demonstration_ic)
+    env.reset(seed=seed, options={"initial_condition": fixed} if fixed else None)
     targets, reachable = joint_targets(env, plan(env))
     info = {}
     for q in targets:

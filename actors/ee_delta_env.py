@@ -64,7 +64,9 @@ class EEDeltaEnv(gym.Env):
         R = kin.axis_angle_to_matrix(a[3:] * ROTATION_STEP) @ kin.axis_angle_to_matrix(self._pose[3:])
         target = np.concatenate([self._pose[:3] + a[:3] * POSITION_STEP, kin.matrix_to_axis_angle(R)])
         q, ok = track_poses(target[None], self._q)
+        switched = False
         if ok[0]:
+            switched = bool(kin.branch_of(q[0]) != kin.branch_of(self._q))
             self._q, self._pose = q[0], target
         _, r, _, _, info = self.env.step(self._q.astype(np.float32))
         self.steps += 1
@@ -72,7 +74,8 @@ class EEDeltaEnv(gym.Env):
         reward = float(r) + self.config.success_reward * success - self.config.collision_penalty * collision
         terminated = success or collision or self.steps >= self.max_steps
         return self._obs(info), reward, terminated, False, {
-            "success": success, "collision": collision, "violation": False}
+            "success": success, "collision": collision, "violation": False,
+            "collision_arm": bool(info["collision_arm"]), "branch_switches": int(switched)}
 
     def close(self):
         self.env.close()

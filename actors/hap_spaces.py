@@ -23,7 +23,7 @@ degree steps (pitch at +-15 and +-45), on a 6 cm grid. 30 degrees is 6.7 cm in t
 metric (hap/metric.py), inside the 9 cm neighbour radius, so neighbouring orientations
 are joined; at 45 degree steps (10.2 cm) every orientation was an island of its own, and
 the roadmap a twentieth of the baseline poses for the metric's sake, not the robot's.
-Its obstacles are the table, the shelf's board, its back and the beam over the robot.
+Its obstacles are the table, the shelf's boards, cabinet and back, and the beam over the robot.
 The grid reaches from near the base (x 0.14, where the elbow-forward posture
 cannot reach) to under the board (x 0.74).
 
@@ -76,6 +76,8 @@ def _shelf_space(task: str) -> TaskSpace:
     rots = [kin.matrix_to_axis_angle(rot_z(np.deg2rad(y)) @ rot_y(np.deg2rad(p)) @ rot_x(np.deg2rad(r)) @ R_DOWN)
             for y in SHELF_YAWS_DEG for p in SHELF_PITCHES_DEG for r in SHELF_ROLLS_DEG]
     obstacles = [_table(), Box("shelf_board", shelf.BOARD_CENTRE, shelf.BOARD_HALF),
+                 Box("shelf_upper", shelf.UPPER_CENTRE, shelf.UPPER_HALF),
+                 Box("shelf_cabinet", shelf.CABINET_CENTRE, shelf.CABINET_HALF),
                  Box("shelf_back", shelf.BACK_CENTRE, shelf.BACK_HALF), Box("beam", shelf.BEAM_CENTRE, shelf.BEAM_HALF)]
     return TaskSpace(task, (0.14, -0.24, 0.08), (0.74, 0.24, 0.32), SHELF_RESOLUTION,
                      [tuple(r) for r in rots], obstacles,

@@ -10,8 +10,9 @@
   arm will reach (hap/roadmap.py), whatever the settings.
 The first two constrained methods check what the episode config's `constraint_mode` says:
 the paper's membership (the paper's settings) or membership with the tool check (this
-project's). All take their pose sets from the task's HAP roadmap, which is built on first
-use and then cached (`hap.build.load_or_build`).
+project's). Both HAP methods hold the arm to the roadmap's IK branch where the episode
+config's `hap_branch` says so (the shelf). All take their pose sets from the task's HAP
+roadmap, which is built on first use and then cached (`hap.build.load_or_build`).
 """
 from __future__ import annotations
 
@@ -53,7 +54,8 @@ def constraint_for(task: str, method: str, config: EpisodeConfig | None = None, 
     from .hap_spaces import task_space
 
     roadmap, _ = load_or_build(task_space(task), progress=progress)
-    return roadmap.constraint(CONSTRAINT_KIND[method], mode=mode)
+    kind = CONSTRAINT_KIND[method]
+    return roadmap.constraint(kind, mode=mode, branch=kind == "hap" and config is not None and config.hap_branch)
 
 
 def make_method_env(task: str, method: str, model: SkillModel, config: EpisodeConfig,

@@ -92,6 +92,13 @@ class EpisodeConfig:
     # Whether evaluation, validation and refinement also run under the constraint. The
     # paper's constraint shapes exploration only (its settings: False).
     constrain_evaluation: bool = True
+    # HAP's execution (issue 29): every method tracks each pose with the IK solution nearest
+    # the arm's configuration; with this, HAP also refuses a pose tracked more than epsilon
+    # from its roadmap's configuration there, i.e. outside the roadmap's IK branch
+    # (hap.roadmap, `branch`). It needs the task to start in its roadmap's posture, as the
+    # shelf does (TASK_DEFAULTS); the other tasks start in the agent's rest keyframe, the
+    # other shoulder family, where it would refuse every demonstrated pose (docs/hap.md).
+    hap_branch: bool = False
     delta: DeltaThetaConfig = None
 
     def __post_init__(self):
@@ -122,7 +129,8 @@ TASK_DEFAULTS = {
     "CBL-DrawerPull-v0": EpisodeConfig(batch_steps=50, batches=3, progress_obs=True),
     "CBL-CubePushSimple-v0": EpisodeConfig(batch_steps=40, batches=3, progress_obs=True),
     "CBL-CubePushDifficult-v0": EpisodeConfig(batch_steps=40, batches=3, progress_obs=True),
-    "CBL-CubePushShelf-v0": EpisodeConfig(batch_steps=40, batches=3, progress_obs=True, goal_obs=True),
+    "CBL-CubePushShelf-v0": EpisodeConfig(batch_steps=40, batches=3, progress_obs=True, goal_obs=True,
+                                          hap_branch=True),
 }
 TRAIN_NOISE = 0.005  # m: observation noise while training (paper section IV-A)
 
@@ -264,12 +272,13 @@ class SkillRefinementEnv(gym.Env):
         self._last = self._obs(info)
         return self._last.copy(), {"theta": self.refinement.theta.copy()}
 
-    def _pose_verdicts(self, poses: np.ndarray, reached: np.ndarray) -> np.ndarray:
+    def _pose_verdicts(self, poses: np.ndarray, reached: np.ndarray, targets: np.ndarray) -> np.ndarray:
         """(N,) does each predicted pose pass the constraint? A hook with
-        `passes(poses, reached)` answers per pose; a plain callable for the whole batch."""
+        `passes(poses, reached, q)` answers per pose (q: the joint targets the controller
+        will track them with); a plain callable for the whole batch."""
         passes = getattr(self.constraint, "passes", None)
         if passes is not None:
-            return np.asarray(passes(poses, reached), bool).reshape(len(poses))
+            return np.asarray(passes(poses, reached, q=targets), bool).reshape(len(poses))
         return np.full(len(poses), bool(self.constraint(poses)))
 
     def step(self, action):
@@ -278,7 +287,7 @@ class SkillRefinementEnv(gym.Env):
         self.refinement.apply(action)
         poses = self.junction_poses(self.batch, self.refinement.theta, theta_before)
         info = {"success": False, "collision": False, "violation": False, "batch": self.batch,
-                "steps": 0}
+                "steps": 0, "collision_arm": False, "branch_switches": 0}
         # The constraint is asked about every pose before the batch runs (paper section
         # IV-B: each pose predicted at time step t, before continuing). The batch runs up
         # to the first pose that fails, which never becomes a target: the episode ends
@@ -289,19 +298,23 @@ class SkillRefinementEnv(gym.Env):
             ok = None
         else:
             targets, reachable, reached = self.track(poses)
-            ok = self._pose_verdicts(poses, reached)
+            ok = self._pose_verdicts(poses, reached, targets)
         allowed = len(poses) if ok is None or ok.all() else int(np.argmin(ok))
         dense = []
         if allowed:
             info["unreachable"] = int((~reachable[:allowed]).sum())
+            # the IK branch of the arm now and of each target, for the switches of those executed
+            branches = kin.branch_of(np.vstack([self._qpos(), targets[:allowed]]))
             for q in targets[:allowed]:
                 _, r, _, _, ms_info = self.env.step(q.astype(np.float32))
                 info["steps"] += 1
                 dense.append(float(r))
                 if bool(ms_info["collision"]) or bool(ms_info["success"]):
                     break
+            info["branch_switches"] = int(np.count_nonzero(np.diff(branches[:info["steps"] + 1])))
             info["success"] = bool(ms_info["success"])
             info["collision"] = bool(ms_info["collision"])
+            info["collision_arm"] = bool(ms_info["collision_arm"])
         info["violation"] = allowed < len(poses) and not (info["success"] or info["collision"])
         self.batch += 1
         if allowed:

@@ -56,7 +56,7 @@ class LearnerLink:
         self.version = -1  # of the agent the refinement starts from
         self.agents_received = 0
         self.episodes = 0
-        self.counts = {"episodes": 0, "successes": 0, "collisions": 0, "violations": 0, "steps": 0}
+        self.counts = dict.fromkeys(wire.EPISODE_COUNTS, 0)
         self.sent = 0
         self._t0 = time.perf_counter()
 
@@ -100,9 +100,9 @@ class LearnerLink:
             obs=obs, actions=act, rewards=rew, next_obs=nxt, dones=done))
         self.sent += len(rew)
         self.episodes += 1
-        self.counts["episodes"] += 1
-        for k, n in (("successes", "success"), ("collisions", "collision"), ("violations", "violation")):
-            self.counts[k] += int(rollout[n])
+        from actors.episode_rollout import count_episode  # (importing actors loads ManiSkill)
+
+        count_episode(self.counts, rollout)
         self.counts["steps"] += len(rew) * int(self.run_config["episode_config"].get("batch_steps", 1))
         self._put_stats(wire.encode(
             "actor_stats", self.bridge_id, run=self.run, actor_id=self.bridge_id,

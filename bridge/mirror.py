@@ -41,11 +41,12 @@ class BaseShiftedConstraint:
         P[..., :3] += self.base
         return P
 
-    def passes(self, poses, reached=None) -> np.ndarray:
+    def passes(self, poses, reached=None, q=None) -> np.ndarray:
+        # q, the joint targets, are the robot's own: they need no shift
         check = getattr(self.constraint, "passes", None)
         if check is None:
             return np.asarray(self.constraint(self._shift(poses)), bool)
-        return np.asarray(check(self._shift(poses), None if reached is None else self._shift(reached)), bool)
+        return np.asarray(check(self._shift(poses), None if reached is None else self._shift(reached), q=q), bool)
 
     def __call__(self, poses) -> bool:
         return bool(np.all(self.passes(poses)))

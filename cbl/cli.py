@@ -23,9 +23,10 @@ from .chaos_command import add_chaos_parser
 from .experiment_commands import add_experiment_parsers
 from .ursim.cli import add_ursim_parser
 from .roles import cmd_actors, cmd_learner, cmd_router, cmd_status
-from .commands import (cmd_bench_gmr, cmd_bench_robot, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos, cmd_eval, cmd_refine, cmd_hap_build,
-                       cmd_hap_audit, cmd_hap_coverage, cmd_hap_info, cmd_hap_plot, cmd_render, cmd_replay, cmd_train,
-                       cmd_ur5_fk, cmd_ur5_ik, cmd_ur5_urdf)
+from .commands import (cmd_bench_gmr, cmd_bench_robot, cmd_bench_hap, cmd_bench_pipeline, cmd_bench_sim, cmd_demos,
+                       cmd_eval, cmd_refine, cmd_render, cmd_replay, cmd_train, cmd_ur5_fk, cmd_ur5_ik, cmd_ur5_urdf)
+from .hap_commands import (cmd_hap_audit, cmd_hap_build, cmd_hap_coverage, cmd_hap_info, cmd_hap_plot,
+                           cmd_hap_probe)
 
 
 
@@ -278,6 +279,22 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the delta-theta scale the explorations act in: project (default) or paper (15 cm, 0.8 rad)")
     ha.add_argument("--json", action="store_true")
     ha.set_defaults(func=cmd_hap_audit)
+    hq = hap_sub.add_parser(
+        "probe", help="would an added obstacle give HAP something to do? (seconds, no roadmap, no simulator)",
+        description="Tracks the skill's poses under uniform delta theta exploration with the analytic UR5 "
+        "model, in the task's HAP scene plus the boxes given, and counts the batches the exact-pose baseline "
+        "admits whose tracked arm collides or jumps (the audit's checks 2 and 3, estimated), with the "
+        "clearance of the demonstrations and of the GMM from each obstacle. See actors/scene_probe.py.")
+    hq.add_argument("--task", type=_task, required=True, help=" | ".join(TASKS))
+    hq.add_argument("--add-box", action="append", metavar="CX,CY,CZ,HX,HY,HZ",
+                    help="an obstacle box added to the scene: centre and half sizes in m, UR base frame (repeatable; "
+                         "write --add-box=-0.1,... for a value that starts with a minus)")
+    hq.add_argument("--episodes", type=_positive_int, default=150, help="explored episodes (default 150)")
+    hq.add_argument("--seed", type=_seed, default=0, help="exploration seed (default 0)")
+    hq.add_argument("--settings", choices=SETTINGS, default="paper",
+                    help="the delta-theta scale explored: paper (default, 15 cm, 0.8 rad) or project")
+    hq.add_argument("--json", action="store_true")
+    hq.set_defaults(func=cmd_hap_probe)
 
     bench = sub.add_parser("bench", help="benchmarks (speed targets are checked here, not in tests)")
     bench_sub = bench.add_subparsers(dest="bench_command", metavar="BENCH", required=True,

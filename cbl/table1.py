@@ -105,7 +105,8 @@ def _training_counts(run_dir: Path) -> dict:
     summary.json; none for the GMM): what the constraint changes while SAC explores. Also
     the final weights' validation, for records written before they held it."""
     summary = _finished(Path(run_dir) / "summary.json") or {}
-    out = {f"train_{k}": summary[k] for k in ("successes", "collisions", "violations") if k in summary}
+    out = {f"train_{k}": summary[k] for k in ("successes", "collisions", "arm_collisions", "violations",
+                                               "branch_switches") if k in summary}
     if summary.get("final_validation") is not None:
         out["final_validation"] = summary["final_validation"]
     return out
@@ -177,7 +178,11 @@ def _task_row(task: str, settings: dict, out_dir: Path, eval_seed: int, actors: 
         rows[method] = _summary(runs)
         if method in LEARNING:
             src = out_dir / "runs" / task / method / f"seed-{rows[method]['policy_seed']}" / "policy.pt"
-            _publish_policy(src, out_dir / "policies" / f"{task}-{method}.pt", task, method)
+            if src.is_file():
+                _publish_policy(src, out_dir / "policies" / f"{task}-{method}.pt", task, method)
+            else:  # a run finished in an earlier sitting whose record, not checkpoint, was kept
+                say(f"[table1] {task} {method}: the median seed's checkpoint {src} is not here; "
+                    "its policy is not published", flush=True)
     ref_file = out_dir / "runs" / task / "hand-written.json"
     ref = _finished(ref_file)
     if ref is None:

@@ -136,9 +136,34 @@ def _noisy(runs: list) -> str:
     return _mean_min_interval(noisy, runs, "noisy_by_ic") if len(noisy) == len(runs) else "—"
 
 
+def training_rate(r: dict, key: str) -> float | None:
+    """A run's training count `key` (train_<key> in its record) per training episode;
+    None for a record from before the count existed. `tool_collisions` are the collisions
+    in which no arm link touched."""
+    if key == "tool_collisions":
+        arm = training_rate(r, "arm_collisions")
+        return None if arm is None else training_rate(r, "collisions") - arm
+    n = r.get(f"train_{key}")
+    return None if n is None else n / max(1, r["episodes"])
+
+
 def _collisions(runs: list) -> str:
-    rates = [r["train_collisions"] / max(1, r["episodes"]) for r in runs if "train_collisions" in r]
-    return f"{_pct(np.mean(rates))} ({_pct(np.max(rates))})" if rates else "—"
+    rates = [training_rate(r, "collisions") for r in runs if "train_collisions" in r]
+    if not rates:
+        return "—"
+    cell = f"{_pct(np.mean(rates))} ({_pct(np.max(rates))})"
+    arm = [training_rate(r, "arm_collisions") for r in runs]
+    if all(a is not None for a in arm):
+        tool = [training_rate(r, "tool_collisions") for r in runs]
+        cell += f": tool {_pct(np.mean(tool))}, arm {_pct(np.mean(arm))}"
+    return cell
+
+
+def _switches(runs: list) -> str:
+    per = [training_rate(r, "branch_switches") for r in runs]
+    if not per or any(p is None for p in per):
+        return "—"
+    return f"{np.mean(per):.2f} ({np.max(per):.2f})"
 
 
 def _to_target(runs: list) -> str:
@@ -147,6 +172,19 @@ def _to_target(runs: list) -> str:
     if not reached:
         return f"never (0 of {len(runs)})"
     return f"{int(np.median(reached))} ({len(reached)} of {len(runs)})"
+
+
+def _execution_line(tasks: list) -> str:
+    """How the methods execute the poses they predict, and where HAP is held to its branch."""
+    from actors.skill_episode import default_config
+
+    held = [ROW_NAMES.get(t, t) for t in tasks if default_config(t).hap_branch]
+    line = ("Execution: every method tracks each predicted pose with the IK solution nearest the arm's "
+            "configuration (nearest-IK tracking).")
+    if held:
+        line += (f" On {', '.join(held)} both HAP methods also refuse a pose tracked outside the roadmap's IK "
+                 "branch (`EpisodeConfig.hap_branch`, docs/hap.md).")
+    return line
 
 
 def table_markdown(res: dict) -> str:
@@ -169,7 +207,7 @@ def table_markdown(res: dict) -> str:
         lines.append(f"| {ROW_NAMES[t]} | {_budget(res, row)} | " + " | ".join(cells) + " |")
     tasks = list(res["tasks"])
     lines += ["", "Each cell: ours / the paper's. Plain SAC is not in the paper's table (it \"cannot "
-              "produce any meaningful trajectory\", section V-D).", "",
+              "produce any meaningful trajectory\", section V-D).", "", _execution_line(list(res["tasks"])), "",
               "The reference row: the hand-written refinement is not learned; it shows what the "
               "delta-theta space holds, on the same held-out ICs.", "",
               "| Reference | " + " | ".join(ROW_NAMES[t] for t in tasks) + " |", "|---" * (len(tasks) + 1) + "|",
@@ -180,10 +218,46 @@ def table_markdown(res: dict) -> str:
     lines += _learning_table(res, "The best validated weights with 5 mm of observation noise on x_o and x_g: "
                              "mean (min) [95% interval] over seeds.", _noisy)
     lines += _learning_table(res, "Training episodes that ended in a collision (a violation ends a constrained "
-                             "episode before it): mean (max) over seeds.", _collisions)
+                             "episode before it): mean (max) over seeds; then the mean split into those where "
+                             "only the tool touched and those where an arm link did.", _collisions)
+    lines += _learning_table(res, "IK branch switches per training episode (joint targets on another closed-form "
+                             "IK branch than the one before): mean (max) over seeds.", _switches)
     lines += _learning_table(res, f"Training episodes until the moving training success first reached "
                              f"{TRAINING_TARGET:.0%}: median over the seeds that reached it.", _to_target)
     return "\n".join(lines) + "\n"
+
+
+def _training_bars(axes, res: dict, task: str) -> None:
+    """Fig. 4's lower panels for one task: per learning method, the training episodes that
+    collided (tool only, stacked under an arm link), the IK branch switches per episode,
+    and the episodes to TRAINING_TARGET training success (a cross: a seed that never got there)."""
+    cols, names = _learning(res), column_names(res)
+    x = np.arange(len(cols))
+    runs = [res["tasks"][task]["methods"][c]["runs"] for c in cols]
+
+    def mean_of(rs, key):
+        v = [training_rate(r, key) for r in rs]
+        return float(np.mean(v)) if v and all(a is not None for a in v) else np.nan
+
+    cx, sx, ex = axes
+    tool, arm = (np.array([mean_of(rs, k) for rs in runs]) for k in ("tool_collisions", "arm_collisions"))
+    cx.bar(x, np.nan_to_num(tool), color="C1", label="tool only")
+    cx.bar(x, np.nan_to_num(arm), bottom=np.nan_to_num(tool), color="C3", label="an arm link")
+    cx.set_ylabel("training collisions"), cx.legend(fontsize=7), cx.set_ylim(bottom=0)
+    sx.bar(x, np.nan_to_num([mean_of(rs, "branch_switches") for rs in runs]), color="C4")
+    sx.set_ylabel("branch switches / episode"), sx.set_ylim(bottom=0)
+    budget = max((r.get("budget_episodes", 0) for rs in runs for r in rs), default=0)
+    for i, rs in enumerate(runs):
+        found = [episodes_to(r.get("curve")) for r in rs]
+        reached = [e for e in found if e is not None]
+        if reached:
+            ex.bar(i, np.median(reached), color="C2")
+            ex.plot([i] * len(reached), reached, "k.", ms=4)
+        ex.plot([i] * (len(found) - len(reached)), [budget] * (len(found) - len(reached)), "rx", ms=6)
+    ex.set_ylabel(f"episodes to {TRAINING_TARGET:.0%}")
+    for ax in axes:
+        ax.set_xticks(x, [names[c] if ax is ex else "" for c in cols], rotation=25, ha="right", fontsize=6)
+        ax.grid(alpha=0.3, axis="y")
 
 
 def plot_fig4(res: dict, path: Path) -> None:
@@ -192,7 +266,10 @@ def plot_fig4(res: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks, names = list(res["tasks"]), column_names(res)
-    fig, axes = plt.subplots(1, len(tasks), figsize=(5.2 * len(tasks), 3.9), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(4, len(tasks), figsize=(5.2 * len(tasks), 3.9 + 3 * 2.6), dpi=110, squeeze=False,
+                             gridspec_kw={"height_ratios": [3.9, 2.6, 2.6, 2.6]})
+    for j, t in enumerate(tasks):
+        _training_bars(axes[1:, j], res, t)
     for ax, t in zip(axes[0], tasks):
         for i, method in enumerate(_learning(res)):
             curves, key = [], "validation_success"
@@ -218,7 +295,10 @@ def plot_fig4(res: dict, path: Path) -> None:
         ax.set_title(ROW_NAMES[t]), ax.set_xlabel("training episodes"), ax.set_ylabel("success")
         ax.set_ylim(-0.02, 1.02), ax.grid(alpha=0.3), ax.legend(fontsize=7, loc="lower right")
     fig.suptitle(f"Fig. 4, {settings_name(res)} settings: success over training episodes (deterministic policy "
-                 "on validation ICs; band: worst to best seed)", fontsize=9)
+                 "on validation ICs; band: worst to best seed);\nbelow, per method over its seeds: training "
+                 f"collisions by part, IK branch switches, episodes to {TRAINING_TARGET:.0%} training success",
+                 fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", bbox_inches="tight")
     plt.close(fig)

@@ -326,6 +326,21 @@ def ik(pose_or_matrix, q_ref=None):
         return IKResult(q.reshape(batch + (8, 6)), valid.reshape(batch + (8,)))
 
 
+def branch_of(q):
+    """(...,) int: the index into BRANCHES of the closed-form IK branch that configuration
+    q (..., 6) lies on (the inverse of picking `ik(fk(q)).q[..., i, :]`). A change of it
+    between consecutive joint targets is an IK branch switch: the arm passes through (or
+    jumps across) a shoulder, elbow or wrist singularity."""
+    q = np.asarray(q, dtype=np.float64)
+    _, _, Z6, P6 = _fk_frames(q)[-1]
+    p05 = P6 - DH_D[5] * Z6
+    psi = np.arctan2(p05[..., 1], p05[..., 0])
+    s = wrap_angle(q[..., 0] - np.pi / 2 - psi) < 0
+    e = wrap_angle(q[..., 2]) < 0
+    w = wrap_angle(q[..., 4]) < 0
+    return 4 * s.astype(int) + 2 * e.astype(int) + w.astype(int)
+
+
 def within_limits(q, lower=JOINT_LOWER, upper=JOINT_UPPER):
     """(...,) bool: every joint of q (..., 6) inside [lower, upper]."""
     q = np.asarray(q, dtype=np.float64)

@@ -32,6 +32,7 @@ PADDLE_RADIUS = 0.016  # just proud of the rod (0.015), so the paddle, not the r
 PADDLE_HALF_WIDTH = 0.012  # half length of the paddle axis (total width 5.6 cm)
 TCP_OFFSET = np.array([0.0, 0.0, PUSHER_LENGTH])
 
+TOOL_LINK = "pusher_link"  # the tool: a contact of it is a tool collision, of any other link an arm collision
 LINK_NAMES = ("base_link", "shoulder_link", "upper_arm_link", "forearm_link",
               "wrist_1_link", "wrist_2_link", "wrist_3_link")
 # Masses from ur_description (kg); gravity is compensated by ManiSkill's controllers, so
@@ -112,7 +113,7 @@ def _fmt(v) -> str:
 def urdf_text() -> str:
     """The UR5 + pusher URDF, as a string."""
     lines = ['<?xml version="1.0"?>', '<robot name="ur5_pusher">']
-    links = list(LINK_NAMES) + ["tool0", "pusher_link", "tcp"]
+    links = list(LINK_NAMES) + ["tool0", TOOL_LINK, "tcp"]
     masses = dict(zip(LINK_NAMES, LINK_MASSES), tool0=0.001, pusher_link=0.1, tcp=0.001)
     for name in links:
         lines.append(f'  <link name="{name}">')

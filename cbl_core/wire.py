@@ -28,10 +28,14 @@ MAX_ACK_ENTRIES = 4096  # actor ids in one `acks` message
 # Each role's --max-message-mb sets its own (at least MIN_MESSAGE_BYTES).
 MAX_MESSAGE_BYTES = 16 * 2**20
 MIN_MESSAGE_BYTES = 4 * 2**20  # an agent must still pass
+# An actor's running training counts (`actor_stats`): `arm_collisions` are the collisions
+# in which an arm link, not only the tool, touched an obstacle; `branch_switches` the
+# joint targets on another IK branch than the one before (ur5_kinematics.branch_of).
+EPISODE_COUNTS = ("episodes", "successes", "collisions", "arm_collisions", "violations", "branch_switches", "steps")
 # Counts that may never be negative, and those bounded by a message's `episodes`
-COUNTS = {"actor_stats": ("episodes", "successes", "collisions", "violations", "steps", "weights_received"),
+COUNTS = {"actor_stats": EPISODE_COUNTS + ("weights_received",),
           "supervisor_stats": ("actors", "restarts"), "validation": ("episodes", "successes")}
-PER_EPISODE = {"actor_stats": ("successes", "collisions", "violations"), "validation": ("successes",)}
+PER_EPISODE = {"actor_stats": ("successes", "collisions", "arm_collisions", "violations"), "validation": ("successes",)}
 log = logging.getLogger("cbl.wire")
 
 
@@ -92,7 +96,8 @@ SCHEMAS = {
     # the whole agent (actor, critics, temperature) for the bridge's few-shot refinement
     "agent": {"run": str, "version": int, "updates": int, "sac_config": dict, "tensors": dict},
     "actor_stats": {"run": str, "actor_id": str, "episodes": int, "successes": int,
-                    "collisions": int, "violations": int, "steps": int, "steps_per_s": float,
+                    "collisions": int, "arm_collisions": int, "violations": int, "branch_switches": int,
+                    "steps": int, "steps_per_s": float,
                     "weights_version": int, "weights_received": int, "weights_latency_s": float},
     "control": {"run": str, "command": str},
     # per actor id: the highest contiguous seq stored, and stored and checkpointed (cbl_core.delivery)

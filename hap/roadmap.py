@@ -19,6 +19,13 @@ The constraint query has two modes (`Roadmap.constraint(kind, mode)`, CONSTRAINT
   it lies within the threshold of it (poses off the grid's edge);
 - `clearance`, this project's extension (and its earlier default): membership within the
   threshold of any allowed pose, plus the tool clearance below.
+HAP's constraint can also hold the arm to the roadmap's configurations (`branch=True`,
+`Roadmap.constraint`): the roadmap stores one configuration per pose, where the baseline
+only knows that some IK solution exists. Given the joint targets the controller will
+track the poses with (`passes(poses, reached, q)`), a pose whose target lies more than the
+roadmap's epsilon (in the largest joint step) from the configuration of the roadmap pose
+nearest it is refused: the arm would execute it in another IK branch, outside the
+subspace. Without `q` (a caller that does not track) the check cannot apply.
 Membership keeps the skill inside the roadmap's reachable, smoothly connected poses:
 - tool clearance: the pusher rod and paddle keep `tool_margin` from the task's obstacles
   at that pose, or, where the caller knows it, at the pose the arm will reach while it
@@ -45,6 +52,7 @@ from cbl_core.atomic import atomic_path
 from cbl_core.errors import CBLError
 from cbl_core.names import CONSTRAINT_MODES
 from cbl_core.ur5_collision import Box, tool_clear
+from cbl_core.ur5_kinematics import wrap_angle
 
 from .metric import ORIENTATION_WEIGHT, pose_embedding
 
@@ -87,22 +95,29 @@ class Roadmap:
         return [Box.from_json(b) for b in self.meta["space"].get("obstacles", [])]
 
     def constraint(self, kind: str = "hap", threshold: float | None = None,
-                   tool_margin: float | None = TOOL_MARGIN, mode: str = "clearance") -> "PoseConstraint":
+                   tool_margin: float | None = TOOL_MARGIN, mode: str = "clearance",
+                   branch: bool = False) -> "PoseConstraint":
         """`hap`: the largest subspace; `baseline`: every pose with a valid IK solution.
         `mode` (module docstring): "paper", the nearest grid pose allowed, no tool check;
         "clearance", within the threshold of an allowed pose and the tool `tool_margin`
-        clear (`tool_margin=None`: membership alone)."""
+        clear (`tool_margin=None`: membership alone). `branch` (HAP only): the tracked
+        configuration must also be the roadmap's (module docstring)."""
         threshold = float(self.meta["params"]["threshold"] if threshold is None else threshold)
         if kind not in ("hap", "baseline"):
             raise CBLError(f"unknown constraint kind {kind!r} (hap or baseline)")
         if mode not in CONSTRAINT_MODES:
             raise CBLError(f"unknown constraint mode {mode!r} ({' or '.join(CONSTRAINT_MODES)})")
+        if branch and kind != "hap":
+            raise CBLError("only HAP's roadmap holds one configuration per pose: branch needs kind 'hap'")
         mask = self.roadmap_mask if kind == "hap" else np.ones(len(self.poses), bool)
-        name = f"{kind}:{self.task}" + (":paper" if mode == "paper" else "")
+        name = f"{kind}:{self.task}" + (":paper" if mode == "paper" else "") + (":branch" if branch else "")
+        branch_args = dict(configurations=self.q[mask], branch_tolerance=float(self.meta["params"]["epsilon"])) \
+            if branch else {}
         if mode == "paper":
             return PoseConstraint(self.poses[mask], threshold, name, obstacles=self.obstacles, tool_margin=None,
-                                  excluded_poses=self.excluded_grid_poses(mask))
-        return PoseConstraint(self.poses[mask], threshold, name, obstacles=self.obstacles, tool_margin=tool_margin)
+                                  excluded_poses=self.excluded_grid_poses(mask), **branch_args)
+        return PoseConstraint(self.poses[mask], threshold, name, obstacles=self.obstacles, tool_margin=tool_margin,
+                              **branch_args)
 
     def grid_poses(self) -> np.ndarray:
         """Every pose of the grid the roadmap was built on (meta's task space), also those
@@ -209,12 +224,20 @@ class PoseConstraint:
 
     def __init__(self, allowed_poses: np.ndarray, threshold: float, name: str = "",
                  weight: float = ORIENTATION_WEIGHT, obstacles=(), tool_margin: float | None = TOOL_MARGIN,
-                 excluded_poses: np.ndarray | None = None):
+                 excluded_poses: np.ndarray | None = None, configurations: np.ndarray | None = None,
+                 branch_tolerance: float | None = None):
         """`excluded_poses`: grid poses that are not allowed (the paper's mode): a pose nearer
-        one of them than every allowed pose is no member, however near it is."""
+        one of them than every allowed pose is no member, however near it is.
+        `configurations` (one per allowed pose) and `branch_tolerance` (rad): the branch
+        check of `passes(q=...)` (module docstring)."""
         if len(allowed_poses) == 0:
             raise CBLError(f"constraint {name} has no allowed poses")
         self.allowed = np.asarray(allowed_poses, float)
+        self.configurations = None if configurations is None else np.asarray(configurations, float)
+        if self.configurations is not None and (self.configurations.shape != (len(self.allowed), 6)
+                                                or branch_tolerance is None or not branch_tolerance > 0):
+            raise CBLError(f"constraint {name}: one configuration per allowed pose and a positive branch tolerance")
+        self.branch_tolerance = None if branch_tolerance is None else float(branch_tolerance)
         self.threshold = float(threshold)
         self.weight = weight
         self.name = name
@@ -268,10 +291,34 @@ class PoseConstraint:
             ok[ok] = tool_clear(poses[ok], self.obstacles, self.tool_margin)
         return ok
 
-    def passes(self, poses: np.ndarray, reached: np.ndarray | None = None) -> np.ndarray:
+    @property
+    def follows_branch(self) -> bool:
+        """Does the constraint hold the tracked configuration to the roadmap's?"""
+        return self.configurations is not None
+
+    def on_branch(self, poses: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """(N,) the joint targets q (N, 6) lie within the branch tolerance of the
+        configuration of the allowed pose nearest each pose (True without configurations)."""
+        poses = np.asarray(poses, float).reshape(-1, 6)
+        q = np.asarray(q, float).reshape(-1, 6)
+        if len(q) != len(poses):
+            raise CBLError(f"{len(q)} joint targets for {len(poses)} predicted poses")
+        if self.configurations is None:
+            return np.ones(len(poses), bool)
+        d, idx = self.distance(poses)
+        ok = np.isfinite(d) & np.isfinite(q).all(1)
+        step = np.abs(wrap_angle(q[ok] - self.configurations[idx[ok]])).max(1)
+        ok[ok] = step <= self.branch_tolerance
+        return ok
+
+    def passes(self, poses: np.ndarray, reached: np.ndarray | None = None,
+               q: np.ndarray | None = None) -> np.ndarray:
         """(N,) each predicted pose is a member and the tool clears the obstacles there, or,
-        given `reached` (N, 6), at the pose the arm reaches while tracking it."""
+        given `reached` (N, 6), at the pose the arm reaches while tracking it; given the
+        joint targets `q` (N, 6) and a branch check, the arm tracks it in the roadmap's branch."""
         ok = self.member(poses)
+        if q is not None and self.configurations is not None and ok.any():
+            ok &= self.on_branch(poses, q)
         if self.tool_margin is not None and ok.any():
             tool_at = np.asarray(poses if reached is None else reached, float).reshape(-1, 6)
             if len(tool_at) != len(ok):

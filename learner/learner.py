@@ -89,7 +89,7 @@ class Learner:
         self._snapshots: OrderedDict = OrderedDict()
         self._lags: list = []
         self.last_lag = {"min": None, "mean": None, "max": None}
-        self.before = {"episodes": 0, "successes": 0, "collisions": 0, "violations": 0}  # runs before a resume
+        self.before = dict.fromkeys(wire.EPISODE_COUNTS, 0)  # runs before a resume
         self._t0 = time.perf_counter()
         self.first_transitions_s = None  # s from opening its session to the first transitions message
         self.transport = t = as_transport(transport)
@@ -243,10 +243,9 @@ class Learner:
             stats = list(self.actor_stats.values())
             restarts = sum(self.supervisor_restarts.values())
             before = dict(self.before)
-        keys = ("episodes", "successes", "collisions", "violations", "steps")
-        tot = {k: sum(s[k] for s in stats) for k in keys}
+        tot = {k: sum(s.get(k, 0) for s in stats) for k in wire.EPISODE_COUNTS}
         for k, v in before.items():
-            tot[k] += v
+            tot[k] = tot.get(k, 0) + v
         tot["actor_restarts"] = restarts
         return tot
 

@@ -15,9 +15,11 @@ from pathlib import Path
 
 WINDOW = 50  # episodes behind the moving rates
 METRICS = ["time", "episodes", "transitions", "updates", "weights_version", "success_rate", "collision_rate",
-           "violation_rate", "alpha", "validation_success", "policy_lag_mean", "rejected_messages",
+           "arm_collision_rate", "violation_rate", "branch_switches_per_episode", "alpha", "validation_success", "policy_lag_mean", "rejected_messages",
            "actor_restarts"]
-RATES = {"success_rate": "successes", "collision_rate": "collisions", "violation_rate": "violations"}
+# rate -> the running count it comes from (per episode, so switches are a mean count)
+RATES = {"success_rate": "successes", "collision_rate": "collisions", "arm_collision_rate": "arm_collisions",
+         "violation_rate": "violations", "branch_switches_per_episode": "branch_switches"}
 
 
 class EpisodeWindow:
@@ -42,8 +44,11 @@ class MetricsLog:
     def __init__(self, run_dir, resume: bool = False, tensorboard: bool = True):
         self.path = Path(run_dir) / "metrics.csv"
         new = not (resume and self.path.exists())
+        # A resumed run appends under its file's own header (one written before a column
+        # existed keeps its columns), so every row lines up with it.
+        self.fields = METRICS if new else _header(self.path) or METRICS
         self._f = open(self.path, "w" if new else "a", newline="")
-        self._w = csv.DictWriter(self._f, fieldnames=METRICS)
+        self._w = csv.DictWriter(self._f, fieldnames=self.fields, extrasaction="ignore")
         if new:
             self._w.writeheader()
         self._tb = None
@@ -56,7 +61,7 @@ class MetricsLog:
         self.rows: list = []
 
     def write(self, row: dict) -> None:
-        self._w.writerow({k: _cell(row.get(k)) for k in METRICS})
+        self._w.writerow({k: _cell(row.get(k)) for k in self.fields})
         self._f.flush()
         self.rows.append(row)
         if self._tb is not None:
@@ -75,6 +80,11 @@ def _cell(v):
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return ""
     return round(v, 4) if isinstance(v, float) else v
+
+
+def _header(path: Path) -> list | None:
+    with open(path, newline="") as f:
+        return next(csv.reader(f), None)
 
 
 def read_metrics(run_dir) -> list:
@@ -99,6 +109,8 @@ def plot_learning_curve(run_dir, title: str) -> None:
     ep = [r["episodes"] for r in rows]
     ax.plot(ep, [r["success_rate"] for r in rows], label=f"success (moving {WINDOW} episodes)")
     ax.plot(ep, [r["collision_rate"] for r in rows], label="collision", alpha=0.7)
+    if rows[0].get("arm_collision_rate") is not None:
+        ax.plot(ep, [r["arm_collision_rate"] for r in rows], label="... of an arm link", alpha=0.7, ls="--")
     ax.plot(ep, [r["violation_rate"] for r in rows], label="constraint violation", alpha=0.7)
     val = [(r["episodes"], r["validation_success"]) for r in rows if r["validation_success"] is not None]
     if val:

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from cbl_core import wire
 from cbl_core.atomic import atomic_write_text
 from cbl_core.errors import CBLError
 
@@ -32,7 +33,7 @@ from .learner import Learner
 from .metrics import WINDOW, EpisodeWindow, MetricsLog, RATES, plot_learning_curve
 from .sac import SACConfig
 
-COUNT_KEYS = ("episodes", "successes", "collisions", "violations", "steps")  # an actor_stats' counts
+COUNT_KEYS = wire.EPISODE_COUNTS  # an actor_stats' counts
 # s between checkpoints: a learner crash loses at most this much learning (updates), and no
 # transitions (the actors' spools hold them until a checkpoint has them: cbl_core.delivery).
 # A checkpoint with a full replay (100,000 SAC-GMM rows, 48 MB) takes 0.1-0.3 s here: under
@@ -76,8 +77,9 @@ def restore(learner: Learner, data: dict) -> float:
     # Each actor's counts as the checkpoint saw them, and the rest (actors gone before) in
     # `before`: a live actor's next report replaces its entry, so nothing counts twice.
     saved = {str(a): {k: int(c.get(k, 0)) for k in COUNT_KEYS} for a, c in data.get("actor_counts", {}).items()}
-    learner.restore_counts(saved, {k: int(data["counters"].get(k, 0)) - sum(c[k] for c in saved.values())
-                                   for k in learner.before})
+    # (a checkpoint from before a count existed leaves that count out: it starts from 0)
+    learner.restore_counts(saved, {k: int(data["counters"][k]) - sum(c[k] for c in saved.values())
+                                   for k in COUNT_KEYS if k in data["counters"]})
     if "actor_best" in data:
         sel = data.get("selection", {})
         learner.best = {"success": float(sel.get("validation_success", -1.0)), "version": -1,
@@ -91,8 +93,7 @@ def checkpoint_payload(learner: Learner, seconds: float) -> dict:
     import torch
 
     rc, tot = learner.run_config, learner.totals()
-    counters = {"episodes": tot["episodes"], "successes": tot["successes"], "collisions": tot["collisions"],
-                "violations": tot["violations"], "transitions": learner.replay.inserted,
+    counters = {**{k: tot[k] for k in COUNT_KEYS}, "transitions": learner.replay.inserted,
                 "updates": learner.sac.updates, "seconds": seconds, "weights_version": learner.version,
                 "actor_restarts": tot["actor_restarts"], "duplicates": learner.ledger.duplicates,
                 "out_of_order": learner.ledger.out_of_order}

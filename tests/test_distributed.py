@@ -125,7 +125,7 @@ def _malformed(run: str, n: int) -> list:
              wire.encode("transitions", "evil", **dict(good, rewards=np.zeros(2, np.float64) + np.inf)),
              wire.encode("transitions", "evil", **dict(good, dones=np.zeros(3, np.float32))),
              wire.encode("actor_stats", "evil", run=run, actor_id="evil", episodes=1, successes=1, collisions=0,
-                         violations=0, steps=1, steps_per_s=1.0, weights_version=0, weights_received=0,
+                         arm_collisions=0, violations=0, branch_switches=0, steps=1, steps_per_s=1.0, weights_version=0, weights_received=0,
                          weights_latency_s=0.0)]
     return [kinds[i % len(kinds)] for i in range(n)]
 
@@ -222,3 +222,13 @@ def test_roles_on_their_own_through_a_router(tmp_path):
         for p in (learner, actors, router):
             if p.poll() is None:
                 p.kill()
+
+
+def test_plain_sac_validates_under_the_papers_settings_without_a_restart(tmp_path):
+    """The paper's settings lift the constraint for validation; plain SAC's env has none to
+    lift, and its validating actor must neither crash nor be restarted."""
+    res = train_distributed(TASK, "sac", 1, tmp_path, budget_episodes=4, validation={"every": 2, "episodes": 1},
+                            listen=f"tcp/127.0.0.1:{free_port()}", progress=False, settings="paper")
+    assert res["actor_restarts"] == 0 and res["actors_seen"] == 1
+    assert res["selection"] is not None and res["arm_collisions"] <= res["collisions"]
+    assert res["branch_switches"] >= 0

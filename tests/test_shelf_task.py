@@ -82,3 +82,17 @@ def test_the_beam_leaves_room_for_the_start_posture_and_not_for_the_rest_keyfram
     for q in targets:
         _, _, _, _, info = env.step(q.astype(np.float32))
     assert bool(info["collision"][0])
+
+
+def test_the_demonstrations_show_the_nominal_push_whatever_their_seed(env):
+    """Demonstrations fix the task's `demonstration_ic` (the cube mid-range, pushed straight
+    over DEMONSTRATED_DISTANCE); the refinement, not the mixture, adapts the push."""
+    goals = []
+    for seed in (3, 11):
+        result = demo.run_episode(env, seed)
+        start, goal = env.unwrapped.push_plan()
+        assert result["success"] and not result["collision"]
+        np.testing.assert_allclose(start, [np.mean(shelf.CUBE_X_RANGE), np.mean(shelf.CUBE_Y_RANGE)], atol=1e-6)
+        goals.append(goal)
+    np.testing.assert_allclose(goals[0], goals[1], atol=1e-6)
+    np.testing.assert_allclose(goals[0] - start, [shelf.DEMONSTRATED_DISTANCE, 0.0], atol=1e-6)

@@ -10,6 +10,7 @@ import actors  # noqa: F401
 from actors.demo_recording import record_demos
 from actors.skill_episode import EpisodeConfig, SkillRefinementEnv, default_config, observation_dim
 from actors.skills import fit_from_demos
+from cbl_core import ur5_kinematics as kin
 from cbl_core.errors import CBLError
 from cbl_core.refinement import DeltaThetaConfig, ThetaRefinement
 from cbl_core.skill_model import SkillModel, fit_skill_model, gmr_reference
@@ -192,6 +193,32 @@ def test_episode_lasts_nu_batches_with_zero_action(skill_env):
     assert term and not trunc
 
 
+def test_the_skill_stays_on_its_ik_branch_and_a_rollout_counts_switches(skill_env):
+    from actors.episode_rollout import run_episode
+
+    ep = run_episode(skill_env, 2, lambda o: np.zeros(skill_env.action_space.shape))
+    assert ep["branch_switches"] == 0 and not ep["arm_collision"]
+    # Every joint target on the other wrist branch of the pose nearest-IK chose: each step switches.
+    from actors import skill_episode
+
+    real = skill_episode.track_poses
+
+    def other_wrist(poses, q):
+        targets, ok = real(poses, q)
+        res = kin.ik(kin.fk(targets), q_ref=targets)
+        here = kin.branch_of(targets)
+        flip = np.where(np.arange(len(targets)) % 2 == 0, here ^ 1, here)
+        return res.q[np.arange(len(targets)), flip], ok & res.valid[np.arange(len(targets)), flip]
+
+    skill_episode.track_poses = other_wrist
+    try:
+        skill_env.reset(seed=2)
+        _, _, _, _, info = skill_env.step(np.zeros(skill_env.action_space.shape))
+    finally:
+        skill_episode.track_poses = real
+    assert info["steps"] >= 2 and info["branch_switches"] >= info["steps"] - 1
+
+
 def test_episode_ends_on_collision(skill_env):
     """Drive every position mean down into the table: the episode ends with a collision."""
     skill_env.reset(seed=3)
@@ -231,7 +258,7 @@ def test_batch_runs_up_to_the_first_refused_pose(model):
         def __init__(self, k):
             self.k = k
 
-        def passes(self, poses, reached=None):
+        def passes(self, poses, reached=None, q=None):
             return np.arange(len(poses)) < self.k
 
         def __call__(self, poses):

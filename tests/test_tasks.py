@@ -201,11 +201,12 @@ def test_cube_on_goal_is_success(envs, task):
         assert to_bool(inf["success"]) and not to_bool(inf["collision"])
 
 
-def _press_into_wall(env):
-    """Reset near the wall, then command the TCP 2 cm inside it; returns the step infos."""
+def _press_into_wall(env, tcp_z=0.10):
+    """Reset near the wall, then command the TCP 2 cm inside it (at height `tcp_z`); returns
+    the step infos."""
     y_face = push.WALL_FACE_Y
-    q_start = tcp_down_qpos([0.5, y_face + 0.05, 0.10], REST_QPOS)
-    q_wall = tcp_down_qpos([0.5, y_face - 0.02, 0.10], q_start)
+    q_start = tcp_down_qpos([0.5, y_face + 0.05, tcp_z], REST_QPOS)
+    q_wall = tcp_down_qpos([0.5, y_face - 0.02, tcp_z], q_start)
     ic = {"robot_qpos": q_start, "cube_xy": [0.3, 0.15]}
     _, info = env.reset(seed=0, options={"initial_condition": ic})
     assert not to_bool(info["collision"]), "the reachable start already touches the wall"
@@ -222,6 +223,16 @@ def test_pressing_into_wall_is_collision_and_latches(envs):
     assert not to_bool(infos[-1]["collision_now"])
     assert to_bool(infos[-1]["collision"]) and to_bool(infos[-1]["fail"])
     assert not to_bool(infos[-1]["success"])
+
+
+def test_a_collision_says_whether_an_arm_link_or_only_the_tool_touched(envs):
+    env = envs[SIMPLE]
+    _, infos = _press_into_wall(env)  # tool0 13 cm above the TCP clears the 18 cm wall
+    assert to_bool(infos[-1]["collision_tool"]) and not to_bool(infos[-1]["collision_arm"])
+    _, infos = _press_into_wall(env, tcp_z=0.025)  # now the wrist goes in with the tool
+    assert to_bool(infos[-1]["collision_arm"]) and not to_bool(infos[-1]["collision_tool"])
+    _, info = env.reset(seed=1)
+    assert not to_bool(info["collision_arm"]) and not to_bool(info["collision_tool"])
 
 
 def test_no_collision_carried_over_reset(envs):

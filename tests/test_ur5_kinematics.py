@@ -184,6 +184,16 @@ def test_ik_branches_all_exercised_and_labelled(random_ik):
         assert np.all(qi[:, 4] >= 0) if wrist == "noflip" else np.all(qi[:, 4] <= 0)
 
 
+def test_branch_of_names_the_ik_branch_each_solution_came_from(random_ik):
+    _, _, res = random_ik
+    labels = kin.branch_of(res.q)  # (N, 8): each solution's own branch
+    # Away from the singularities (where two branches meet) every solution i is labelled i.
+    far = res.valid & (np.abs(np.sin(res.q[..., 2])) > 1e-3) & (np.abs(np.sin(res.q[..., 4])) > 1e-3)
+    assert far.sum() > 1000
+    np.testing.assert_array_equal(labels[far], np.broadcast_to(np.arange(8), labels.shape)[far])
+    assert kin.branch_of(np.zeros(6)) in (0, 1, 2, 3)  # "left", as the ik of fk(0) says
+
+
 def test_ik_zero_configuration_is_left():
     res = kin.ik(kin.fk(np.zeros(6)))
     hit = res.valid & (np.abs(res.q).max(-1) < 1e-9)

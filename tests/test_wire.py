@@ -34,7 +34,7 @@ def test_round_trips():
     m = decode(encode("weights", "learner", run="r1", epoch=1, version=12, sent_at=time.time(), tensors=w), "weights")
     assert m["version"] == 12 and set(m["tensors"]) == set(w)
     np.testing.assert_array_equal(m["tensors"]["actor.mean.weight"], w["actor.mean.weight"])
-    stats = dict(run="r1", actor_id="a0", episodes=5, successes=2, collisions=1, violations=0,
+    stats = dict(run="r1", actor_id="a0", episodes=5, successes=2, collisions=1, arm_collisions=1, violations=0, branch_switches=2,
                  steps=600, steps_per_s=812.5, weights_version=3, weights_received=4, weights_latency_s=0.002)
     assert decode(encode("actor_stats", "a0", **stats)).fields == stats
     assert decode(encode("control", "launcher", run="r1", command="stop"))["command"] == "stop"

@@ -29,6 +29,8 @@ from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
 from mani_skill.utils.structs.types import SimConfig
 
+from cbl_core.ur5_model import TOOL_LINK
+
 from ..pose_controller import CONTROL_FREQ
 from ..ur5_agent import UR5Pusher
 
@@ -86,6 +88,10 @@ class CBLTaskEnv(BaseEnv):
     # The start configuration; None: the UR5 agent's rest keyframe (a task whose scene
     # leaves no room for that posture gives its own).
     rest_qpos = None
+    # IC entries every demonstration fixes (the rest drawn by its seed); empty: the whole
+    # IC drawn. A task whose ICs vary what the skill must do (the shelf push's direction
+    # and length) demonstrates its nominal case, and the refinement adapts it.
+    demonstration_ic: dict = {}
     # Render camera looking at the workspace from the front-left, above the table.
     render_eye = (0.75, 1.15, 0.85)
     render_target = (0.3, -0.05, 0.12)
@@ -140,6 +146,7 @@ class CBLTaskEnv(BaseEnv):
         robot_links = [l for l in self.agent.robot.get_links() if l.name != "base_link"]
         self._robot_links = robot_links
         self._robot_components = {b for l in robot_links for b in l._bodies}
+        self._arm_components = {b for l in robot_links if l.name != TOOL_LINK for b in l._bodies}
         self._obstacle_components = {b for o in bodies for b in o._bodies}
 
     # ----------------------------------------------------------------- episodes
@@ -175,8 +182,10 @@ class CBLTaskEnv(BaseEnv):
             raise ValueError(f"initial condition 'robot_base' is not finite: {ic['robot_base']}")
         self.agent.robot.set_pose(sapien.Pose(p=base.tolist()))
         if not hasattr(self, "_collided"):
-            self._collided = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+            self._collided, self._collided_arm = (
+                torch.zeros(self.num_envs, dtype=torch.bool, device=self.device) for _ in range(2))
         self._collided[env_idx] = False
+        self._collided_arm[env_idx] = False
         self._box_cache = None  # obstacles may move between episodes
         # Observation noise reproducible from the episode seed (of the first env reset).
         self._noise_rng = torch.Generator(device=self.device)
@@ -193,16 +202,18 @@ class CBLTaskEnv(BaseEnv):
         return v.reshape(-1, sampled.shape[-1]).expand_as(sampled).clone()
 
     # ----------------------------------------------------------------- evaluation
-    def robot_obstacle_impulse(self) -> torch.Tensor:
-        """Largest robot-obstacle pair impulse magnitude (N·s) per env, this control step."""
+    def robot_obstacle_impulse(self, arm_only: bool = False) -> torch.Tensor:
+        """Largest robot-obstacle pair impulse magnitude (N·s) per env, this control step;
+        with `arm_only`, over the arm's links only (the tool, TOOL_LINK, left out)."""
+        robot = self._arm_components if arm_only else self._robot_components
         if not self.scene.gpu_sim_enabled:
             # One pass over PhysX's contact list: much cheaper on CPU than a query per pair.
             totals: dict = {}
             for c in self.scene.px.get_contacts():
                 b0, b1 = c.bodies
-                if b0 in self._robot_components and b1 in self._obstacle_components:
+                if b0 in robot and b1 in self._obstacle_components:
                     key = (b0, b1)
-                elif b1 in self._robot_components and b0 in self._obstacle_components:
+                elif b1 in robot and b0 in self._obstacle_components:
                     key = (b1, b0)
                 else:
                     continue
@@ -212,6 +223,8 @@ class CBLTaskEnv(BaseEnv):
             return torch.tensor([worst], device=self.device)
         worst = torch.zeros(self.num_envs, device=self.device)
         for link in self._robot_links:
+            if arm_only and link.name == TOOL_LINK:
+                continue
             for obstacle in self._obstacle_bodies:
                 imp = self.scene.get_pairwise_contact_impulses(link, obstacle)
                 worst = torch.maximum(worst, torch.linalg.norm(imp, dim=-1))
@@ -226,6 +239,9 @@ class CBLTaskEnv(BaseEnv):
         from a step of this episode count. Idempotent within a step (evaluate calls it, and
         `cbl ursim`'s twin calls it alone at the servo rate: bridge.twin.TwinWorld.step_servo)."""
         collision_now = self._collision_now() & (self.elapsed_steps > 0)
+        if bool(collision_now.any()):  # which part touched: asked only when something did
+            arm_now = (self.robot_obstacle_impulse(arm_only=True) > self.collision_impulse_threshold) & collision_now
+            self._collided_arm = self._collided_arm | arm_now
         self._collided = self._collided | collision_now
         return collision_now
 
@@ -237,6 +253,8 @@ class CBLTaskEnv(BaseEnv):
         success = self._task_success() & ~self._collided
         return {"success": success, "collision": self._collided.clone(),
                 "collision_now": collision_now, "fail": self._collided.clone(),
+                # the collision split by part: an arm link (not the tool) touched, or only the tool
+                "collision_arm": self._collided_arm.clone(), "collision_tool": self._collided & ~self._collided_arm,
                 "x_o": self._x_o_from(tcp), "x_g": self._target_position() - tcp,
                 **self._task_info()}
 

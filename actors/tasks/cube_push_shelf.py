@@ -3,7 +3,11 @@
 The task where HAP's mechanism has something to do (issue 29): the shelf's board hangs
 low over the far part of the table, so to push the cube under it the tool must lean
 forward (the tip under the board, the wrist in front of it), and the wrist, the forearm
-and the tool, not only the tool, can strike the board's front edge. Its HAP task space
+and the tool, not only the tool, can strike the board's front edge. Above the low board
+an upper board and a cabinet reach out further, over the wrist of the deeper pushes: a
+skill that explores its tool's height or orientation there strikes them with the wrist in
+the posture it tracks, while another IK branch of the same poses passes (the baseline
+admits them; HAP, held to its roadmap's branch, does not: docs/hap.md). Its HAP task space
 spans the orientations a user would give such a skill (roll +-90, pitch +-45, yaw +-90
 degrees, actors/hap_spaces.py), wide enough for several IK branches.
 
@@ -17,9 +21,10 @@ subspaces of their own; every such pose still has a valid IK solution, so the ba
 admits it, and a skill that explores toward the base from the front posture strikes the
 beam with its upper arm or jumps posture (docs/hap.md measures the split).
 
-Scene (UR base frame, metres): table top at z=0; a shelf: a board (bottom at BOARD_Z,
-x SHELF_FRONT_X..+0.24, y +-0.22) on a back panel; the overhead beam (BEAM_CENTRE,
-BEAM_HALF); a 4 cm cube; a flat green goal disc (visual only).
+Scene (UR base frame, metres): table top at z=0; a shelf unit: a low board (bottom at
+BOARD_Z, x SHELF_FRONT_X..+0.24, y +-0.22), an upper board and a cabinet above it that
+reach out to UPPER_FRONT_X, on a back panel; the overhead beam (BEAM_CENTRE, BEAM_HALF);
+a 4 cm cube; a flat green goal disc (visual only).
 
 Initial condition (uniform, by seed; each drawn independently; override any entry with
 `reset(options={"initial_condition": {...}})`):
@@ -51,12 +56,27 @@ BOARD_Z = 0.14  # the board's underside: 10 cm of room over the cube's top
 SHELF_FRONT_X = 0.74
 BOARD_HALF = (0.12, 0.22, 0.01)
 BOARD_CENTRE = (SHELF_FRONT_X + BOARD_HALF[0], 0.0, BOARD_Z + BOARD_HALF[2])
-BACK_HALF = (0.01, 0.22, (BOARD_Z + 2 * BOARD_HALF[2]) / 2)
-BACK_CENTRE = (SHELF_FRONT_X + 2 * BOARD_HALF[0] + BACK_HALF[0], 0.0, BACK_HALF[2])
+# Above the low board the unit reaches 14 cm further toward the robot: an upper board
+# (underside UPPER_Z) and a cabinet over it (CABINET_Z to CABINET_TOP), both from
+# UPPER_FRONT_X back. They pass over the wrist of the deeper pushes, which the
+# demonstrations clear by 1 cm and the GMM's trajectory by 1.7 cm (`cbl hap probe`): a
+# skill that explores its orientation or its height there strikes them with the wrist.
+UPPER_FRONT_X = 0.60
+UPPER_Z = 0.33
+CABINET_Z, CABINET_TOP = 0.42, 0.62
+SHELF_BACK_X = SHELF_FRONT_X + 2 * BOARD_HALF[0]  # 0.98
+UPPER_HALF = ((SHELF_BACK_X - UPPER_FRONT_X) / 2, 0.22, 0.01)
+UPPER_CENTRE = ((SHELF_BACK_X + UPPER_FRONT_X) / 2, 0.0, UPPER_Z + UPPER_HALF[2])
+CABINET_HALF = (UPPER_HALF[0], 0.22, (CABINET_TOP - CABINET_Z) / 2)
+CABINET_CENTRE = (UPPER_CENTRE[0], 0.0, (CABINET_TOP + CABINET_Z) / 2)
+BACK_HALF = (0.01, 0.22, CABINET_TOP / 2)
+BACK_CENTRE = (SHELF_BACK_X + BACK_HALF[0], 0.0, BACK_HALF[2])
 CUBE_X_RANGE = (0.56, 0.62)
 CUBE_Y_RANGE = (-0.10, 0.10)
 PUSH_YAW_RANGE = (-np.pi / 6, np.pi / 6)
 PUSH_DISTANCE_RANGE = (0.10, 0.20)
+# The demonstrations' push (demonstration_ic), the middle of the range.
+DEMONSTRATED_DISTANCE = 0.15
 # The beam over the robot: its underside 45 cm above the base, 5 cm deep in x, directly
 # over the shoulder, where the elbow passes (at about 0.51 m) when the upper arm stands
 # upright. The demonstrations' elbow clears it by 1 mm to 6 cm (20 ICs).
@@ -64,9 +84,11 @@ BEAM_CENTRE = (0.0, 0.0, 0.55)
 BEAM_HALF = (0.025, 0.30, 0.10)
 # tool0 at (0.46, 0, 0.30) pointing down, the elbow in front of the beam: the IK solution
 # of that pose nearest the configuration the HAP roadmap locks to its neighbour (the
-# roadmap's posture, docs/hap.md; its mirror image through the shoulder, q1 = 0.24, is a
-# subspace of its own). The agent's rest keyframe stands the upper arm up under the beam.
-START_QPOS = (2.902, -1.1794, 1.4364, 1.3138, 1.5708, 1.3312)
+# roadmap's posture, docs/hap.md). Its mirror image through the shoulder (q1 = 2.90, the
+# upper arm on the other side of the shoulder's offset, the same shape 8 cm over) is the
+# posture of the roadmap before the upper board and cabinet split it into subspaces of
+# their own. The agent's rest keyframe stands the upper arm up under the beam.
+START_QPOS = (0.2396, -1.9622, -1.4364, 1.8278, -1.5708, 1.8104)
 
 
 @register_env("CBL-CubePushShelf-v0", max_episode_steps=150)
@@ -74,6 +96,14 @@ class CubePushShelfEnv(CBLTaskEnv):
     render_eye = (0.45, 1.25, 0.95)
     render_target = (0.40, 0.0, 0.18)
     rest_qpos = START_QPOS
+    # The demonstrations show the nominal push: the cube at the middle of its range, pushed
+    # straight (+x) over DEMONSTRATED_DISTANCE; only the start posture's noise varies.
+    # Demonstrated over the whole range, the mixture held a component per direction at the
+    # same time, whose GMR average barely pushed at all (none of 1000 training episodes
+    # succeeded, docs/results.md); with the cube's start drawn, its regression dipped 1 cm
+    # into the table at the push's end (90% of the GMM's episodes collided).
+    demonstration_ic = {"cube_xy": [float(np.mean(CUBE_X_RANGE)), float(np.mean(CUBE_Y_RANGE))],
+                        "push_yaw": 0.0, "push_distance": DEMONSTRATED_DISTANCE}
 
     # ----------------------------------------------------------------- scene
     def _load_scene(self, options: dict):
@@ -81,6 +111,8 @@ class CubePushShelfEnv(CBLTaskEnv):
         wood = (0.62, 0.48, 0.33, 1)
         self.board = self._build_box("shelf_board", BOARD_HALF, wood, sapien.Pose(p=list(BOARD_CENTRE)))
         self.back = self._build_box("shelf_back", BACK_HALF, wood, sapien.Pose(p=list(BACK_CENTRE)))
+        self.upper = self._build_box("shelf_upper", UPPER_HALF, wood, sapien.Pose(p=list(UPPER_CENTRE)))
+        self.cabinet = self._build_box("shelf_cabinet", CABINET_HALF, wood, sapien.Pose(p=list(CABINET_CENTRE)))
         self.beam = self._build_box("beam", BEAM_HALF, wood, sapien.Pose(p=list(BEAM_CENTRE)))
         self.cube = self._build_box("cube", [CUBE_HALF] * 3, (0.1, 0.25, 0.8, 1),
                                     sapien.Pose(p=[0.59, 0.0, CUBE_HALF]), body_type="dynamic")
@@ -90,7 +122,7 @@ class CubePushShelfEnv(CBLTaskEnv):
                                     pose=sapien.Pose(q=[0.7071068, 0, 0.7071068, 0]))
         builder.initial_pose = sapien.Pose(p=[0.68, 0, 5e-4])
         self.goal_region = builder.build_kinematic(name="goal_region")
-        self._register_obstacles([self.board, self.back, self.beam, self.table])
+        self._register_obstacles([self.board, self.upper, self.cabinet, self.back, self.beam, self.table])
 
     # ----------------------------------------------------------------- episodes
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):

@@ -66,6 +66,28 @@ def test_constraint_flags_a_pose_into_the_table_that_membership_passes():
     assert c(over[None]) is True
 
 
+def test_the_branch_check_refuses_a_pose_tracked_in_another_ik_branch():
+    pose = _down(0.45, 0.05, 0.25)
+    res = kin.ik(pose)
+    mine, flipped = res.q[0], res.q[1]  # the same pose, the wrist in its other branch
+    assert res.valid[0] and res.valid[1] and np.abs(kin.wrap_angle(mine - flipped)).max() > 1.0
+    c = PoseConstraint(pose[None], 0.04, "test", tool_margin=None, configurations=mine[None], branch_tolerance=1.0)
+    near = pose + np.array([0.01, 0, 0, 0, 0, 0])
+    q_near = kin.nearest_ik(near, mine)[0]  # a centimetre on, tracked from the roadmap's configuration
+    assert c.follows_branch
+    assert c.passes(near[None], q=q_near[None])[0]
+    assert not c.passes(pose[None], q=flipped[None])[0]
+    assert not c.passes(pose[None], q=(mine + 2 * np.pi * np.eye(6)[0] + 1.2 * np.eye(6)[3])[None])[0]
+    assert c.passes(pose[None], q=(mine + 2 * np.pi * np.eye(6)[0])[None])[0]  # 2 pi apart is the same joint angle
+    assert c.passes(pose[None])[0]  # without joint targets, membership alone
+    plain = PoseConstraint(pose[None], 0.04, "test", tool_margin=None)
+    assert not plain.follows_branch and plain.passes(pose[None], q=flipped[None])[0]
+    with pytest.raises(CBLError, match="joint targets"):
+        c.passes(np.stack([pose, pose]), q=mine[None])
+    with pytest.raises(CBLError, match="configuration per allowed pose"):
+        PoseConstraint(pose[None], 0.04, "test", configurations=np.stack([mine, mine]), branch_tolerance=1.0)
+
+
 def test_the_tool_is_checked_where_the_arm_will_be():
     # The arm lags the command and cuts its corners: the tool is checked at the reached
     # pose, membership at the commanded one.
@@ -127,6 +149,10 @@ def test_tracked_counts_only_admitted_batches():
 
 
 # ----------------------------------------------------------------------------- CLI
+def full_records(path):
+    return json.loads(path.read_text())["records"]
+
+
 @pytest.mark.slow
 def test_hap_audit_cli_on_a_coarse_roadmap(rm_file, tmp_path):
     out = tmp_path / "audit.json"
@@ -135,15 +161,23 @@ def test_hap_audit_cli_on_a_coarse_roadmap(rm_file, tmp_path):
     assert rc == 0, err
     res = json.loads(stdout)
     assert (res["task"], res["episodes"], res["seed"]) == (TASK, 2, 3)
-    assert set(res["constraints"]) == {"baseline", "hap", "baseline-paper", "hap-paper"}
+    assert set(res["constraints"]) == {"baseline", "hap", "baseline-paper", "hap-paper", "hap-paper-branch"}
     for name, c in res["constraints"].items():
         for k in ("recall", "false_alarm"):
             assert c[k] is None or 0.0 <= c[k] <= 1.0
         assert 0.0 <= c["demo_flagged"] <= 1.0 and 0.0 <= c["base_flagged"] <= 1.0
         assert c["allowed_poses"] > 0
-        assert c["mode"] == ("paper" if name.endswith("-paper") else "clearance")
+        assert c["mode"] == ("paper" if "-paper" in name else "clearance")
         assert 0 <= c["arm_collisions"]["batches"] <= c["arm_collisions"]["admitted_batches"] <= res["batches"]
         assert 0.0 <= c["disagree_with_baseline"] <= 1.0
+        # per exploration, the same figures over its own batches, which add up to the pooled ones
+        per = c["by_exploration"]
+        assert sum(per[x]["arm_collisions"]["batches"] for x in per) == c["arm_collisions"]["batches"]
+        assert sum(per[x]["arm_collisions"]["admitted_batches"] for x in per) == c["arm_collisions"]["admitted_batches"]
+    # the branch check only refuses more than the paper's HAP
+    assert res["constraints"]["hap-paper-branch"]["allowed_poses"] == res["constraints"]["hap-paper"]["allowed_poses"]
+    for rec in full_records(out):
+        assert rec["flagged_whole"]["hap-paper-branch"] or not rec["flagged_whole"]["hap-paper"]
     for mode in ("", "-paper"):
         assert res["constraints"]["baseline" + mode]["disagree_with_baseline"] == 0.0
         assert res["constraints"]["hap" + mode]["allowed_poses"] <= res["constraints"]["baseline" + mode]["allowed_poses"]

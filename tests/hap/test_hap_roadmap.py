@@ -148,6 +148,36 @@ def test_baseline_constraint_allows_every_pose(rm):
     assert c.passes(rm.poses).all() and c(rm.poses) is True
 
 
+def test_the_branch_constraint_holds_the_arm_to_the_roadmaps_configurations(rm):
+    from cbl_core import ur5_kinematics as kin
+
+    c = rm.constraint("hap", mode="paper", branch=True)
+    mask = rm.roadmap_mask
+    assert c.follows_branch and c.name.endswith(":branch") and c.mode == "paper"
+    assert c.branch_tolerance == rm.meta["params"]["epsilon"]
+    poses, q = rm.poses[mask], rm.q[mask]
+    assert c.passes(poses, q=q).all()  # the roadmap's own configurations
+    # the same poses with each one's IK solution farthest from the roadmap's: another branch
+    sols = rm.ik_q[mask]
+    far = np.abs(kin.wrap_angle(sols - q[:, None])).max(-1)
+    far[~rm.ik_valid[mask]] = -1
+    other = sols[np.arange(len(q)), far.argmax(1)]
+    assert far.max(1).min() > c.branch_tolerance
+    assert not c.passes(poses, q=other).any()
+    assert c.passes(poses).all()  # no joint targets: membership alone
+    assert not rm.constraint("hap").follows_branch
+    with pytest.raises(CBLError, match="branch"):
+        rm.constraint("baseline", branch=True)
+
+
+def test_the_shelf_alone_holds_hap_to_its_branch():
+    from actors.skill_episode import TASK_DEFAULTS, default_config
+
+    held = [t for t in TASK_DEFAULTS if default_config(t).hap_branch]
+    assert held == ["CBL-CubePushShelf-v0"]
+    assert default_config("CBL-CubePushShelf-v0", settings="paper").hap_branch
+
+
 def test_hap_constraint_allows_exactly_the_roadmap(rm):
     c = rm.constraint("hap")
     np.testing.assert_array_equal(c.allowed, rm.poses[rm.roadmap_mask])
