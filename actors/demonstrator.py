@@ -131,9 +131,7 @@ def plan_shelf_push(env) -> list[Waypoint]:
     return [
         Waypoint(s3 - standoff * u + 0.14 * z, rot, 30),
         Waypoint(s3 - standoff * u + z_push * z, rot, 16),
-        Waypoint(g3 - contact * u + z_push * z, rot, 40),
-        Waypoint(s3 - standoff * u + (z_push + 0.01) * z, rot, 12),
-        Waypoint(s3 - standoff * u + 0.14 * z, rot, 8),
+        Waypoint(g3 - contact * u + z_push * z, rot, 60),
     ]
 
 

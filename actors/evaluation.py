@@ -69,16 +69,18 @@ def evaluate(task: str, method: str, checkpoint=None, episodes: int = 20, seed: 
     return _evaluate_on(env, act, task, method, episodes, seed, progress, ic_seed)
 
 
-def evaluate_reference(task: str, episodes: int = 20, seed: int = 0, progress: bool = False) -> dict:
+def evaluate_reference(task: str, episodes: int = 20, seed: int = 0, progress: bool = False,
+                       settings: str = "project") -> dict:
     """The hand-written refinement (`reference_refinement`, not learned) on the same ICs
-    as `evaluate`, unconstrained, as the labelled reference row of Table I."""
+    as `evaluate`, unconstrained, as the labelled reference row of Table I; its delta theta
+    steps and bounds are those of `settings`, as the learned methods of that row have."""
     from .reference_refinement import HandWrittenRefinement
 
     check_task(task), check_seed(seed)
     if episodes < 1:
         raise CBLError(f"--episodes must be at least 1, got {episodes}")
     env = make_method_env(task, "sac-gmm", base_skill_model(task, progress=progress),
-                          evaluation_config(default_config(task)))
+                          evaluation_config(default_config(task, settings=settings)))
     reference = HandWrittenRefinement(env)
     return _evaluate_on(env, reference.act, task, "hand-written", episodes, seed, progress)
 

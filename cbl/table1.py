@@ -186,7 +186,7 @@ def _task_row(task: str, settings: dict, out_dir: Path, eval_seed: int, actors: 
     ref_file = out_dir / "runs" / task / "hand-written.json"
     ref = _finished(ref_file)
     if ref is None:
-        ref = evaluate_reference(task, settings["eval_episodes"], eval_seed)
+        ref = evaluate_reference(task, settings["eval_episodes"], eval_seed, settings=settings["name"])
         atomic_write_text(ref_file, json.dumps(ref, indent=1))
     return {"methods": rows, "hand_written": ref["success_rate"]}
 

@@ -77,6 +77,11 @@ class ThetaRefinement:
         return self._mean_step
 
     @property
+    def mean_bound(self) -> np.ndarray:
+        """How far each pose mean may stray from the base model's, shaped as `mean_step`."""
+        return self._mean_bound
+
+    @property
     def action_dim(self) -> int:
         return self.model.theta_dim()
 

@@ -110,18 +110,30 @@ class SkillModel:
     def phase_to_t(self, phase: np.ndarray) -> np.ndarray:
         return np.asarray(phase, float) * self.time_scale
 
+    def _responsibilities(self, phase: np.ndarray, priors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(h, dt), both (T, K): each component's weight at each phase, and the phase's
+        time minus the component's time mean."""
+        t = self.phase_to_t(np.atleast_1d(phase))
+        dt = t[:, None] - self.means[None, :, 0]
+        with np.errstate(divide="ignore"):
+            logw = np.log(np.maximum(priors, 0.0))[None] + self._log_norm[None] - 0.5 * dt * dt * self._inv_tt[None]
+        h = np.exp(logw - logw.max(1, keepdims=True))
+        return h / h.sum(1, keepdims=True), dt
+
     def regress(self, phase: np.ndarray, theta: np.ndarray | None = None) -> np.ndarray:
         """GMR conditional means in the model's coordinates (T, 6) at phases (T,)."""
         priors, mu_p = (self.priors, self.means[:, 1:]) if theta is None else self.split_theta(theta)
-        t = self.phase_to_t(np.atleast_1d(phase))
-        dt = t[:, None] - self.means[None, :, 0]  # (T, K)
-        with np.errstate(divide="ignore"):
-            logw = np.log(np.maximum(priors, 0.0))[None] + self._log_norm[None] - 0.5 * dt * dt * self._inv_tt[None]
-        logw -= logw.max(1, keepdims=True)
-        h = np.exp(logw)
-        h /= h.sum(1, keepdims=True)
+        h, dt = self._responsibilities(phase, priors)
         # sum_k h_k (mu_k + reg_k dt_k) as two (T x K) @ (K x 6) products.
         return h @ mu_p + (h * dt) @ self._reg
+
+    def fit_means(self, phase: np.ndarray, y: np.ndarray, priors: np.ndarray | None = None) -> np.ndarray:
+        """(K, 6): the pose means under which GMR (these priors, the model's covariances)
+        comes nearest y (T, 6, model coordinates) at the phases (T,), by least squares: GMR
+        is linear in the means once the priors are fixed."""
+        h, dt = self._responsibilities(phase, self.priors if priors is None else np.asarray(priors, float))
+        mu, *_ = np.linalg.lstsq(h, np.asarray(y, float) - (h * dt) @ self._reg, rcond=None)
+        return mu
 
     def to_poses(self, y: np.ndarray) -> np.ndarray:
         """Model coordinates (T, 6) -> tool0 poses (T, 6) in the UR base frame."""

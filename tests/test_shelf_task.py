@@ -96,3 +96,17 @@ def test_the_demonstrations_show_the_nominal_push_whatever_their_seed(env):
         goals.append(goal)
     np.testing.assert_allclose(goals[0], goals[1], atol=1e-6)
     np.testing.assert_allclose(goals[0] - start, [shelf.DEMONSTRATED_DISTANCE, 0.0], atol=1e-6)
+
+
+def test_the_push_frame_reference_turns_and_stretches_the_skill_where_the_gmm_cannot():
+    """The shelf's K (9) lets delta theta on the means carry the nominal push into each IC's
+    frame: the hand-written reference, under the paper's bounds, succeeds where the GMM's
+    one push does not (docs/results.md measures both on 20 ICs)."""
+    from actors.evaluation import evaluate, evaluate_reference
+    from actors.skills import skill_k
+
+    assert skill_k(SHELF) == 9 and skill_k("CBL-CubePushSimple-v0") == 5
+    ref = evaluate_reference(SHELF, 4, 99, settings="paper")
+    gmm = evaluate(SHELF, "gmm", episodes=4, seed=99)
+    assert ref["success_rate"] >= 0.75 and ref["collision_rate"] == 0.0, ref
+    assert gmm["success_rate"] <= 0.25, gmm

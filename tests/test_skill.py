@@ -140,6 +140,15 @@ def test_pose_spread_is_the_conditional_std_given_time(model):
         np.testing.assert_allclose(model.pose_spread()[k], np.sqrt(np.diag(cond)))
 
 
+def test_fit_means_recovers_the_means_and_follows_a_moved_trajectory(model):
+    phase = np.linspace(0.0, 1.0, 90)
+    y = model.regress(phase)
+    np.testing.assert_allclose(model.fit_means(phase, y), model.means[:, 1:], atol=1e-9)
+    moved = y + np.array([0.04, -0.03, 0.0, 0.0, 0.0, 0.1])
+    mu = model.fit_means(phase, moved)
+    np.testing.assert_allclose(model.regress(phase, model.join_theta(model.priors, mu)), moved, atol=1e-9)
+
+
 # ----------------------------------------------------------------------------- episode
 @pytest.fixture(scope="module")
 def skill_env(model):

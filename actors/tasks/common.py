@@ -92,6 +92,10 @@ class CBLTaskEnv(BaseEnv):
     # IC drawn. A task whose ICs vary what the skill must do (the shelf push's direction
     # and length) demonstrates its nominal case, and the refinement adapts it.
     demonstration_ic: dict = {}
+    # K, the skill model's mixture components (actors.skills): enough that GMR keeps the
+    # demonstrated trajectory within about 5 mm (mean), and that delta theta on the means
+    # can reshape it for every IC of the task's ranges.
+    skill_components = 5
     # Render camera looking at the workspace from the front-left, above the table.
     render_eye = (0.75, 1.15, 0.85)
     render_target = (0.3, -0.05, 0.12)

@@ -80,7 +80,7 @@ DEMONSTRATED_DISTANCE = 0.15
 # The beam over the robot: its underside 45 cm above the base, 5 cm deep in x, directly
 # over the shoulder, where the elbow passes (at about 0.51 m) when the upper arm stands
 # upright. The demonstrations' elbow clears it by 1 mm to 6 cm (20 ICs).
-BEAM_CENTRE = (0.0, 0.0, 0.55)
+BEAM_CENTRE = (-0.03, 0.0, 0.55)
 BEAM_HALF = (0.025, 0.30, 0.10)
 # tool0 at (0.46, 0, 0.30) pointing down, the elbow in front of the beam: the IK solution
 # of that pose nearest the configuration the HAP roadmap locks to its neighbour (the
@@ -104,6 +104,11 @@ class CubePushShelfEnv(CBLTaskEnv):
     # into the table at the push's end (90% of the GMM's episodes collided).
     demonstration_ic = {"cube_xy": [float(np.mean(CUBE_X_RANGE)), float(np.mean(CUBE_Y_RANGE))],
                         "push_yaw": 0.0, "push_distance": DEMONSTRATED_DISTANCE}
+    # The refinement must turn the demonstrated push by up to 30 degrees and lengthen or
+    # shorten it by 5 cm: with K=5 the best means for an IC (a least-squares fit of GMR to
+    # the demonstrator's own plan for it, within the paper's bounds) succeed on 7 of 20
+    # held-out ICs, with K=7 on 11, with K=9 on 20 (docs/results.md).
+    skill_components = 9
 
     # ----------------------------------------------------------------- scene
     def _load_scene(self, options: dict):
