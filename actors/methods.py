@@ -11,7 +11,8 @@
 The first two constrained methods check what the episode config's `constraint_mode` says:
 the paper's membership (the paper's settings) or membership with the tool check (this
 project's). Both HAP methods hold the arm to the roadmap's IK branch where the episode
-config's `hap_branch` says so (the shelf). All take their pose sets from the task's HAP
+config's `hap_branch` says so (the shelf); with its `execution` "roadmap" they also execute
+each pose in the roadmap's IK branch, not nearest-IK. All take their pose sets from the task's HAP
 roadmap, which is built on first use and then cached (`hap.build.load_or_build`).
 """
 from __future__ import annotations
@@ -60,7 +61,24 @@ def constraint_for(task: str, method: str, config: EpisodeConfig | None = None, 
 
 def make_method_env(task: str, method: str, model: SkillModel, config: EpisodeConfig,
                     constraint=None, render_mode=None):
+    """The method's env; with `config.execution == "roadmap"`, HAP's methods also execute
+    in the roadmap's IK branch (whether or not a constraint is checked, as in evaluation
+    under the paper's settings)."""
     check_method(method)
     if method == "sac":
         return EEDeltaEnv(task, config)
-    return SkillRefinementEnv(task, model, constraint, config, render_mode=render_mode)
+    env = SkillRefinementEnv(task, model, constraint, config, render_mode=render_mode)
+    if config.execution == "roadmap" and CONSTRAINT_KIND.get(method) == "hap":
+        env.branch_reference = branch_reference(task)
+    return env
+
+
+def branch_reference(task: str):
+    """HAP's roadmap as a constraint with its configurations: what execution "roadmap"
+    follows (hap/roadmap.py)."""
+    from hap.build import load_or_build
+
+    from .hap_spaces import task_space
+
+    roadmap, _ = load_or_build(task_space(task))
+    return roadmap.constraint("hap", mode="paper", branch=True)

@@ -62,11 +62,14 @@ class PDTool0PoseIKControllerConfig(PDJointPosControllerConfig):
     controller_cls = PDTool0PoseIKController
 
 
-def track_poses(poses: np.ndarray, q_start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def track_poses(poses: np.ndarray, q_start: np.ndarray,
+                references: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Joint targets (T, 6) for a tool0 pose sequence (T, 6), each the IK solution nearest
     the previous target (the first nearest `q_start`); where a pose is unreachable the
     previous target is held and `ok` is False. The same choice `PDTool0PoseIKController`
-    makes step by step, with one vectorised IK call for the whole sequence."""
+    makes step by step, with one vectorised IK call for the whole sequence. `references`
+    (T, 6): each pose's solution is the one nearest its reference instead (a roadmap's
+    configurations: its IK branch), unwrapped next to the previous target."""
     res = kin.ik_within_limits(poses)
     out = np.empty((len(poses), 6))
     ok = np.zeros(len(poses), bool)
@@ -75,7 +78,8 @@ def track_poses(poses: np.ndarray, q_start: np.ndarray) -> tuple[np.ndarray, np.
         valid = res.valid[i]
         if valid.any():
             d = kin.joint_delta(res.q[i][valid], q)
-            best = np.argmin(np.abs(d).max(1))
+            near = d if references is None else kin.joint_delta(res.q[i][valid], references[i])
+            best = np.argmin(np.abs(near).max(1))
             q_new = q + d[best]
             if np.all((q_new >= kin.JOINT_LOWER) & (q_new <= kin.JOINT_UPPER)):
                 q, ok[i] = q_new, True

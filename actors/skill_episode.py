@@ -42,7 +42,7 @@ import gymnasium as gym
 import numpy as np
 
 from cbl_core import ur5_kinematics as kin
-from cbl_core.names import CONSTRAINT_MODES, SETTINGS
+from cbl_core.names import CONSTRAINT_MODES, EXECUTIONS, SETTINGS
 from cbl_core.refinement import SCENE_OBS_DIM, DeltaThetaConfig, ThetaRefinement
 from cbl_core.skill_model import SkillModel
 
@@ -99,6 +99,12 @@ class EpisodeConfig:
     # shelf does (TASK_DEFAULTS); the other tasks start in the agent's rest keyframe, the
     # other shoulder family, where it would refuse every demonstrated pose (docs/hap.md).
     hap_branch: bool = False
+    # How the predicted poses become joint targets (cbl_core.names.EXECUTIONS): "nearest-ik",
+    # each the IK solution nearest the arm's configuration, for every method; "roadmap",
+    # HAP's methods take the solution nearest the roadmap's configuration at the roadmap
+    # pose nearest each pose, the roadmap's IK branch, as the paper executes inside its
+    # subspace (actors.methods attaches the roadmap, `SkillRefinementEnv.branch_reference`).
+    execution: str = "nearest-ik"
     delta: DeltaThetaConfig = None
 
     def __post_init__(self):
@@ -114,6 +120,8 @@ class EpisodeConfig:
             raise ValueError(f"junction_steps must be in [0, batch_steps], got {self.junction_steps}")
         if self.constraint_mode not in CONSTRAINT_MODES:
             raise ValueError(f"constraint_mode must be one of {CONSTRAINT_MODES}, got {self.constraint_mode!r}")
+        if self.execution not in EXECUTIONS:
+            raise ValueError(f"execution must be one of {EXECUTIONS}, got {self.execution!r}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -215,6 +223,9 @@ class SkillRefinementEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.refinement.action_dim,), np.float32)
         self.render_mode = render_mode
+        # With execution "roadmap": the HAP roadmap's constraint with its configurations
+        # (hap.roadmap.PoseConstraint), whose branch the joint targets follow.
+        self.branch_reference = None
 
     # ------------------------------------------------------------------ helpers
     def _obs(self, info) -> np.ndarray:
@@ -233,12 +244,21 @@ class SkillRefinementEnv(gym.Env):
     def _qpos(self) -> np.ndarray:
         return self.env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy().astype(np.float64)
 
+    def branch_references(self, poses: np.ndarray) -> np.ndarray | None:
+        """(N, 6) the roadmap's configuration at the roadmap pose nearest each pose, which
+        execution "roadmap" tracks; None for nearest-IK tracking."""
+        ref = self.branch_reference
+        if self.config.execution != "roadmap" or ref is None:
+            return None
+        _, idx = ref.distance(poses)
+        return ref.configurations[np.maximum(idx, 0)]
+
     def track(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(joint targets, reachable, reached tool0 poses) of a batch's poses from the arm's
         state now: the targets the controller will be given and where the arm will be at
         the end of each control step (free motion, `pose_controller.predict_tracking`)."""
         q = self._qpos()
-        targets, reachable = track_poses(poses, q)
+        targets, reachable = track_poses(poses, q, self.branch_references(poses))
         return targets, reachable, kin.fk(predict_tracking(targets, q))
 
     def batch_poses(self, batch: int, theta: np.ndarray | None = None) -> np.ndarray:
@@ -294,7 +314,7 @@ class SkillRefinementEnv(gym.Env):
         # there as a violation. What it says of poses after a success or a collision
         # does not matter: they never run.
         if self.constraint is None:  # the reached poses only matter to a constraint
-            targets, reachable = track_poses(poses, self._qpos())
+            targets, reachable = track_poses(poses, self._qpos(), self.branch_references(poses))
             ok = None
         else:
             targets, reachable, reached = self.track(poses)

@@ -179,8 +179,11 @@ def _execution_line(tasks: list) -> str:
     from actors.skill_episode import default_config
 
     held = [ROW_NAMES.get(t, t) for t in tasks if default_config(t).hap_branch]
+    on_roadmap = [ROW_NAMES.get(t, t) for t in tasks if default_config(t).execution == "roadmap"]
     line = ("Execution: every method tracks each predicted pose with the IK solution nearest the arm's "
-            "configuration (nearest-IK tracking).")
+            "configuration (nearest-IK tracking, `EpisodeConfig.execution` \"nearest-ik\")")
+    line += (f", except HAP's methods on {', '.join(on_roadmap)}, which take the roadmap's IK branch "
+             "(\"roadmap\")." if on_roadmap else ".")
     if held:
         line += (f" On {', '.join(held)} both HAP methods also refuse a pose tracked outside the roadmap's IK "
                  "branch (`EpisodeConfig.hap_branch`, docs/hap.md).")

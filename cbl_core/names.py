@@ -20,6 +20,10 @@ SETTINGS = ("project", "paper")
 # The constraint's modes (hap/roadmap.py): the paper's membership of the nearest grid pose,
 # or this project's membership within the threshold with the tool-clearance check.
 CONSTRAINT_MODES = ("paper", "clearance")
+# How a skill's predicted poses become joint targets (actors.skill_episode.EpisodeConfig's
+# `execution`): the IK solution nearest the arm's configuration, or, for HAP's methods,
+# the one nearest the roadmap's configuration at the nearest roadmap pose (its IK branch).
+EXECUTIONS = ("nearest-ik", "roadmap")
 # Table I's columns under each: the project's table keeps the five it was measured with
 # (there sac-gmm-hap already checks the tool).
 TABLE1_METHODS = {"project": ("gmm", "sac", "sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap"),

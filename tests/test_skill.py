@@ -212,7 +212,7 @@ def test_the_skill_stays_on_its_ik_branch_and_a_rollout_counts_switches(skill_en
 
     real = skill_episode.track_poses
 
-    def other_wrist(poses, q):
+    def other_wrist(poses, q, references=None):
         targets, ok = real(poses, q)
         res = kin.ik(kin.fk(targets), q_ref=targets)
         here = kin.branch_of(targets)
@@ -226,6 +226,37 @@ def test_the_skill_stays_on_its_ik_branch_and_a_rollout_counts_switches(skill_en
     finally:
         skill_episode.track_poses = real
     assert info["steps"] >= 2 and info["branch_switches"] >= info["steps"] - 1
+
+
+def test_roadmap_execution_tracks_the_roadmap_branch_and_nearest_ik_the_arm(skill_env):
+    """Execution "roadmap" takes each pose's IK solution nearest the roadmap's configuration
+    there; nearest-IK tracking the one nearest the arm's."""
+    from dataclasses import replace
+
+    from actors.pose_controller import track_poses
+    from hap.roadmap import PoseConstraint
+
+    skill_env.reset(seed=2)
+    poses = skill_env.batch_poses(0)
+    q0 = skill_env._qpos()
+    near, ok = track_poses(poses, q0)
+    res = kin.ik(poses, q_ref=near)
+    flipped = res.q[np.arange(len(poses)), kin.branch_of(near) ^ 1]  # the other wrist
+    assert ok.all() and res.valid[np.arange(len(poses)), kin.branch_of(near) ^ 1].all()
+    on_roadmap, _ = track_poses(poses, q0, references=flipped)
+    assert (kin.branch_of(on_roadmap) == kin.branch_of(flipped)).all()
+    assert (kin.branch_of(near) != kin.branch_of(flipped)).all()
+    # the env follows the attached roadmap only with execution "roadmap"
+    skill_env.branch_reference = PoseConstraint(poses, 0.04, "probe", configurations=flipped, branch_tolerance=1.0)
+    try:
+        assert skill_env.branch_references(poses) is None
+        config = skill_env.config
+        skill_env.config = replace(config, execution="roadmap")
+        np.testing.assert_allclose(skill_env.branch_references(poses), flipped)
+        targets, _, _ = skill_env.track(poses)
+        assert (kin.branch_of(targets) == kin.branch_of(flipped)).all()
+    finally:
+        skill_env.branch_reference, skill_env.config = None, config
 
 
 def test_episode_ends_on_collision(skill_env):
@@ -305,6 +336,8 @@ def test_bad_episode_config():
         EpisodeConfig(reward="whatever")
     with pytest.raises(ValueError):
         EpisodeConfig(batch_steps=0)
+    with pytest.raises(ValueError, match="execution"):
+        EpisodeConfig(execution="teleport")
 
 
 # ----------------------------------------------------------------------------- SAC
