@@ -23,7 +23,7 @@ from pathlib import Path
 from actors.ee_delta_env import ACT_DIM as EE_ACT_DIM, obs_dim as ee_obs_dim
 from actors.envs import check_seed, check_task
 from actors.methods import LEARNING, check_method, constraint_for
-from actors.skill_episode import EpisodeConfig, default_config, observation_dim
+from actors.skill_episode import EpisodeConfig, default_config, observation_dim, scene_dim
 from actors.skills import base_skill_model
 from cbl_core.atomic import atomic_write_text
 from cbl_core.delivery import SPOOL_MESSAGES
@@ -101,6 +101,10 @@ def make_run_config(task: str, method: str, seed: int, progress: bool = True, ch
         skill_model = base_skill_model(task, progress=progress).to_dict()
         episode_config = (episode_config_override or default_config(task, training=True, settings=settings)).to_dict()
         sac_cfg = sac_config_override or sac_config(method, settings)
+        if method != "sac" and sac_config_override is None and sac_cfg.standardize_dims is not None:
+            # The whole scene part of s is standardised: x_goal too, where the task puts it
+            # there (the shelf push), not only x_o and x_g (learner.configs names those six).
+            sac_cfg = replace(sac_cfg, standardize_dims=scene_dim(EpisodeConfig(**episode_config)))
     if replay_capacity is not None:
         if replay_capacity < 1:
             raise CBLError(f"--replay-capacity must be at least 1, got {replay_capacity}")

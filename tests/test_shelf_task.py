@@ -110,3 +110,12 @@ def test_the_push_frame_reference_turns_and_stretches_the_skill_where_the_gmm_ca
     gmm = evaluate(SHELF, "gmm", episodes=4, seed=99)
     assert ref["success_rate"] >= 0.75 and ref["collision_rate"] == 0.0, ref
     assert gmm["success_rate"] <= 0.25, gmm
+
+
+def test_the_refinement_policy_standardises_x_goal_with_x_o_and_x_g():
+    from cbl.launcher import make_run_config
+
+    _, sac = make_run_config(SHELF, "sac-gmm", 0, progress=False, settings="paper")
+    assert sac.standardize_dims == 9  # x_o, x_g, x_goal; the progress features keep their scale
+    _, sac = make_run_config("CBL-CubePushSimple-v0", "sac-gmm", 0, progress=False)
+    assert sac.standardize_dims == 6
