@@ -77,9 +77,11 @@ PUSH_YAW_RANGE = (-np.pi / 6, np.pi / 6)
 PUSH_DISTANCE_RANGE = (0.10, 0.20)
 # The demonstrations' push (demonstration_ic), the middle of the range.
 DEMONSTRATED_DISTANCE = 0.15
-# The beam over the robot: its underside 45 cm above the base, 5 cm deep in x, directly
-# over the shoulder, where the elbow passes (at about 0.51 m) when the upper arm stands
-# upright. The demonstrations' elbow clears it by 1 mm to 6 cm (20 ICs).
+# The beam over the robot: its underside 45 cm above the base, 5 cm deep in x, over the
+# shoulder (3 cm behind it), where the elbow passes (at about 0.51 m) when the upper arm
+# stands upright. Directly over the shoulder it excluded the grid pose nearest the skill's
+# descent (every IK branch of it struck the beam), and the paper's constraint refused 9%
+# of the GMM's own trajectory; 3 cm back it admits all of it (docs/results.md).
 BEAM_CENTRE = (-0.03, 0.0, 0.55)
 BEAM_HALF = (0.025, 0.30, 0.10)
 # tool0 at (0.46, 0, 0.30) pointing down, the elbow in front of the beam: the IK solution
