@@ -145,13 +145,15 @@ TRAIN_NOISE = 0.005  # m: observation noise while training (paper section IV-A)
 # The paper's settings (`--settings paper`, cbl_core.names.SETTINGS): exploration wide
 # enough for unconstrained SAC-GMM to leave the demonstrated trajectory space, as the paper
 # explains its collapse. Every mean may move 15 cm and 0.8 rad from the base model, a third
-# of that per decision (nu = 3 decisions reach the bound), with no cost on the action; a
+# of that per decision (nu = 3 decisions reach the bound) in x, y and rotation and 1 cm in
+# height (at 5 cm the shelf's SAC-GMM never rose above the GMM's 10%; at 1 cm it reached
+# 24% best and 34% final on 50 held-out ICs, docs/results.md), with no cost on the action; a
 # violation or a collision ends the episode and costs only the reward it loses (the paper
 # names no penalty for either; with a collision at -2 and a violation at 0, the baseline
 # constraint's policy learned to end 95% of its episodes on a violation, docs/results.md);
 # the constraint is the paper's and acts in training only. "project" is every default above.
 PAPER_DELTA = DeltaThetaConfig(mean_scale="fixed", position_step=0.05, rotation_step=0.27,
-                               position_bound=0.15, rotation_bound=0.8)
+                               position_bound=0.15, rotation_bound=0.8, position_step_z=0.01)
 PAPER_EPISODE = {"action_penalty": 0.0, "violation_penalty": 0.0, "collision_penalty": 0.0,
                  "constraint_mode": "paper", "constrain_evaluation": False}
 

@@ -10,7 +10,8 @@ the pose means by a times a step per component and axis:
   a push moves by centimetres, where the demonstrations varied with the IC, and its z mean
   by millimetres, where they did not (a pusher 1 cm lower hits the table). This is
   SAC-GMM's "mean changes scaled to the data" taken per axis.
-- `mean_scale="fixed"`: position_step and rotation_step for every component and axis.
+- `mean_scale="fixed"`: position_step and rotation_step for every component and axis
+  (position_step_z, where given, for z).
 The changes accumulate over an episode's decisions, but no mean strays more than its bound
 from the base model. theta resets to the base model at every episode start. Covariances
 never change. docs/results.md measures the two scales against each other.
@@ -33,6 +34,10 @@ SCENE_OBS_DIM = 6
 class DeltaThetaConfig:
     prior_step: float = 0.1
     position_step: float = 0.03  # m per decision
+    # m per decision on the z means with the "fixed" scale; None: position_step. A push
+    # runs its paddle about 1 cm over the table: a step of several centimetres in height
+    # puts every explored push into the table or over the cube (docs/results.md).
+    position_step_z: float | None = None
     rotation_step: float = 0.05  # rad per decision
     position_bound: float = 0.06  # m from the base means, per component and axis
     rotation_bound: float = 0.2  # rad
@@ -61,7 +66,8 @@ class ThetaRefinement:
         self._base_priors, self._base_mu = model.split_theta(self.base)
         c = self.config
         if c.mean_scale == "fixed":
-            self._mean_step = np.array([c.position_step] * 3 + [c.rotation_step] * 3)
+            z_step = c.position_step if c.position_step_z is None else c.position_step_z
+            self._mean_step = np.array([c.position_step] * 2 + [z_step] + [c.rotation_step] * 3)
             self._mean_bound = np.array([c.position_bound] * 3 + [c.rotation_bound] * 3)
         elif c.mean_scale == "spread":
             floor = np.array([c.spread_floor_position] * 3 + [c.spread_floor_rotation] * 3)

@@ -94,13 +94,14 @@ def test_theta_flatten_round_trip(model):
 
 
 # ----------------------------------------------------------------------------- delta theta
-@pytest.mark.parametrize("scale", ["fixed", "spread"])
+@pytest.mark.parametrize("scale", ["fixed", "fixed-z", "spread"])
 def test_delta_theta_scaling_bounds_and_reset(model, scale):
-    cfg = DeltaThetaConfig(mean_scale=scale)
+    cfg = DeltaThetaConfig(mean_scale=scale.removesuffix("-z"), position_step_z=0.004 if scale == "fixed-z" else None)
     ref = ThetaRefinement(model, cfg)
     base_pr, base_mu = model.split_theta(ref.base)
-    if scale == "fixed":
-        step = np.array([cfg.position_step] * 3 + [cfg.rotation_step] * 3) * np.ones_like(base_mu)
+    if scale.startswith("fixed"):
+        z_step = cfg.position_step if cfg.position_step_z is None else cfg.position_step_z
+        step = np.array([cfg.position_step] * 2 + [z_step] + [cfg.rotation_step] * 3) * np.ones_like(base_mu)
         bound = np.array([cfg.position_bound] * 3 + [cfg.rotation_bound] * 3) * np.ones_like(base_mu)
     else:  # the demonstrations' spread per component and axis, floored
         floor = np.array([cfg.spread_floor_position] * 3 + [cfg.spread_floor_rotation] * 3)
