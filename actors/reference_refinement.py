@@ -25,6 +25,7 @@ import numpy as np
 from cbl_core import ur5_kinematics as kin
 from cbl_core.ur5_model import TCP_OFFSET
 
+from .demonstrator import rot_z
 from .envs import train_ic_seed
 
 REFERENCE_ICS = 50  # training ICs whose mean x_g is the "no offset" point
@@ -33,11 +34,6 @@ REFERENCE_ICS = 50  # training ICs whose mean x_g is the "no offset" point
 # approach has moved into the frame by this phase (the descent's start).
 CONTACT_BEHIND = 0.03
 EASE_PHASE = 0.25
-
-
-def _rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 class HandWrittenRefinement:
@@ -90,11 +86,11 @@ class HandWrittenRefinement:
         along = d @ u0
         perp = d - along[:, None] * u0
         along = np.where(along > -CONTACT_BEHIND, -CONTACT_BEHIND + (along + CONTACT_BEHIND) * stretch, along)
-        Rz = _rot_z(turn)
+        Rz = rot_z(turn)
         carried_xy = target0[:2] + shift + (along[:, None] * u0 + perp) @ Rz[:2, :2].T
         w = np.clip(phase / EASE_PHASE, 0.0, 1.0)[:, None]
         xy = poses[:, :2] + w * (carried_xy - poses[:, :2])
-        turned = kin.matrix_to_axis_angle(np.stack([_rot_z(turn * wi) for wi in w[:, 0]]) @ R)
+        turned = kin.matrix_to_axis_angle(np.stack([rot_z(turn * wi) for wi in w[:, 0]]) @ R)
         carried = np.concatenate([xy, poses[:, 2:3], turned], 1)
         aim = model.fit_means(phase, model.from_poses(carried), model.split_theta(ref.theta)[0])
         _, base_mu = model.split_theta(ref.base)
