@@ -16,6 +16,8 @@ An `Actor`, in named steps:
 - a validating actor (one per supervisor) also runs, every `validation["every"]` of its
   episodes, the deterministic policy without observation noise on the validation ICs, and
   publishes the result for the weights version it used (the learner keeps the best);
+- before each training episode it keeps pace with the learner (`keep_pace`): it waits
+  while the learner's status says it owes more updates than its rate limiter's slack;
 - it stops on a `control` message `stop`.
 
 `actor_main` is the entry point of a spawned process (never forked: a child forked after
@@ -34,6 +36,11 @@ import numpy as np
 
 from cbl_core.delivery import SPOOL_MESSAGES, TransitionSender
 
+# keep_pace: how often an actor asks a learner that is behind, how long one answer may
+# take, and the longest it waits before one episode (a learner that stays behind that long
+# is stuck, and the spool holds what the actor collects meanwhile).
+PACE_POLL_S, PACE_QUERY_S, PACE_MAX_WAIT_S = 0.01, 0.5, 10.0
+
 
 @dataclass
 class Transition:
@@ -45,6 +52,27 @@ class Transition:
     done: float  # 1.0 where the episode terminated (SAC does not bootstrap past it)
     episode: int  # the actor's episode counter
     weights_version: int  # the weights that chose the action (-1: none had arrived)
+
+
+def wait_for_learner(transport, run: str, rejects, stop=lambda: False) -> float:
+    """The insert side of the learner's rate limiter: wait while the learner's `status`
+    says it owes more updates than its `max_updates_owed`, at most PACE_MAX_WAIT_S, or
+    until `stop()`. No answer (no learner) means go on. Returns the seconds waited."""
+    from cbl_core import wire
+
+    waiting_since = None
+    while not stop():
+        status = None
+        for payload in transport.query(wire.key(run, "status"), timeout=PACE_QUERY_S):
+            status = rejects.decode(payload, "learner_status", "learner", run=run) or status
+        if status is None or status["updates_owed"] <= status["max_updates_owed"]:
+            break
+        now = time.perf_counter()
+        waiting_since = now if waiting_since is None else waiting_since
+        if now - waiting_since >= PACE_MAX_WAIT_S:
+            break
+        time.sleep(PACE_POLL_S)
+    return 0.0 if waiting_since is None else time.perf_counter() - waiting_since
 
 
 class WeightFollower:
@@ -127,6 +155,7 @@ class Actor:
         self.counts = dict.fromkeys(wire.EPISODE_COUNTS, 0)
         self._buffer: list = []
         self.sent = {"transitions": 0, "validations": 0}
+        self.paced_s = 0.0  # s spent waiting for the learner (keep_pace)
         self._t0 = time.perf_counter()
 
     def _on_control(self, key: str, payload: bytes) -> None:
@@ -155,12 +184,19 @@ class Actor:
         if len(self._buffer) >= self.publish_every:
             self.flush()
 
+    def keep_pace(self) -> float:
+        """Wait until the learner keeps up (`wait_for_learner`); the seconds waited."""
+        waited = wait_for_learner(self.transport, self.run, self.rejects, self.stop.is_set)
+        self.paced_s += waited
+        return waited
+
     def run_episode(self) -> dict:
-        """One training episode on the next IC: transitions and counts published; a
-        validation after it where one is due."""
+        """One training episode on the next IC, once the learner has kept up: transitions
+        and counts published; a validation after it where one is due."""
         from .envs import train_ic_seed
         from .episode_rollout import count_episode, run_episode
 
+        self.keep_pace()
         ep = run_episode(self.env, train_ic_seed(self.seed, self.episode), self.act, on_step=self._record,
                          stop=self.stop.is_set)
         self.flush()
@@ -196,7 +232,7 @@ class Actor:
 
         self._put_stats(wire.encode(
             "actor_stats", self.actor_id, run=self.run, actor_id=self.actor_id,
-            steps_per_s=self.counts["steps"] / max(1e-9, time.perf_counter() - self._t0),
+            steps_per_s=self.counts["steps"] / max(1e-9, time.perf_counter() - self._t0), paced_s=self.paced_s,
             weights_version=self.acting_version, weights_received=self.weights.received,
             weights_latency_s=self.weights.mean_latency(), **self.counts))
 

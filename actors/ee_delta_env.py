@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 
 from cbl_core import ur5_kinematics as kin
+from cbl_core.names import noise_seed
 
 from .envs import make_env
 from .pose_controller import track_poses
@@ -52,7 +53,7 @@ class EEDeltaEnv(gym.Env):
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         if seed is not None:
-            self._noise = np.random.default_rng(seed + 7919)
+            self._noise = np.random.default_rng(noise_seed(seed))
         _, info = self.env.reset(seed=seed, options=task_reset_options(self.config, options))
         self._q = self.env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy().astype(np.float64)
         self._pose = kin.fk(self._q)

@@ -42,7 +42,7 @@ import gymnasium as gym
 import numpy as np
 
 from cbl_core import ur5_kinematics as kin
-from cbl_core.names import CONSTRAINT_MODES, EXECUTIONS, SETTINGS
+from cbl_core.names import CONSTRAINT_MODES, EXECUTIONS, SETTINGS, noise_seed
 from cbl_core.refinement import SCENE_OBS_DIM, DeltaThetaConfig, ThetaRefinement
 from cbl_core.skill_model import SkillModel
 
@@ -285,7 +285,7 @@ class SkillRefinementEnv(gym.Env):
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         if seed is not None:
-            self._noise = np.random.default_rng(seed + 7919)
+            self._noise = np.random.default_rng(noise_seed(seed))
         _, info = self.env.reset(seed=seed, options=task_reset_options(self.config, options))
         if hasattr(self.constraint, "set_ic_obstacles"):
             self.constraint.set_ic_obstacles(self.env.unwrapped.ic_obstacles())

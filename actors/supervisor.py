@@ -45,7 +45,7 @@ def backoff_s(failures: int) -> float:
 def discover_runs(session, timeout: float = 2.0) -> list[str]:
     """Runs whose learner is alive, from its liveliness token."""
     runs = set()
-    for reply in session.liveliness().get("cbl/*/alive/learner", timeout=timeout):
+    for reply in session.liveliness().get(wire.key("*", "alive", "learner"), timeout=timeout):
         if reply.ok is not None:
             runs.add(str(reply.ok.key_expr).split("/")[1])
     return sorted(runs)

@@ -1,7 +1,7 @@
-"""The hardware bridge: perception (ArUco), robot backends (ur-rtde), the sim mirror and
-few-shot refinement beside the robot; the only code that talks to hardware. So far it
-holds the perception (`aruco`: detection, IPPE ambiguity, filtering, the camera-to-base
-transform; its files in `aruco_files`), camera calibration (`calibration`), the robot backend interface and the UR5
-over ur-rtde (`robot`), and the safety that every command passes (`safety`,
-`safety_limits`, `operator_key`); the twin, the sim mirror and `cbl bridge` itself are
-not built yet."""
+"""The hardware bridge, the only code that talks to hardware: perception of the scene
+(ArUco: `aruco`, `aruco_files`, `calibration`, `perception`; cameras: `camera`,
+`twin_camera`), the robot behind one interface (`robot`; the UR5 over ur-rtde:
+`rtde_backend`, `connect_checks`, `controller_state`; the twin: `twin`), the safety every
+command passes (`safety`, `safety_limits`, `operator_key`), the sim mirror (`mirror`,
+`scenes`), few-shot refinement (`few_shot`), the bridge's episodes (`session`,
+`scene_operator`) and its place on a live run as an actor (`learner_link`)."""

@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 
 from actors.episode_rollout import run_episode
 from actors.methods import LEARNING, check_method, constraint_for, make_method_env
-from actors.skill_episode import EpisodeConfig, default_config, evaluation_config
+from actors.skill_episode import EpisodeConfig, default_config, evaluation_config, scene_dim
 from actors.skills import base_skill_model
 from cbl_core.errors import CBLError
 from cbl_core.skill_model import SkillModel
@@ -60,7 +60,7 @@ class FewShotRefiner:
         else:
             check_method(method)
             model, ep_cfg = base_skill_model(task), default_config(task, training=True)
-            self.sac_config, self.start = sac_config(method), None
+            self.sac_config, self.start = sac_config(method, scene_dim=scene_dim(ep_cfg)), None
         if method == "sac":
             raise CBLError("few-shot refinement refines a skill (sac-gmm methods), not plain SAC")
         self.method, self.batches = method, ep_cfg.batches

@@ -107,6 +107,7 @@ class LearnerLink:
         self._put_stats(wire.encode(
             "actor_stats", self.bridge_id, run=self.run, actor_id=self.bridge_id,
             steps_per_s=self.counts["steps"] / max(1e-9, time.perf_counter() - self._t0),
+            paced_s=0.0,  # the robot's episodes never wait for the learner
             weights_version=self.version, weights_received=self.agents_received,
             weights_latency_s=0.0, **self.counts))
 

@@ -9,10 +9,14 @@ import sys
 import termios
 import threading
 import tty
-from typing import TYPE_CHECKING
+from typing import Protocol
 
-if TYPE_CHECKING:
-    from .safety import SafetyMonitor
+
+class Abortable(Protocol):
+    """What the key stops: the safety monitor (bridge.safety.SafetyMonitor)."""
+
+    def abort(self, reason: str) -> None: ...
+
 
 class OperatorKey:
     """The operator's abort key: 'q' or ESC on the terminal calls monitor.abort("operator").
@@ -23,7 +27,7 @@ class OperatorKey:
     KEYS = ("q", "Q", "\x1b")
     POLL = 0.05  # s between looks at the key and the stop flag
 
-    def __init__(self, monitor: SafetyMonitor, keys=KEYS, stream=None):
+    def __init__(self, monitor: Abortable, keys=KEYS, stream=None):
         self.monitor, self.keys, self.stream = monitor, tuple(keys), stream
         self._thread, self._stop = None, threading.Event()
 

@@ -25,10 +25,9 @@ import numpy as np
 from cbl_core import ur5_kinematics as kin
 from cbl_core.errors import CBLError
 
-from .operator_key import OperatorKey
 from .safety_limits import _REL, BridgeAbort, RunLog, SafetyLimits
 
-__all__ = ["BridgeAbort", "OperatorKey", "RunLog", "SafetyLimits", "SafetyMonitor"]
+__all__ = ["BridgeAbort", "RunLog", "SafetyLimits", "SafetyMonitor"]
 
 log = logging.getLogger(__name__)
 

@@ -223,7 +223,8 @@ def _run_hardware(task, robot, camera, method, policy, episodes, refine_episodes
     from bridge.mirror import SimMirror
     from bridge.perception import ScenePerception
     from bridge.rtde_backend import RTDEBackend
-    from bridge.safety import OperatorKey, SafetyLimits, SafetyMonitor
+    from bridge.operator_key import OperatorKey
+    from bridge.safety import SafetyLimits, SafetyMonitor
     from bridge.scene_operator import PersonAtTheCell, UrsimScene
     from bridge.scenes import scene_for
     from bridge.session import SKILL_PERIOD, BridgeConfig, BridgeSession

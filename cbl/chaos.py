@@ -26,7 +26,7 @@ from pathlib import Path
 
 from cbl_core.errors import CBLError
 
-from .chaos_run import TrainRun, delivery_audit, signal_pid
+from .chaos_run import TrainRun, delivery_audit_or_error, signal_pid
 
 
 def _endpoint() -> str:
@@ -52,7 +52,7 @@ def _delivery_checks(run: TrainRun, rc: int, audit: dict, restarts: int) -> tupl
 
 def _delivery_result(run: TrainRun, rc: int, restarts: int, landed: bool, fault: str) -> tuple:
     """(audit, passed, why) of a case whose fault on the learner must lose and double nothing."""
-    audit = _audit(run.run_dir)
+    audit = delivery_audit_or_error(run.run_dir)
     ok, why = _delivery_checks(run, rc, audit, restarts)
     if not landed:
         ok, why = False, f"the learner was not found to {fault}"
@@ -67,13 +67,6 @@ def _summary(run: TrainRun) -> dict:
             return json.loads((run.run_dir / "summary.json").read_text())
         except (OSError, ValueError):
             return {}
-
-
-def _audit(run_dir) -> dict:
-    try:
-        return delivery_audit(run_dir)
-    except Exception as e:  # noqa: BLE001 - a case reports, it does not raise
-        return {"error": f"{e.__class__.__name__}: {e}"}
 
 
 # ----------------------------------------------------------------------------- cases
@@ -100,7 +93,7 @@ def case_actor_kill(run_dir: Path, quick: bool) -> dict:
             time.sleep(1.0)
     finally:
         rc = run.wait(seconds + 180)
-    summary, audit = _summary(run), _audit(run_dir)
+    summary, audit = _summary(run), delivery_audit_or_error(run_dir)
     why = []
     if rc != 0:
         why.append(f"cbl train exited {rc}: {run.tail(2)}")
@@ -154,8 +147,7 @@ def case_learner_stop(run_dir: Path, quick: bool) -> dict:
 
 def case_learner_resume(run_dir: Path, quick: bool) -> dict:
     """A learner host's own recovery: no `cbl train` to restart it, the operator does."""
-    from .chaos_net import _audit
-    from .chaos_run import METHOD, TASK
+    from .chaos_run import METHOD, TASK, split_delivery_audit
 
     after_ckpt, down, seconds = (2, 5, 40) if quick else (10, 15, 60)
     endpoint, ldir = _endpoint(), run_dir / "learner"
@@ -181,7 +173,7 @@ def case_learner_resume(run_dir: Path, quick: bool) -> dict:
         for p in (learner, actors, resumed):
             if p is not None:
                 p.kill()
-    audit = _audit(run_dir)
+    audit = split_delivery_audit(run_dir)
     summary = _summary(resumed) if resumed is not None else {}
     why = []
     if not killed:

@@ -123,7 +123,7 @@ def _genuine(run: str, spec: dict, seq: int = 0, sender: str = "f0") -> dict:
                             dones=np.zeros(b, np.float32)),
         "actor_stats": dict(run=run, actor_id=sender, episodes=3, successes=1, collisions=0, arm_collisions=0, violations=0,
                             branch_switches=0, steps=30,
-                            steps_per_s=10.0, weights_version=0, weights_received=1, weights_latency_s=0.01),
+                            steps_per_s=10.0, paced_s=0.0, weights_version=0, weights_received=1, weights_latency_s=0.01),
         "supervisor_stats": dict(run=run, supervisor_id=sender, actors=2, restarts=0),
         "validation": dict(run=run, actor_id=sender, weights_version=0, episodes=20, successes=5),
         "control": dict(run=run, command="stop"),
@@ -190,7 +190,7 @@ def case_fuzz(run_dir, n: int = 10_000, progress: bool = True) -> dict:
     run_config, sac_cfg = make_run_config(TASK, METHOD, 0, progress=False)
     spec = run_config["policy_spec"]
     endpoint = free_local_endpoint()
-    learner = Learner(run, run_config, sac_cfg, {"listen": [endpoint]}, broadcast_every=2 ** 62, seed=0)
+    learner = Learner(run, run_config, sac_cfg, {"listen": [endpoint]}, broadcast_every=None, seed=0)
     fz, actor_link = ZenohTransport(connect=[endpoint]), ZenohTransport(connect=[endpoint])
     actor = None
     rows = []

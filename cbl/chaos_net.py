@@ -19,7 +19,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from .chaos_run import METHOD, TASK, TrainRun, delivery_audit
+from .chaos_run import METHOD, TASK, TrainRun, split_delivery_audit
 
 LINK_DOWN_S = 20.0
 ROUTER_DOWN_S = 10.0
@@ -127,7 +127,7 @@ def _two_host_run(run_dir: Path, quick: bool, fault) -> dict:
         for p in procs:
             p.kill()
         hosts.__exit__()
-    audit = _audit(run_dir)
+    audit = split_delivery_audit(run_dir)
     why = []
     if rc != 0 or rc_actors != 0:
         why.append(f"learner exited {rc}, actors {rc_actors}: {learner.tail(1)} {actors.tail(1)}")
@@ -142,17 +142,6 @@ def _two_host_run(run_dir: Path, quick: bool, fault) -> dict:
     return {**faulted, **{k: audit[k] for k in ("lost", "duplicated", "rows_sent", "replay_rows", "resent", "error")
                           if k in audit}, "status_before": before.get("live_actors"),
             "passed": not why, "why": "; ".join(why)}
-
-
-def _audit(run_dir: Path) -> dict:
-    # The learner's checkpoint and the actors' records are in two folders: join them.
-    (run_dir / "learner" / "deliveries").mkdir(parents=True, exist_ok=True)
-    for f in (run_dir / "actors" / "deliveries").glob("*.json"):
-        shutil.copy(f, run_dir / "learner" / "deliveries" / f.name)
-    try:
-        return delivery_audit(run_dir / "learner")
-    except Exception as e:  # noqa: BLE001
-        return {"error": f"{e.__class__.__name__}: {e}"}
 
 
 def _cut_fault(hosts: TwoHosts, router, run_dir: Path, endpoint: str) -> dict:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import shutil
 import subprocess
 import sys
 import time
@@ -119,6 +120,26 @@ def signal_pid(pid: int | None, sig) -> bool:
         return True
     except ProcessLookupError:
         return False
+
+
+def delivery_audit_or_error(run_dir) -> dict:
+    """`delivery_audit`, or {"error": ...} where it cannot be made: a case reports, it
+    does not raise."""
+    try:
+        return delivery_audit(run_dir)
+    except Exception as e:  # noqa: BLE001 - whatever the fault left behind
+        return {"error": f"{e.__class__.__name__}: {e}"}
+
+
+def split_delivery_audit(run_dir) -> dict:
+    """`delivery_audit_or_error` of a run whose learner and actors ran apart (a learner
+    and `cbl actors` each with a folder of its own: RUN_DIR/learner, RUN_DIR/actors): the
+    actors' records are joined to the learner's first."""
+    run_dir = Path(run_dir)
+    (run_dir / "learner" / "deliveries").mkdir(parents=True, exist_ok=True)
+    for f in (run_dir / "actors" / "deliveries").glob("*.json"):
+        shutil.copy(f, run_dir / "learner" / "deliveries" / f.name)
+    return delivery_audit_or_error(run_dir / "learner")
 
 
 def delivery_audit(run_dir) -> dict:

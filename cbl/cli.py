@@ -12,7 +12,7 @@ import sys
 from cbl_core.delivery import SPOOL_MESSAGES
 from cbl_core.errors import CBLError
 from cbl_core.names import METHODS, SETTINGS, TASK_IDS as TASKS
-from cbl_core.wire import MAX_MESSAGE_BYTES
+from cbl_core.wire import BROADCAST_EVERY, MAX_MESSAGE_BYTES
 
 # The argument types; the role modules' parsers take them from here (`t._task`, ...).
 from .arg_types import (_endpoint, _existing_file, _finite_float, _float_list, _int_at_least,  # noqa: F401
@@ -49,8 +49,8 @@ def _add_budgets(p) -> None:
     p.add_argument("--budget-episodes", type=_positive_int, default=None, help="stop after this many episodes")
     p.add_argument("--budget-updates", type=_positive_int, default=None, help="stop after this many SAC updates")
     p.add_argument("--budget-seconds", type=_positive_float, default=None, help="stop after this many seconds")
-    p.add_argument("--broadcast-every", type=_positive_int, default=50,
-                   help="SAC updates between weight broadcasts (default 50; fewer: less policy lag)")
+    p.add_argument("--broadcast-every", type=_positive_int, default=BROADCAST_EVERY,
+                   help=f"SAC updates between weight broadcasts (default {BROADCAST_EVERY}; fewer: less policy lag)")
     p.add_argument("--eval-episodes", type=_nonneg_int, default=20,
                    help="evaluation ICs at the end (default 20; 0 skips it, e.g. on a host without Vulkan)")
 

@@ -25,6 +25,7 @@ from actors.envs import check_seed, check_task
 from actors.methods import LEARNING, check_method, constraint_for
 from actors.skill_episode import EpisodeConfig, default_config, observation_dim, scene_dim
 from actors.skills import base_skill_model
+from cbl_core import wire
 from cbl_core.atomic import atomic_write_text
 from cbl_core.delivery import SPOOL_MESSAGES
 from cbl_core.errors import CBLError
@@ -100,11 +101,7 @@ def make_run_config(task: str, method: str, seed: int, progress: bool = True, ch
     else:
         skill_model = base_skill_model(task, progress=progress).to_dict()
         episode_config = (episode_config_override or default_config(task, training=True, settings=settings)).to_dict()
-        sac_cfg = sac_config_override or sac_config(method, settings)
-        if method != "sac" and sac_config_override is None and sac_cfg.standardize_dims is not None:
-            # The whole scene part of s is standardised: x_goal too, where the task puts it
-            # there (the shelf push), not only x_o and x_g (learner.configs names those six).
-            sac_cfg = replace(sac_cfg, standardize_dims=scene_dim(EpisodeConfig(**episode_config)))
+        sac_cfg = sac_config_override or sac_config(method, settings, scene_dim(EpisodeConfig(**episode_config)))
     if replay_capacity is not None:
         if replay_capacity < 1:
             raise CBLError(f"--replay-capacity must be at least 1, got {replay_capacity}")
@@ -177,10 +174,10 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
         learner_link = ZenohTransport(listen=[endpoint])
         actor_link = ZenohTransport(connect=[endpoint])
     run = "local"
-    learner = Learner(run, run_config, sac_cfg, learner_link, broadcast_every=2**62, seed=seed)
+    learner = Learner(run, run_config, sac_cfg, learner_link, broadcast_every=None, seed=seed)
     actor = None
     try:
-        _wait(lambda: actor_link.query(f"cbl/{run}/run_config", timeout=1.0), "the learner")
+        _wait(lambda: actor_link.query(wire.key(run, "run_config"), timeout=1.0), "the learner")
         actor = Actor(run, "actor0", actor_link, seed, run_config, validate=validate_every > 0)
 
         def drive():
@@ -216,7 +213,7 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
                       budget_updates: int | None = None, budget_seconds: float | None = None,
                       listen: str | None = None, seed: int = 0, run: str | None = None,
                       progress: bool = True, report_every: float = 2.0, checkpoint_every: float = CHECKPOINT_EVERY,
-                      resume: bool = False, broadcast_every: int = 50, checkpoint: dict | None = None,
+                      resume: bool = False, broadcast_every: int = wire.BROADCAST_EVERY, checkpoint: dict | None = None,
                       sac_config=None, validation: dict | None = None, replay_capacity: int | None = None,
                       spool_messages: int = SPOOL_MESSAGES, max_message_bytes: int | None = None,
                       settings: str = "project") -> dict:

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from cbl_core.errors import CBLError
+from cbl_core.names import actor_base_seed
 
 
 def _zenoh_args(args, listen_default=None) -> dict:
@@ -85,7 +86,7 @@ def cmd_actors(args) -> int:
 
     _need_connect(args)
     prefix = args.id_prefix or f"{socket.gethostname()}-{os.getpid()}-actor"
-    seed = args.seed if args.seed is not None else (os.getpid() * 7919) % 100_000
+    seed = args.seed if args.seed is not None else actor_base_seed(os.getpid())
     _stop_on_sigterm()
     sup = ActorSupervisor(_zenoh_args(args), args.num, run=args.run, id_prefix=prefix, base_seed=seed,
                           supervisor_id=prefix + "-sup", wait_for_learner=args.wait, run_dir=args.out,
@@ -134,7 +135,7 @@ def query_status(zenoh_args: dict, run: str | None = None, timeout: float = 3.0)
         time.sleep(0.3)  # let the links come up before asking
         # One liveliness snapshot for runs, learner and actors, so they cannot disagree.
         tokens = [str(r.ok.key_expr).split("/") for r in
-                  session.liveliness().get("cbl/*/alive/**", timeout=timeout) if r.ok is not None]
+                  session.liveliness().get(wire.key("*", "alive", "**"), timeout=timeout) if r.ok is not None]
         runs = sorted({t[1] for t in tokens if t[2:] == ["alive", "learner"]})
         if run is None:
             if not runs:
@@ -158,6 +159,7 @@ def query_status(zenoh_args: dict, run: str | None = None, timeout: float = 3.0)
                 "policy_lag": None}
     f = st.fields
     return {**out, "learner_version": f["version"], "transitions": f["transitions"], "updates": f["updates"],
+            "updates_owed": f["updates_owed"], "max_updates_owed": f["max_updates_owed"],
             "replay_size": f["replay_size"], "episodes": f["episodes"],
             "success_rate": f["successes"] / max(1, f["episodes"]), "rejected_messages": f["rejected_messages"],
             "duplicates": f["duplicates"], "out_of_order": f["out_of_order"], "actor_restarts": f["actor_restarts"], "policy_lag": f["policy_lag"], "uptime_s": f["uptime_s"]}
@@ -171,7 +173,8 @@ def cmd_status(args) -> int:
         return 0
     lag = st["policy_lag"] or {}
     print(f"run {st['run']}: learner {'alive' if st['learner_alive'] else 'gone'}, "
-          f"weights v{st['learner_version']}, {st['transitions']} transitions, "
+          f"weights v{st['learner_version']}, {st['transitions']} transitions, {st.get('updates')} updates "
+          f"({st.get('updates_owed')} owed; actors wait above {st.get('max_updates_owed')}), "
           f"{st['rejected_messages']} rejected messages, {st.get('duplicates')} duplicates and "
           f"{st.get('out_of_order')} out-of-order messages dropped, policy lag mean {lag.get('mean')}\n"
           f"{st['live_actors']} live actors: {' '.join(st['actors']) or '-'}")

@@ -38,6 +38,11 @@ VALIDATION_ICS = 30_000_000  # + 1_013 x run seed + i: choosing the best policy 
 EVAL_ICS = 50_000_000  # + 1_009 x seed + i: cbl eval
 BOOTSTRAP_RANDOM_ICS = 70_000_000  # cbl experiment bootstrap: random new ICs
 BOOTSTRAP_SEARCH_ICS = 80_000_000  # cbl experiment bootstrap: searched for ICs pi-hat fails
+# Observation noise of an episode: its own stream, seeded from the episode's IC seed plus
+# this (noise_seed), so that the noise never repeats the IC's draws.
+OBSERVATION_NOISE_OFFSET = 7919
+# `cbl actors` without --seed: a base seed from the process id (actor_base_seed).
+PID_SEED_FACTOR, PID_SEED_RANGE = 7919, 100_000
 
 
 def train_ic_seed(seed: int, episode: int) -> int:
@@ -50,3 +55,13 @@ def validation_ic_seed(seed: int, i: int) -> int:
 
 def eval_ic_seed(seed: int, i: int) -> int:
     return (EVAL_ICS + 1_009 * int(seed) + int(i)) % (MAX_SEED + 1)
+
+
+def noise_seed(ic_seed: int) -> int:
+    """The seed of an episode's observation noise, from its IC seed."""
+    return int(ic_seed) + OBSERVATION_NOISE_OFFSET
+
+
+def actor_base_seed(pid: int) -> int:
+    """`cbl actors`' base seed when none is given: different for each process."""
+    return (int(pid) * PID_SEED_FACTOR) % PID_SEED_RANGE

@@ -28,6 +28,8 @@ MAX_ACK_ENTRIES = 4096  # actor ids in one `acks` message
 # Each role's --max-message-mb sets its own (at least MIN_MESSAGE_BYTES).
 MAX_MESSAGE_BYTES = 16 * 2**20
 MIN_MESSAGE_BYTES = 4 * 2**20  # an agent must still pass
+# SAC updates between two `weights` broadcasts of a distributed run (--broadcast-every)
+BROADCAST_EVERY = 50
 # An actor's running training counts (`actor_stats`): `arm_collisions` are the collisions
 # in which an arm link, not only the tool, touched an obstacle; `branch_switches` the
 # joint targets on another IK branch than the one before (ur5_kinematics.branch_of).
@@ -45,11 +47,12 @@ class WireError(ValueError):
 
 # ----------------------------------------------------------------------------- key expressions
 def key(run: str, *parts) -> str:
-    """`cbl/<run>/<part>/...`. A part may be the wildcard `*` or `**` (for subscribers);
-    otherwise neither the run id nor a part may contain '/', '*', '$', '#', '?' or spaces."""
+    """`cbl/<run>/<part>/...`. A part may be the wildcard `*` or `**`, and the run `*`
+    (for subscribers and queries across runs); otherwise neither the run id nor a part may
+    contain '/', '*', '$', '#', '?' or spaces."""
     for i, p in enumerate((run, *parts)):
         p = str(p)
-        if i > 0 and p in ("*", "**"):
+        if p == "*" or (i > 0 and p == "**"):
             continue
         if not p or any(c in p for c in "/*$#? "):
             raise ValueError(f"bad key expression part {p!r}")
@@ -97,14 +100,17 @@ SCHEMAS = {
     "agent": {"run": str, "version": int, "updates": int, "sac_config": dict, "tensors": dict},
     "actor_stats": {"run": str, "actor_id": str, "episodes": int, "successes": int,
                     "collisions": int, "arm_collisions": int, "violations": int, "branch_switches": int,
-                    "steps": int, "steps_per_s": float,
+                    "steps": int, "steps_per_s": float, "paced_s": float,
                     "weights_version": int, "weights_received": int, "weights_latency_s": float},
     "control": {"run": str, "command": str},
     # per actor id: the highest contiguous seq stored, and stored and checkpointed (cbl_core.delivery)
     "acks": {"run": str, "stored": dict, "acked": dict, "streams": dict},
     "run_config": {"run": str, "task": str, "method": str, "seed": int, "skill_model": dict,
                    "episode_config": dict, "policy_spec": dict, "validation": dict},
-    "learner_status": {"run": str, "version": int, "updates": int, "transitions": int,
+    # updates_owed: the updates its rate limiter allows and it has not yet run; an actor
+    # waits before its next episode while that exceeds max_updates_owed (learner/learner.py)
+    "learner_status": {"run": str, "version": int, "updates": int, "updates_owed": int, "max_updates_owed": int,
+                       "transitions": int,
                        "replay_size": int, "episodes": int, "successes": int, "rejected_messages": int,
                        "duplicates": int, "out_of_order": int,
                        "actor_restarts": int, "policy_lag": dict, "uptime_s": float},

@@ -39,9 +39,10 @@ SAC_GMM = SACConfig(
     # Standardised observations (SACConfig.normalize_obs): without, the policy collapsed
     # to one delta theta for every IC.
     normalize_obs=True,
-    # ... x_o and x_g only: the episode's progress that follows them in s is near zero in
-    # the first batch the normaliser is fitted on, and standardised it grew to several
-    # standard deviations later (the simple push's seed 1: 82% final, 98% at a fixed scale).
+    # ... the scene's entries only (x_o and x_g; sac_config's scene_dim): the episode's
+    # progress that follows them in s is near zero in the first batch the normaliser is
+    # fitted on, and standardised it grew to several standard deviations later (the
+    # simple push's seed 1: 82% final, 98% at a fixed scale).
     standardize_dims=SCENE_OBS_DIM,
 )
 
@@ -52,11 +53,16 @@ SAC_GMM = SACConfig(
 PAPER_OVERRIDES = {"mean_reg": 0.0}
 
 
-def sac_config(method: str, settings: str = "project") -> SACConfig:
-    """The SAC settings of a learning method under `settings` (a fresh copy)."""
+def sac_config(method: str, settings: str = "project", scene_dim: int = SCENE_OBS_DIM) -> SACConfig:
+    """The SAC settings of a learning method under `settings` (a fresh copy). `scene_dim`:
+    how many leading entries of s describe the scene (actors.skill_episode.scene_dim: x_o
+    and x_g, and x_goal where the task puts it there, as the shelf push does); the
+    refinement methods standardise all of them."""
     if settings not in SETTINGS:
         raise ValueError(f"settings must be one of {SETTINGS}, got {settings!r}")
     cfg = (PLAIN_SAC if method == "sac" else SAC_GMM).to_dict()
     if settings == "paper" and method != "sac":
         cfg.update(PAPER_OVERRIDES)
+    if cfg["standardize_dims"] is not None:
+        cfg["standardize_dims"] = int(scene_dim)
     return SACConfig(**cfg)

@@ -26,7 +26,10 @@ updates * batch_size <= samples_per_insert * (inserted - learning_starts). Faste
 therefore cannot starve it of work, and it never trains many times on data that is not
 there. Counting inserts from `learning_starts` avoids a burst of samples_per_insert x
 learning_starts updates on the first few hundred transitions (in a measured run the skill
-collapsed right after such a burst).
+collapsed right after such a burst). The insert side has a slack too: `cbl/<run>/status`
+reports the updates owed (allowed and not yet run), and an actor waits before its next
+episode while they exceed `SACConfig.max_updates_owed` (actors/actor_process.py), so slow
+updates hold the actors back instead of letting them collect on ever staler weights.
 
 Policy lag is the learner's version minus the version that acted, recorded for every
 incoming transition and reported as min / mean / max since the last report.
@@ -59,11 +62,12 @@ def policy_spec(obs_dim: int, act_dim: int, config: SACConfig) -> dict:
 
 
 class Learner:
-    def __init__(self, run: str, run_config: dict, sac_config: SACConfig, transport, broadcast_every: int = 50,
+    def __init__(self, run: str, run_config: dict, sac_config: SACConfig, transport, broadcast_every: int | None = wire.BROADCAST_EVERY,
                  samples_per_insert: float | None = None, seed: int = 0, max_message_bytes: int | None = None):
         """`transport`: a cbl_core.transport.Transport, or `open_session` arguments for Zenoh.
         The replay holds `sac_config.replay_capacity` transitions; `max_message_bytes` is
-        the largest message it decodes (None: wire.MAX_MESSAGE_BYTES)."""
+        the largest message it decodes (None: wire.MAX_MESSAGE_BYTES); `broadcast_every`:
+        updates between weight broadcasts (None: only when `broadcast()` is called)."""
         spec = run_config["policy_spec"]
         self.run, self.obs_dim, self.act_dim = run, int(spec["obs_dim"]), int(spec["act_dim"])
         self.run_config = run_config
@@ -213,7 +217,7 @@ class Learner:
         n = n if max_updates is None else min(max_updates, n)
         for _ in range(n):
             self.sac.update(self.replay.sample(self.config.batch_size))
-            if self.sac.updates % self.broadcast_every == 0:
+            if self.broadcast_every is not None and self.sac.updates % self.broadcast_every == 0:
                 self.broadcast()
         return n
 
@@ -252,7 +256,8 @@ class Learner:
     def status_message(self) -> bytes:
         tot = self.totals()
         return wire.encode("learner_status", "learner", run=self.run, version=self.version,
-                           updates=self.sac.updates, transitions=self.replay.inserted,
+                           updates=self.sac.updates, updates_owed=self.updates_allowed(),
+                           max_updates_owed=int(self.config.max_updates_owed), transitions=self.replay.inserted,
                            replay_size=len(self.replay), episodes=tot["episodes"], successes=tot["successes"],
                            rejected_messages=self.rejects.total, duplicates=self.ledger.duplicates,
                            out_of_order=self.ledger.out_of_order, actor_restarts=tot["actor_restarts"],

@@ -33,6 +33,12 @@ class SACConfig:
     replay_capacity: int = 100_000  # SAC-GMM used 1e4..3e5
     learning_starts: int = 256  # transitions before the first update
     updates_per_transition: float = 1.0
+    # The rate limiter's slack on the insert side (Reverb's error buffer): actors wait before
+    # a new episode while the learner owes more updates than this. Every episode then acts
+    # on weights trained about as long as in the one-process loop, however many actors
+    # there are and however short their episodes: without it, 2 actors on the shelf push ran
+    # 1000 episodes on weights trained 40% less than one process's (docs/results.md).
+    max_updates_owed: int = 64
     input_scale: float = 10.0  # observations are metres (~0.1): scaled to ~1 for the networks
     # Standardise observations: from the first update on, the networks see
     # (obs - mean) / max(std, obs_std_floor) with the mean and std of that first batch,

@@ -225,7 +225,7 @@ def run_learner(run: str, run_config: dict, sac_config: SACConfig, run_dir, budg
                 budget_updates: int | None = None, budget_seconds: float | None = None,
                 zenoh_args: dict | None = None, resume: bool = False,
                 progress: bool = True, report_every: float = 2.0, checkpoint_every: float = CHECKPOINT_EVERY,
-                broadcast_every: int = 50, max_message_bytes: int | None = None,
+                broadcast_every: int = wire.BROADCAST_EVERY, max_message_bytes: int | None = None,
                 append_metrics: bool = False) -> dict:
     """The distributed learner: the core over Zenoh, stepping as transitions arrive."""
     check_budgets(budget_episodes, budget_updates, budget_seconds)

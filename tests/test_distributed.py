@@ -125,7 +125,7 @@ def _malformed(run: str, n: int) -> list:
              wire.encode("transitions", "evil", **dict(good, rewards=np.zeros(2, np.float64) + np.inf)),
              wire.encode("transitions", "evil", **dict(good, dones=np.zeros(3, np.float32))),
              wire.encode("actor_stats", "evil", run=run, actor_id="evil", episodes=1, successes=1, collisions=0,
-                         arm_collisions=0, violations=0, branch_switches=0, steps=1, steps_per_s=1.0, weights_version=0, weights_received=0,
+                         arm_collisions=0, violations=0, branch_switches=0, steps=1, steps_per_s=1.0, paced_s=0.0, weights_version=0, weights_received=0,
                          weights_latency_s=0.0)]
     return [kinds[i % len(kinds)] for i in range(n)]
 

@@ -1,6 +1,7 @@
 """The learner role over a real Zenoh session on loopback, without a simulator: its
 queryables (newest weights for late joiners, run configuration, status), the rate
 limiter, validation-based policy selection and counting of bad messages."""
+import dataclasses
 import time
 
 import numpy as np
@@ -88,6 +89,46 @@ def test_rate_limiter_status_and_lag(pair):
     st = _get(peer, "status", kind="learner_status")
     assert st["transitions"] == 32 and st["updates"] == 32 and st["version"] == 7
     assert st["policy_lag"]["max"] == 3.0 and st["rejected_messages"] == 0
+
+
+def test_actors_wait_while_the_learner_owes_updates():
+    """The insert side of the rate limiter: status reports the updates owed, and
+    `wait_for_learner` holds an actor back until the learner has run them."""
+    import threading
+
+    from actors.actor_process import wait_for_learner
+    from cbl_core.transport import ZenohTransport
+
+    port = free_port()
+    learner = Learner("t1", RUN_CONFIG, dataclasses.replace(CFG, max_updates_owed=8),
+                      {"listen": [f"tcp/127.0.0.1:{port}"]})
+    actor_link = ZenohTransport(connect=[f"tcp/127.0.0.1:{port}"])
+    try:
+        time.sleep(0.5)
+        pub = actor_link.publisher(wire.key("t1", "transitions", "a0"))
+        pub(_transitions(40))
+        assert _wait(lambda: learner.ingest() or learner.replay.inserted == 40)
+        st = wire.decode(actor_link.query(wire.key("t1", "status"))[0], "learner_status")
+        assert st["updates_owed"] == (40 - 16) * 2 == 48 and st["max_updates_owed"] == 8
+        # nobody steps the learner: the actor waits, then (stop) gives up
+        stop_at = time.perf_counter() + 0.5
+        waited = wait_for_learner(actor_link, "t1", wire.RejectCounter(), stop=lambda: time.perf_counter() > stop_at)
+        assert 0.3 < waited < 2.0
+        # the learner catches up 4 updates per 50 ms: the actor goes on once at most 8 are owed
+        def catch_up():
+            while learner.updates_allowed() > 0:
+                learner.step(max_updates=4)
+                time.sleep(0.05)
+        threading.Thread(target=catch_up, daemon=True).start()
+        waited = wait_for_learner(actor_link, "t1", wire.RejectCounter())
+        assert learner.updates_allowed() <= 8 + 4 and waited > 0.3
+        # a learner that keeps up costs nothing, and no learner at all means go on
+        assert _wait(lambda: learner.updates_allowed() == 0)
+        assert wait_for_learner(actor_link, "t1", wire.RejectCounter()) == 0.0
+        assert wait_for_learner(actor_link, "another-run", wire.RejectCounter()) == 0.0
+    finally:
+        actor_link.close()
+        learner.close()
 
 
 def test_bad_messages_are_counted_and_never_stored(pair):

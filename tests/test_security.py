@@ -42,7 +42,7 @@ def secured(tmp_path_factory):
     assert rc == 0, err
     files = json.loads(out)
     router = open_session(config_file=files["zenoh-router"])
-    learner = Learner("sec", RUN_CONFIG, CFG, {"config_file": files["zenoh-learner"]}, broadcast_every=2 ** 62)
+    learner = Learner("sec", RUN_CONFIG, CFG, {"config_file": files["zenoh-learner"]}, broadcast_every=None)
     try:
         yield d, endpoint, files, learner
     finally:

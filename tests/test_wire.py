@@ -35,10 +35,10 @@ def test_round_trips():
     assert m["version"] == 12 and set(m["tensors"]) == set(w)
     np.testing.assert_array_equal(m["tensors"]["actor.mean.weight"], w["actor.mean.weight"])
     stats = dict(run="r1", actor_id="a0", episodes=5, successes=2, collisions=1, arm_collisions=1, violations=0, branch_switches=2,
-                 steps=600, steps_per_s=812.5, weights_version=3, weights_received=4, weights_latency_s=0.002)
+                 steps=600, steps_per_s=812.5, paced_s=1.5, weights_version=3, weights_received=4, weights_latency_s=0.002)
     assert decode(encode("actor_stats", "a0", **stats)).fields == stats
     assert decode(encode("control", "launcher", run="r1", command="stop"))["command"] == "stop"
-    status = dict(run="r1", version=3, updates=150, transitions=90, replay_size=90, episodes=30, successes=12,
+    status = dict(run="r1", version=3, updates=150, updates_owed=4, max_updates_owed=64, transitions=90, replay_size=90, episodes=30, successes=12,
                   rejected_messages=0, duplicates=2, out_of_order=1, actor_restarts=1, policy_lag={"min": 0.0, "mean": 0.5, "max": 1.0},
                   uptime_s=12.5)
     assert decode(encode("learner_status", "learner", **status), "learner_status").fields == status
@@ -54,7 +54,8 @@ def test_round_trips():
 
 def test_key_expressions():
     assert key("run7", "transitions", "a0") == "cbl/run7/transitions/a0"
-    for bad in ("a/b", "*", "", "x y"):
+    assert key("*", "alive", "**") == "cbl/*/alive/**"  # every run's tokens
+    for bad in ("a/b", "**", "r*", "", "x y"):
         with pytest.raises(ValueError):
             key(bad, "weights")
 

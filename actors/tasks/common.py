@@ -29,6 +29,7 @@ from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
 from mani_skill.utils.structs.types import SimConfig
 
+from cbl_core.names import noise_seed
 from cbl_core.ur5_model import TOOL_LINK
 
 from ..pose_controller import CONTROL_FREQ
@@ -193,7 +194,7 @@ class CBLTaskEnv(BaseEnv):
         self._box_cache = None  # obstacles may move between episodes
         # Observation noise reproducible from the episode seed (of the first env reset).
         self._noise_rng = torch.Generator(device=self.device)
-        self._noise_rng.manual_seed(int(self._episode_seed[int(env_idx[0])]) + 7919)
+        self._noise_rng.manual_seed(noise_seed(int(self._episode_seed[int(env_idx[0])])))
 
     @staticmethod
     def _ic_value(ic: dict, key: str, sampled: torch.Tensor) -> torch.Tensor:

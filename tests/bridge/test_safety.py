@@ -11,7 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from bridge.safety import BridgeAbort, OperatorKey, SafetyLimits, SafetyMonitor
+from bridge.operator_key import OperatorKey
+from bridge.safety import BridgeAbort, SafetyLimits, SafetyMonitor
 from cbl_core import ur5_kinematics as kin
 from cbl_core.errors import CBLError
 from hap.roadmap import PoseConstraint
