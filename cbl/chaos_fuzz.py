@@ -22,6 +22,7 @@ import msgpack
 import numpy as np
 
 from cbl_core import wire
+from cbl_core.waiting import wait_until
 
 FAMILIES = ("random-bytes", "truncated", "wrong-version", "missing-field", "wrong-type", "wrong-shape",
             "wrong-dtype", "non-finite", "oversized", "forged")
@@ -102,14 +103,7 @@ class KeyResult:
 
 
 def wait_for(cond, seconds: float, poll=lambda: None) -> bool:
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        poll()
-        if cond():
-            return True
-        time.sleep(0.02)
-    poll()
-    return cond()
+    return wait_until(cond, seconds, poll_s=0.02, on_poll=poll)
 
 
 def _genuine(run: str, spec: dict, seq: int = 0, sender: str = "f0") -> dict:

@@ -22,10 +22,11 @@ import signal
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
+
+from cbl_core.waiting import wait_until
 
 TASK, METHOD = "CBL-CubePushSimple-v0", "sac-gmm"
 
@@ -75,14 +76,13 @@ class TrainRun:
             return 0
 
     def wait_until(self, ready, timeout: float, what: str) -> None:
-        deadline = time.monotonic() + timeout
-        while not ready():
+        def ended() -> None:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"{what}: the run ended first (exit code {self.proc.returncode}); "
                                    f"see {self.log_path}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"{what}: not within {timeout:.0f} s; see {self.log_path}")
-            time.sleep(0.2)
+
+        if not wait_until(ready, timeout, poll_s=0.2, check=ended):
+            raise RuntimeError(f"{what}: not within {timeout:.0f} s; see {self.log_path}")
 
     def running(self) -> bool:
         return self.proc.poll() is None

@@ -29,6 +29,7 @@ from cbl_core import wire
 from cbl_core.atomic import atomic_write_text
 from cbl_core.delivery import SPOOL_MESSAGES
 from cbl_core.errors import CBLError
+from cbl_core.waiting import wait_until
 from learner.configs import sac_config
 from learner.learner import policy_spec
 from learner.training_loop import CHECKPOINT_EVERY, check_budgets
@@ -201,11 +202,8 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
 def _wait(ready, what: str, timeout: float = 30.0) -> None:
     """Until `ready()` (at once in process; over Zenoh, once the messages have arrived)."""
 
-    deadline = time.monotonic() + timeout
-    while not ready():
-        if time.monotonic() > deadline:
-            raise CBLError(f"one-process training: {what} did not arrive within {timeout:.0f} s")
-        time.sleep(0.001)
+    if not wait_until(ready, timeout, poll_s=0.001):
+        raise CBLError(f"one-process training: {what} did not arrive within {timeout:.0f} s")
 
 
 # ----------------------------------------------------------------------------- cbl train

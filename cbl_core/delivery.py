@@ -28,6 +28,7 @@ from collections import OrderedDict
 from typing import Callable
 
 from . import wire
+from .waiting import wait_until
 
 # Messages an actor keeps until acked: at 8 transitions a message, 16384 messages are
 # about 131,000 transitions, 14 minutes of plain SAC's 150 per second on these machines
@@ -193,13 +194,8 @@ class TransitionSender:
     def drain(self, timeout: float = DRAIN_TIMEOUT) -> bool:
         """At the end of a run: until the learner has stored every message sent (its acks
         say so), sending again what it lacks, or `timeout` s. True when it has all."""
-        deadline = time.monotonic() + timeout
-        while self.spool.stored < self.spool.next_seq - 1:
-            if time.monotonic() > deadline:
-                return False
-            self.redeliver()
-            time.sleep(0.05)
-        return True
+        return wait_until(lambda: self.spool.stored >= self.spool.next_seq - 1, timeout, poll_s=0.05,
+                          on_poll=self.redeliver)
 
     def record(self) -> dict:
         """What this sender delivered: `sent` messages (seqs 0 .. sent-1), the learner's

@@ -25,6 +25,8 @@ import time
 
 import numpy as np
 
+from cbl_core.waiting import wait_until
+
 
 def _peak_mib(pid: int | None = None) -> float:
     if pid is None:
@@ -90,11 +92,9 @@ class _Actors:
         return {a: stats[a] for a in self.procs if a in stats}
 
     def wait_ready(self, extra=lambda: True, timeout: float = 180) -> None:
-        deadline = time.monotonic() + timeout
-        while len(self.stats()) < len(self.procs) or not extra():  # every process finished an episode
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"actors did not start within {timeout:.0f} s")
-            time.sleep(0.05)
+        # every process finished an episode
+        if not wait_until(lambda: len(self.stats()) >= len(self.procs) and extra(), timeout, poll_s=0.05):
+            raise RuntimeError(f"actors did not start within {timeout:.0f} s")
 
     def window(self, seconds: float, broadcast_every_s: float | None = None, bare=None) -> dict:
         first, b1, n1, t1 = self.stats(), (bare.value if bare else 0), self.learner.replay.inserted, time.perf_counter()
