@@ -227,11 +227,9 @@ def run_audit(task: str, episodes: int, seed: int, constraints: dict | None = No
                     base_flagged[name].append(np.mean(~c.passes(base)))
             rows, done, info = [], False, {}
             while not done:
-                q_now = env._qpos()
+                q_now = env.qpos()
                 a = act(obs)
-                theta_before = env.refinement.theta.copy()
-                poses = env.junction_poses(env.batch, env.refinement.apply(a), theta_before)
-                env.refinement.theta = theta_before  # env.step applies the action itself
+                poses = env.next_batch_poses(a)
                 targets, _, reached = env.track(poses)  # what env.step will ask its constraint
                 refused = {name: np.flatnonzero(~c.passes(poses, reached, q=targets))
                            for name, c in constraints.items()}

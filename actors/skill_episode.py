@@ -243,8 +243,14 @@ class SkillRefinementEnv(gym.Env):
         change (ThetaRefinement.progress), both times 0.1."""
         return np.concatenate([[0.1 * batch / self.config.batches], 0.1 * np.asarray(theta_progress, float)])
 
-    def _qpos(self) -> np.ndarray:
+    def qpos(self) -> np.ndarray:
+        """The arm's configuration now (radians)."""
         return self.env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy().astype(np.float64)
+
+    def next_batch_poses(self, action) -> np.ndarray:
+        """The poses the next batch would predict under `action`, as `step` would compute
+        them; nothing changes (the constraint audit asks before each step)."""
+        return self.junction_poses(self.batch, self.refinement.preview(action), self.refinement.theta)
 
     def branch_references(self, poses: np.ndarray) -> np.ndarray | None:
         """(N, 6) the roadmap's configuration at the roadmap pose nearest each pose, which
@@ -259,7 +265,7 @@ class SkillRefinementEnv(gym.Env):
         """(joint targets, reachable, reached tool0 poses) of a batch's poses from the arm's
         state now: the targets the controller will be given and where the arm will be at
         the end of each control step (free motion, `pose_controller.predict_tracking`)."""
-        q = self._qpos()
+        q = self.qpos()
         targets, reachable = track_poses(poses, q, self.branch_references(poses))
         return targets, reachable, kin.fk(predict_tracking(targets, q))
 
@@ -316,7 +322,7 @@ class SkillRefinementEnv(gym.Env):
         # there as a violation. What it says of poses after a success or a collision
         # does not matter: they never run.
         if self.constraint is None:  # the reached poses only matter to a constraint
-            targets, reachable = track_poses(poses, self._qpos(), self.branch_references(poses))
+            targets, reachable = track_poses(poses, self.qpos(), self.branch_references(poses))
             ok = None
         else:
             targets, reachable, reached = self.track(poses)
@@ -326,7 +332,7 @@ class SkillRefinementEnv(gym.Env):
         if allowed:
             info["unreachable"] = int((~reachable[:allowed]).sum())
             # the IK branch of the arm now and of each target, for the switches of those executed
-            branches = kin.branch_of(np.vstack([self._qpos(), targets[:allowed]]))
+            branches = kin.branch_of(np.vstack([self.qpos(), targets[:allowed]]))
             for q in targets[:allowed]:
                 _, r, _, _, ms_info = self.env.step(q.astype(np.float32))
                 info["steps"] += 1

@@ -83,7 +83,8 @@ class FewShotRefiner:
                 raise CBLError(f"{source}'s policy does not fit the {self.method} env of {self.task}")
         self.start = state
 
-    def _starting_agent(self) -> SAC:
+    def starting_agent(self) -> SAC:
+        """A fresh copy of the agent refinement starts from (the learner's, or a new one)."""
         sac = SAC(*self.dims, self.sac_config, device="cpu", seed=self.seed)
         if self.start is not None:
             if "actor_opt" in self.start:
@@ -95,7 +96,7 @@ class FewShotRefiner:
 
     def zero_shot(self, ic_seed: int) -> bool:
         """Does the starting policy succeed on the IC as it is (deterministic, no refinement)?"""
-        sac = self._starting_agent()
+        sac = self.starting_agent()
         return run_episode(self.env, ic_seed, lambda o: sac.act(o, True))["success"]
 
     def run(self, ic_seed: int, episodes: int, initial_condition: dict | None = None,
@@ -106,7 +107,7 @@ class FewShotRefiner:
         t0 = time.perf_counter()
         if episodes < 1:
             raise CBLError(f"--episodes must be at least 1, got {episodes}")
-        cfg, env, sac = self.config, self.env, self._starting_agent()
+        cfg, env, sac = self.config, self.env, self.starting_agent()
         options = [{"initial_condition": initial_condition} if initial_condition else None]
         options += [{"initial_condition": v} for v in variants or []]
         replay = ReplayBuffer(episodes * cfg.explore * self.batches, *self.dims, seed=self.seed)

@@ -73,7 +73,7 @@ class SimMirror:
         self.method = "gmm" if method == "gmm" else self.refiner.method
         self.env = self.refiner.env
         self._constraint = self.env.constraint
-        self.policy = None if self.method == "gmm" else self.refiner._starting_agent()
+        self.policy = None if self.method == "gmm" else self.refiner.starting_agent()
         self.base = np.zeros(3)
 
     @property

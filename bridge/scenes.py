@@ -89,7 +89,7 @@ class PushScene:
         """The IC the twin's env drew at its reset, its object moved by `object_offset`."""
         cube = u.cube.pose.raw_pose[0, :2].cpu().numpy().astype(float)
         return {"cube_xy": (cube + np.asarray(object_offset)).tolist(),
-                "goal_xy": u._goal_xy[0].cpu().numpy().astype(float).tolist()}
+                "goal_xy": u.goal_xy().tolist()}
 
     def twin_bodies(self, u) -> dict:
         return {"obstacle": u.wall, "object": u.cube}

@@ -214,8 +214,8 @@ def case_fuzz(run_dir, n: int = 10_000, progress: bool = True) -> dict:
             rows.append(_fuzz_key(put_t if kind == "transitions" else fz.publisher(key), key, "learner", genuine,
                                   _forger(kind, run, spec, genuine, "f0"), n, rng, learned, inserted, learner_works,
                                   learner.ingest))
-        agent = learner._latest_agent  # a genuine agent, for the bridge's part
-        weights = learner._latest_weights
+        agent = learner.latest_agent  # a genuine agent, for the bridge's part
+        weights = learner.latest_weights
 
         def actor_works():  # an episode whose transitions the learner stores
             before, sent = learner.replay.inserted, actor.sent["transitions"]

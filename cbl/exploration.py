@@ -26,7 +26,8 @@ from actors.envs import check_task
 from cbl_core.atomic import atomic_path, atomic_write_text
 from cbl_core.errors import CBLError
 
-from .table1 import COLUMN_NAMES, finished_run, git_commit
+from .provenance import git_commit
+from .table1 import COLUMN_NAMES, finished_run
 
 METHODS = ("sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap")
 SCALES = (0.1, 0.3, 1.0)

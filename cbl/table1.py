@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 import time
 from pathlib import Path
 
@@ -41,24 +40,12 @@ from cbl_core.atomic import atomic_path, atomic_write_text
 from cbl_core.errors import CBLError
 from cbl_core.names import LEARNING, SETTINGS, TABLE1_METHODS, TASK_IDS
 
+from .provenance import git_commit
 from .table1_report import COLUMN_NAMES, PAPER, ROW_NAMES, plot_fig4, table_markdown  # noqa: F401  (re-exported)
 
 FULL = {"seeds": 3, "episodes": 1000, "eval_episodes": 50, "validation": {"every": 50, "episodes": 20}}
 QUICK = {"seeds": 1, "episodes": 4, "eval_episodes": 2, "validation": {"every": 2, "episodes": 2}}
 EVAL_NOISE = 0.005  # m on x_o and x_g: the training noise (paper section IV-A), at evaluation
-
-
-def git_commit() -> str | None:
-    """The commit of this code, with "-dirty" where tracked files differ from it."""
-    here = Path(__file__).resolve().parent
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                              cwd=here).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, timeout=10, cwd=here).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return (head + ("-dirty" if dirty else "")) or None
 
 
 def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, eval_seed: int,

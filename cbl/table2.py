@@ -8,25 +8,17 @@ the lock-step twin's, on every task: the robot path with real timing."""
 from __future__ import annotations
 
 import json
-import subprocess
 from pathlib import Path
 
 from cbl_core.atomic import atomic_write_text
 from cbl_core.errors import CBLError
 
 from .bridge_command import IC_STREAM, METHODS, run_bridge
+from .provenance import git_commit
 from .ursim.process import EmulatorProcess
 
 DEFAULT_METHODS = ("gmm", "sac-gmm", "sac-gmm-hap")
 PAPER = {"gmm": "20%", "sac-gmm": "40%", "sac-gmm-hap": "70%"}  # the paper's Table II, real UR5
-
-
-def _commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).resolve().parent, timeout=10).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
 def _finished(done: Path, episodes: int, refine_episodes: int):
@@ -57,7 +49,7 @@ def _twin_rows(out_dir: Path, task, methods, episodes, refine_episodes, progress
         if report is None:
             report = run_bridge(task, "twin", "twin", method, episodes=episodes, refine_episodes=refine_episodes,
                                 seed=IC_STREAM, run_dir=run_dir, progress=progress)
-            report["git_commit"] = _commit()
+            report["git_commit"] = git_commit()
             atomic_write_text(done, json.dumps(report, indent=2))
         rows[method] = report
     return rows
@@ -140,7 +132,7 @@ def table2_ursim(out_dir, tasks, methods=DEFAULT_METHODS, episodes: int = 20, re
                     report_stats = emulator.close()
                 report["ursim"] = report_stats
                 report["host_cpu"] = _host_load(ticks, _cpu_ticks())
-                report["git_commit"] = _commit()
+                report["git_commit"] = git_commit()
                 atomic_write_text(done, json.dumps(report, indent=2))
             rows[method] = report
         result["tasks"][task] = {m: {"twin": {**twin[m]["total"], "git_commit": twin[m].get("git_commit")},

@@ -103,6 +103,12 @@ class ThetaRefinement:
                                      (mu - self._base_mu) / self._mean_bound)
 
     def apply(self, action: np.ndarray) -> np.ndarray:
+        """theta <- what `action` makes of it (`preview`); returns the new theta."""
+        self.theta = self.preview(action)
+        return self.theta
+
+    def preview(self, action: np.ndarray) -> np.ndarray:
+        """The theta `action` would give, from the current one, which stays as it is."""
         a = np.asarray(action, float).reshape(-1)
         if a.shape != (self.action_dim,):
             raise CBLError(f"delta-theta action has {a.size} entries, expected {self.action_dim}")
@@ -115,5 +121,4 @@ class ThetaRefinement:
         priors = priors / priors.sum()
         mu = mu + d_mu * self._mean_step
         mu = self._base_mu + np.clip(mu - self._base_mu, -self._mean_bound, self._mean_bound)
-        self.theta = self.model.join_theta(priors, mu)
-        return self.theta
+        return self.model.join_theta(priors, mu)

@@ -128,6 +128,16 @@ class Learner:
             handle(m)
         self.transport.subscribe(wire.key(self.run, *parts), on_sample)
 
+    @property
+    def latest_weights(self) -> bytes:
+        """The newest `weights` message, encoded (what `cbl/<run>/weights/latest` serves)."""
+        return self._latest_weights
+
+    @property
+    def latest_agent(self) -> bytes:
+        """The newest `agent` message, encoded (what `cbl/<run>/agent/latest` serves)."""
+        return self._latest_agent
+
     def _on_transitions(self, m):
         with self._lock:
             if self.first_transitions_s is None:  # how long the actors took to reach this learner

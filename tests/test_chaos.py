@@ -27,11 +27,13 @@ def _case(tmp_path, name):
 def test_the_delivery_audit_finds_a_lost_message_and_a_doubled_row(tmp_path):
     from cbl_core import wire
 
-    learner = Learner("t1", RUN_CONFIG, CFG, InProcessTransport())
+    bus = InProcessTransport()
+    learner = Learner("t1", RUN_CONFIG, CFG, bus)
+    put = bus.publisher(wire.key("t1", "transitions", "a0"))
     same = {k: np.random.rand(4, d).astype(np.float32) for k, d in (("obs", OBS), ("next_obs", OBS), ("actions", ACT))}
     same["rewards"] = np.random.rand(4).astype(np.float32)
     for seq in range(3):  # messages 1 and 2 carry the same rows
-        learner._on_transitions(wire.decode(_transitions(4, seq=seq, **(same if seq else {})), "transitions"))
+        put(_transitions(4, seq=seq, **(same if seq else {})))
     learner.ingest()
     payload = checkpoint_payload(learner, 0.0)
     save_checkpoint(tmp_path / "policy.pt", payload)

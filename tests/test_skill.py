@@ -239,7 +239,7 @@ def test_roadmap_execution_tracks_the_roadmap_branch_and_nearest_ik_the_arm(skil
 
     skill_env.reset(seed=2)
     poses = skill_env.batch_poses(0)
-    q0 = skill_env._qpos()
+    q0 = skill_env.qpos()
     near, ok = track_poses(poses, q0)
     res = kin.ik(poses, q_ref=near)
     flipped = res.q[np.arange(len(poses)), kin.branch_of(near) ^ 1]  # the other wrist
@@ -283,11 +283,11 @@ def test_episode_ends_on_constraint_violation(model):
 
     env = SkillRefinementEnv(TASK, model, constraint=refuse_all, config=default_config(TASK))
     env.reset(seed=4)
-    q0 = env._qpos()
+    q0 = env.qpos()
     _, r, term, trunc, info = env.step(np.zeros(env.action_space.shape))
     assert term and info["violation"] and not info["collision"] and info["steps"] == 0
     assert calls == [(env.config.batch_steps, 6)]
-    np.testing.assert_allclose(env._qpos(), q0)  # nothing was executed
+    np.testing.assert_allclose(env.qpos(), q0)  # nothing was executed
     assert r == -env.config.violation_penalty
     env.close()
 
@@ -308,10 +308,10 @@ def test_batch_runs_up_to_the_first_refused_pose(model):
     env = SkillRefinementEnv(TASK, model, constraint=RefuseFrom(7), config=default_config(TASK))
     try:
         env.reset(seed=4)
-        q0 = env._qpos()
+        q0 = env.qpos()
         _, r, term, trunc, info = env.step(np.zeros(env.action_space.shape))
         assert term and info["violation"] and not info["collision"] and info["steps"] == 7
-        assert not np.allclose(env._qpos(), q0)  # the seven allowed poses ran
+        assert not np.allclose(env.qpos(), q0)  # the seven allowed poses ran
         assert r < -env.config.violation_penalty + 1.0  # the penalty, plus at most the dense reward
         env.constraint = RefuseFrom(10**6)
         env.reset(seed=4)

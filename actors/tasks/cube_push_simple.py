@@ -17,6 +17,7 @@ contact with the wall or the table during the episode. Target for x_g: the cube 
 """
 from __future__ import annotations
 
+import numpy as np
 import sapien
 import torch
 
@@ -72,6 +73,10 @@ class CubePushSimpleEnv(CBLTaskEnv):
             if not hasattr(self, "_goal_xy"):
                 self._goal_xy = torch.zeros((self.num_envs, 2))
             self._goal_xy[env_idx] = goal_xy
+
+    def goal_xy(self) -> np.ndarray:
+        """The first env's goal (x, y) as drawn at its reset (the bridge's twin reports it)."""
+        return self._goal_xy[0].cpu().numpy().astype(float)
 
     # ----------------------------------------------------------------- evaluation
     def _task_success(self) -> torch.Tensor:

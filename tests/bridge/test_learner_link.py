@@ -68,7 +68,7 @@ def test_the_bridge_refines_from_the_runs_agent_and_feeds_its_learner(tmp_path, 
         agent = link.newest_agent()
         assert agent["version"] == learner.version == 1 and link.run == "bridge-test"
         refiner = FewShotRefiner(TASK, None, "sac-gmm", FewShotConfig(updates_per_episode=8), agent=agent)
-        start = refiner._starting_agent()
+        start = refiner.starting_agent()
         for mine, theirs in ((start.critic, learner.sac.critic), (start.actor, learner.sac.actor)):
             assert all(torch.equal(a, b) for a, b in zip(mine.state_dict().values(), theirs.state_dict().values()))
         assert start.alpha == pytest.approx(learner.sac.alpha)

@@ -266,7 +266,7 @@ def test_the_drawer_pi_hat_holds_past_the_nominal_range():
     policy = Path(__file__).resolve().parents[2] / "results" / "policies" / f"{task}-sac-gmm-hap.pt"
     refiner = FewShotRefiner(task, policy, episode_overrides={"junction_steps": 15})
     try:
-        sac, rng = refiner._starting_agent(), np.random.default_rng(7)
+        sac, rng = refiner.starting_agent(), np.random.default_rng(7)
         ics = [{"cabinet_xy": [rng.uniform(0.485, 0.50), rng.uniform(-0.1, 0.1)],
                 "cabinet_yaw": rng.uniform(-0.2, 0.2), "drawer_qpos": 0.0} for _ in range(10)]
         solved = sum(run_episode(refiner.env, 0, lambda o: sac.act(o, True),
