@@ -52,9 +52,10 @@ test-robot: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m robot
 
 # The quick loop while editing (under a minute): SAC, replay, checkpoints, wire protocol,
-# the learner over Zenoh, UR5 kinematics and collision model; no simulator, no training.
+# the learner over Zenoh, UR5 kinematics and collision model; no simulator, no training
+# (the chaos, experiment and robot cases count as slow: tests/conftest.py).
 test-fast: setup
-	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not slow and not robot and not chaos and not experiment"
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not slow" --durations=10
 
 bench: setup
 	$(PY) -m pip install -q -e ".[bench]"  # stable-baselines3, the learner's reference in bench pipeline

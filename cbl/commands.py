@@ -7,6 +7,8 @@ from pathlib import Path
 
 from cbl_core.errors import CBLError
 
+from .bench.targets import TARGETS
+
 
 def _print(obj, as_json: bool, human: str) -> None:
     print(json.dumps(obj) if as_json else human)
@@ -91,9 +93,11 @@ def cmd_bench_sim(args) -> int:
     ref_name, ref = next(iter(res["reference"].items()))
     print(f"control steps/s, one process, one thread, pd_joint_pos ({res['steps']} steps, best of {res['repeats']})")
     print(f"{'env':28s} {'steps/s':>9s} {'x ' + ref_name:>16s}  target")
+    target = res["target"]  # the bench's own (cbl/bench/sim.py)
     for t, v in res["tasks"].items():
-        ok = v >= 600 and res["ratio"][t] >= 0.8
-        print(f"{t:28s} {v:9.0f} {res['ratio'][t]:16.2f}  {'ok' if ok else 'MISSED'} (>=600, >=0.8x)")
+        ok = v >= target["min_steps_per_s"] and res["ratio"][t] >= target["min_ratio"]
+        print(f"{t:28s} {v:9.0f} {res['ratio'][t]:16.2f}  {'ok' if ok else 'MISSED'} "
+              f"(>={target['min_steps_per_s']}, >={target['min_ratio']}x)")
     print(f"{ref_name:28s} {ref:9.0f} {1.0:16.2f}  reference")
     return 0
 
@@ -211,8 +215,9 @@ def cmd_bench_gmr(args) -> int:
         return 0
     print(f"GMR of the {res['task']} skill model (numpy, one thread, best of 3 x {res['repeats']}):")
     for k, r in res["models"].items():
-        ok = r["trajectory_200_us"] <= 100
-        print(f"  K={k}: 200-step trajectory {r['trajectory_200_us']:6.1f} us  {'ok' if ok else 'MISSED'} (<=100); "
+        ok = r["trajectory_200_us"] <= TARGETS["gmr"]["max_trajectory_200_us"]
+        print(f"  K={k}: 200-step trajectory {r['trajectory_200_us']:6.1f} us  {'ok' if ok else 'MISSED'} "
+              f"(<={TARGETS['gmr']['max_trajectory_200_us']}); "
               f"single query {r['single_query_us']:5.1f} us; plain reference {r['reference_200_us']:8.0f} us; "
               f"max difference {r['max_abs_diff']:.1e}")
     return 0
@@ -228,10 +233,10 @@ def cmd_bench_hap(args) -> int:
     print(f"HAP roadmap {res['task']}: {res['poses']} poses, roadmap {res['roadmap_poses']} "
           f"(built in {res['build_time_s']} s{', cached' if res['from_cache'] else ''})")
     for kind, q in res["query"].items():
-        ok = q["poses_per_s"] >= 100_000
+        ok = q["poses_per_s"] >= TARGETS["hap"]["min_query_poses_per_s"]
         print(f"constraint query ({kind}): {q['poses_per_s']:,.0f} poses/s on one core "
               f"({q['queries']} poses, {q['pass_fraction']:.1%} pass, tool checked against "
-              f"{q['obstacles_checked']} boxes)  {'ok' if ok else 'MISSED'} (>=100,000)")
+              f"{q['obstacles_checked']} boxes)  {'ok' if ok else 'MISSED'} (>={TARGETS['hap']['min_query_poses_per_s']:,})")
     c = res["smoothness"]
     print(f"straight task-space moves between nearby poses ({c['pairs']} pairs, {c['samples']} samples each):")
     print(f"  {'method':12s} {'path length rad (mean/median/max)':36s} {'largest joint jump rad (mean/median/max)'}")
@@ -247,9 +252,9 @@ def cmd_bench_hap(args) -> int:
 def _sb3_rows(speed: dict) -> list:
     if speed["stable_baselines3_updates_per_s"] is None:
         return [("stable-baselines3 SAC, updates/s", "not installed (pip install .[bench])")]
-    ratio = speed["ratio_over_stable_baselines3"]
+    ratio, want = speed["ratio_over_stable_baselines3"], TARGETS["pipeline"]["min_learner_over_sb3"]
     return [("stable-baselines3 SAC, same sizes, updates/s", f"{speed['stable_baselines3_updates_per_s']:.0f}"),
-            ("  cbl / stable-baselines3, median of pairs" + ("" if ratio >= 1.3 else "  MISSED (>= 1.3)"),
+            ("  cbl / stable-baselines3, median of pairs" + ("" if ratio >= want else f"  MISSED (>= {want})"),
              f"{ratio:.2f}x")]
 
 
@@ -260,7 +265,8 @@ def cmd_bench_pipeline(args) -> int:
     if args.json:
         print(json.dumps(r))
         return 0
-    ok = r["actor_overhead_ratio"] >= 0.95
+    want = TARGETS["pipeline"]["min_actor_overhead_ratio"]
+    ok = r["actor_overhead_ratio"] >= want
     lat = r["broadcast_latency_ms"]
     mem = r["peak_memory_mib"]
     print(f"pipeline, {r['method']} on {r['task']}, {r['seconds']:.0f} s steady-state windows")
@@ -268,7 +274,7 @@ def cmd_bench_pipeline(args) -> int:
     for name, v in [
         ("bare environment, control steps/s", f"{r['bare_steps_per_s']:.0f}"),
         ("1 actor beside it (policy, publishing), steps/s", f"{r['actor_steps_per_s']:.0f}"),
-        ("  actor / bare" + ("" if ok else "  MISSED (>= 0.95)"), f"{r['actor_overhead_ratio']:.3f}"),
+        ("  actor / bare" + ("" if ok else f"  MISSED (>= {want})"), f"{r['actor_overhead_ratio']:.3f}"),
         ("1 actor alone, control steps/s", f"{r['one_actor']['steps_per_s']:.0f}"),
         ("1 actor alone, transitions/s", f"{r['one_actor']['transitions_per_s']:.1f}"),
         ("2 actors, control steps/s", f"{r['two_actors']['steps_per_s']:.0f}"),

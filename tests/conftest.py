@@ -33,3 +33,11 @@ def make_cbl_env():
     yield make
     for env in cache.values():
         env.close()
+
+
+def pytest_collection_modifyitems(config, items):
+    """The `chaos`, `experiment` and `robot` cases are slow too: `-m "not slow"` (make
+    test-fast) leaves them out without naming them."""
+    for item in items:
+        if any(item.get_closest_marker(m) for m in ("chaos", "experiment", "robot")):
+            item.add_marker(pytest.mark.slow)

@@ -6,7 +6,7 @@ import pytest
 
 from cbl.cli import main
 from cbl_core import ur5_kinematics as kin
-from helpers import assert_one_line_error, run_cli
+from helpers import assert_one_line_error, run_cli, run_main
 
 pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
 
@@ -76,16 +76,26 @@ def test_ik_unreachable_is_empty_list(capsys):
     ["train", "--resume", "r", "--settings", "paper"],  # a resumed run keeps its own settings
 ])
 def test_bad_values_give_one_line(args):
+    assert_one_line_error(*run_main(*args)[::2])
+
+
+@pytest.mark.parametrize("args", [
+    ["demos", "--task", "CBL-CubePushSimple-v0", "--seed", "abc", "--out", "d"],  # the parser
+    ["eval", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--checkpoint", "missing.pt"],  # a handler
+    ["router", "--listen", "carrier-pigeon/somewhere"],  # Zenoh's own error
+])
+def test_bad_values_give_one_line_through_the_console_entry_point(args):
+    """What a user sees: `python -m cbl` in a process of its own, no traceback."""
     assert_one_line_error(*run_cli(*args)[::2])
 
 
 def test_missing_and_corrupt_demonstrations(tmp_path):
-    rc, _, err = run_cli("replay", "--traj", str(tmp_path / "nope"), "--out", str(tmp_path / "a.gif"))
+    rc, _, err = run_main("replay", "--traj", str(tmp_path / "nope"), "--out", str(tmp_path / "a.gif"))
     assert_one_line_error(rc, err)
     assert "not found" in err
     (tmp_path / "trajectory.h5").write_bytes(b"not an hdf5 file")
     (tmp_path / "trajectory.json").write_text("{ broken json")
-    rc, _, err = run_cli("replay", "--traj", str(tmp_path), "--out", str(tmp_path / "a.gif"))
+    rc, _, err = run_main("replay", "--traj", str(tmp_path), "--out", str(tmp_path / "a.gif"))
     assert_one_line_error(rc, err)
     assert not (tmp_path / "a.gif").exists()
     assert not list(tmp_path.glob(".*partial*"))
@@ -94,13 +104,13 @@ def test_missing_and_corrupt_demonstrations(tmp_path):
 def test_bad_zenoh_config_file(tmp_path):
     bad = tmp_path / "bad.json5"
     bad.write_text("{ mode: ")
-    rc, _, err = run_cli("status", "--connect", "tcp/127.0.0.1:9", "--zenoh-config", str(bad))
+    rc, _, err = run_main("status", "--connect", "tcp/127.0.0.1:9", "--zenoh-config", str(bad))
     assert_one_line_error(rc, err)
     assert "bad Zenoh config" in err
 
 
 def test_render_rejects_wrong_suffix(tmp_path):
-    rc, _, err = run_cli("render", "--task", "CBL-CubePushSimple-v0", "--out", str(tmp_path / "x.txt"))
+    rc, _, err = run_main("render", "--task", "CBL-CubePushSimple-v0", "--out", str(tmp_path / "x.txt"))
     assert_one_line_error(rc, err)
 
 
@@ -139,9 +149,9 @@ def test_a_taken_listen_gives_one_line(role, tmp_path):
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        rc, _, err = run_cli(role, "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir",
-                             str(tmp_path / "r"), "--budget-seconds", "5", "--listen", f"tcp/127.0.0.1:{port}",
-                             "--json")
+        rc, _, err = run_main(role, "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir",
+                              str(tmp_path / "r"), "--budget-seconds", "5", "--listen", f"tcp/127.0.0.1:{port}",
+                              "--json")
     assert_one_line_error(rc, err)
     assert "--listen" in err and f"tcp/127.0.0.1:{port}" in err and "taken" in err
 
@@ -190,6 +200,6 @@ def test_a_second_run_on_one_host_takes_a_free_port_and_is_found_by_its_director
 
 
 def test_a_run_dir_without_an_endpoint_file_gives_one_line(tmp_path):
-    rc, _, err = run_cli("status", "--run-dir", str(tmp_path / "nothing-here"))
+    rc, _, err = run_main("status", "--run-dir", str(tmp_path / "nothing-here"))
     assert_one_line_error(rc, err)
     assert "endpoint.json" in err

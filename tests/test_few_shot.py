@@ -14,7 +14,7 @@ from actors.skill_episode import default_config
 from actors.skills import base_skill_model
 from bridge.few_shot import FewShotConfig, refine
 from cbl_core.errors import CBLError
-from helpers import assert_one_line_error, run_cli
+from helpers import assert_one_line_error, run_cli, run_main
 
 pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
 
@@ -88,10 +88,10 @@ def test_refine_contract_and_bad_input(tmp_path):
                       (["--task", TASK, "--checkpoint", str(tmp_path / "missing.pt")], "not found"),
                       (["--task", TASK, "--checkpoint", str(tmp_path / "junk.pt")], "not a readable checkpoint"),
                       (["--task", TASK, "--episodes", "0"], "episodes")):
-        rc, _, err = run_cli("refine", "--ic-seed", "1", *args)
+        rc, _, err = run_main("refine", "--ic-seed", "1", *args)
         assert_one_line_error(rc, err)
         assert why in err
-    rc, _, err = run_cli("refine", "--task", TASK, "--ic-seed", "-3")
+    rc, _, err = run_main("refine", "--task", TASK, "--ic-seed", "-3")
     assert_one_line_error(rc, err)
 
 

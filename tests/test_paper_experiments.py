@@ -9,7 +9,7 @@ import pytest
 
 from cbl.table1 import PAPER
 from cbl_core.names import LEARNING, TABLE1_METHODS
-from helpers import assert_one_line_error, run_cli
+from helpers import assert_one_line_error, run_cli, run_main
 
 METHODS = TABLE1_METHODS["project"]
 
@@ -112,13 +112,13 @@ def test_table1_quick_under_the_papers_settings(tmp_path):
 def test_table1_bad_input(tmp_path):
     for args, words in ((("--task", "CBL-Nope-v0"), "unknown task"), (("--seeds", "0"), "seeds"),
                         (("--episodes", "-3"), "episodes")):
-        rc, _, err = run_cli("experiment", "table1", "--out", str(tmp_path / "x"), *args)
+        rc, _, err = run_main("experiment", "table1", "--out", str(tmp_path / "x"), *args)
         assert_one_line_error(rc, err)
         assert words in err, err
     damaged = tmp_path / "d" / "table1.json"  # its rows would be lost: refused before any training
     damaged.parent.mkdir()
     damaged.write_text('{"tasks": {"CBL-DrawerPull-v0": 3}}')
-    rc, _, err = run_cli("experiment", "table1", "--out", str(damaged.parent), "--task", TASK, "--quick")
+    rc, _, err = run_main("experiment", "table1", "--out", str(damaged.parent), "--task", TASK, "--quick")
     assert_one_line_error(rc, err)
     assert "damaged" in err and damaged.read_text() == '{"tasks": {"CBL-DrawerPull-v0": 3}}', err
 

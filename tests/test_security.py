@@ -22,7 +22,7 @@ from cbl_core.zenoh_session import free_port, open_session
 from learner.learner import Learner
 
 from test_learner import CFG, RUN_CONFIG, _transitions
-from helpers import run_cli
+from helpers import run_cli, run_main
 
 pytestmark = pytest.mark.slow
 
@@ -53,9 +53,9 @@ def secured(tmp_path_factory):
 def test_cbl_certs_refuses_to_overwrite_and_bad_endpoints(secured, tmp_path):
     d = secured[0]
     before = (d / "ca.pem").read_bytes()
-    rc, _, err = run_cli("certs", "--out", str(d))
+    rc, _, err = run_main("certs", "--out", str(d))
     assert rc == 2 and "already holds a CA" in err and (d / "ca.pem").read_bytes() == before
-    rc, _, err = run_cli("certs", "--out", str(tmp_path / "x"), "--listen", "tcp/0.0.0.0:7447")
+    rc, _, err = run_main("certs", "--out", str(tmp_path / "x"), "--listen", "tcp/0.0.0.0:7447")
     assert rc == 2 and "TLS only" in err and len(err.strip().splitlines()) == 1
 
 

@@ -16,6 +16,8 @@ import numpy as np
 from actors.envs import make_env
 from actors.tasks import TASK_IDS
 
+from .targets import TARGETS
+
 REFERENCE = "PushCube-v1"
 
 
@@ -55,4 +57,4 @@ def bench_sim(steps: int = 2000, repeats: int = 3) -> dict:
     return {"steps": steps, "repeats": repeats,
             "tasks": {t: best[t] for t in TASK_IDS}, "reference": {REFERENCE: ref},
             "ratio": {t: best[t] / ref for t in TASK_IDS},
-            "target": {"min_steps_per_s": 600, "min_ratio": 0.8}}
+            "target": dict(TARGETS["sim"])}

@@ -15,7 +15,7 @@ from bridge.aruco import (AMBIGUITY_RATIO, MarkerFilter, camera_to_base, detect_
 from bridge.aruco_files import load_intrinsics, load_markers, save_intrinsics
 from bridge.calibration import board_images, calibrate
 from cbl_core.errors import CBLError
-from helpers import assert_one_line_error, run_cli
+from helpers import assert_one_line_error, run_cli, run_main
 
 W, H = 1280, 720
 K = np.array([[950.0, 0.0, 641.3], [0.0, 950.0, 358.7], [0.0, 0.0, 1.0]])
@@ -315,8 +315,8 @@ def test_cli_detect_contract(tmp_path):
     assert {"id", "corners", "rvec", "tvec"} <= set(m) and m["id"] == 7
     assert np.array(m["corners"]).shape == (4, 2) and all(isinstance(v, float) for v in m["rvec"] + m["tvec"])
     assert np.linalg.norm(np.array(m["tvec"]) - tvec) < 0.005 and rot_deg(m["rvec"], rvec) < 2
-    rc, out, err = run_cli("aruco", "detect", "--image", str(tmp_path / "nope.png"), "--intrinsics",
-                           str(tmp_path / "K.yaml"), "--marker-length", "0.05", "--json")
+    rc, out, err = run_main("aruco", "detect", "--image", str(tmp_path / "nope.png"), "--intrinsics",
+                            str(tmp_path / "K.yaml"), "--marker-length", "0.05", "--json")
     assert_one_line_error(rc, err)
     assert "nope.png" in err
 
@@ -332,8 +332,8 @@ def test_cli_calibrate_and_board(tmp_path, board_views):
     res = json.loads(out)
     assert res["views"] == 8 and res["rms"] < 0.5
     assert load_intrinsics(tmp_path / "K.yaml", (W, H))[0][0, 0] == pytest.approx(K[0, 0], rel=0.02)
-    rc, out, err = run_cli("aruco", "calibrate", "--images", str(tmp_path / "none*.png"), "--out",
-                           str(tmp_path / "K2.yaml"))
+    rc, out, err = run_main("aruco", "calibrate", "--images", str(tmp_path / "none*.png"), "--out",
+                            str(tmp_path / "K2.yaml"))
     assert_one_line_error(rc, err)
     rc, out, err = run_cli("aruco", "board", "--out", str(tmp_path / "print"), "--markers", "0,5", "--dpi", "150")
     assert rc == 0, err

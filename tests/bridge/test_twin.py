@@ -43,6 +43,7 @@ def test_discrepancies_are_validated():
         TwinWorld("CBL-NoSuchTask-v0")
 
 
+@pytest.mark.slow  # a SAPIEN scene: not in make test-fast
 def test_the_twin_puts_its_discrepancies_on_the_ic(world):
     ic = world.reset(3)
     truth = world.truth()
@@ -70,6 +71,7 @@ def marker_camera(world):
 # The targets are at 0.5 m; at 0.3 m and 1 m the bounds only catch a broken path (measured:
 # docs/robot.md). Rendered edges come out a fraction of a pixel inside the black square, as
 # through a camera's gamma, so the marker looks smaller and further: the error grows with distance.
+@pytest.mark.slow  # a SAPIEN scene: not in make test-fast
 @pytest.mark.parametrize("distance, mm, deg", [(0.3, 5.0, 2.0), (0.5, 5.0, 2.0), (1.0, 30.0, 5.0)])
 def test_a_5cm_marker_rendered_by_the_twin_is_perceived_within_the_targets(marker_camera, distance, mm, deg):
     """The median error of detection on the rendered pixels, the marker facing the camera
@@ -92,6 +94,7 @@ def test_a_5cm_marker_rendered_by_the_twin_is_perceived_within_the_targets(marke
     assert np.median(pos_err) <= mm and np.median(rot_err) <= deg, (pos_err, rot_err)
 
 
+@pytest.mark.slow  # a SAPIEN scene: not in make test-fast
 def test_the_mirror_recovers_the_base_offset_and_the_cube_from_perception(world, tmp_path):
     ic = world.reset(3)
     cam = world.camera()
@@ -110,6 +113,7 @@ def test_the_mirror_recovers_the_base_offset_and_the_cube_from_perception(world,
         mirror.close()
 
 
+@pytest.mark.slow  # a SAPIEN scene: not in make test-fast
 def test_the_drawer_mirror_recovers_the_cabinet_and_the_opening_from_perception(tmp_path):
     """The drawer's layout (bridge.scenes.DrawerScene): the cabinet's place and yaw and the
     drawer's opening, from the rendered markers, for a closed and an opened drawer."""
@@ -141,6 +145,7 @@ def test_the_drawer_mirror_recovers_the_cabinet_and_the_opening_from_perception(
         world.close()
 
 
+@pytest.mark.slow  # a SAPIEN scene: not in make test-fast
 def test_stale_markers_hold_the_twin_robot_within_one_control_period(world, tmp_path):
     world.reset(4)
     cam = world.camera()
@@ -212,6 +217,7 @@ def test_cbl_bridge_refuses_bad_combinations(tmp_path):
                  "--connect", "tcp/127.0.0.1:1"]) != 0  # the GMM has no policy to take from a run
 
 
+@pytest.mark.slow  # a SAPIEN scene: not in make test-fast
 def test_a_tool_marker_that_disagrees_with_the_joints_stops_the_bridge(world, tmp_path):
     """The hand-eye check: with the tool marker 5 cm off where M.yaml's mount says, the
     perceived flange is 5 cm off the joints' flange; the episode ends, and the log says why."""

@@ -13,7 +13,7 @@ from cbl_core.ur5_collision import TOOL_RADII, Box, tool_clear, tool_clearance
 from cbl_core.ur5_model import PADDLE_RADIUS, PUSHER_LENGTH
 from hap.roadmap import PoseConstraint
 from hap_helpers import OTHER_TASK, TASK
-from helpers import assert_one_line_error, run_cli
+from helpers import assert_one_line_error, run_cli, run_main
 
 DOWN = kin.matrix_to_axis_angle(R_DOWN)
 TABLE = Box("table", (0.0, 0.0, -0.05), (2.0, 2.0, 0.05))  # top face at z = 0
@@ -196,6 +196,6 @@ def test_hap_audit_bad_input(rm_file, tmp_path):
                         (("--task", OTHER_TASK, "--roadmap", str(rm_file)), "built for"),
                         (("--task", TASK, "--roadmap", str(bad)), "not a readable"),
                         (("--task", TASK, "--episodes", "0"), "episodes")):
-        rc, _, err = run_cli("hap", "audit", *args)
+        rc, _, err = run_main("hap", "audit", *args)
         assert_one_line_error(rc, err)
         assert words in err, err

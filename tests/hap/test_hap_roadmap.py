@@ -13,7 +13,7 @@ from hap.build import HAPParams, default_cache_dir, fingerprint, load_or_build
 from hap.metric import ORIENTATION_WEIGHT, pose_metric
 from hap.roadmap import REQUIRED, Roadmap
 from hap_helpers import ARRAYS, OTHER_TASK, PARAMS, PNG_SIGNATURE, TASK, coarse_space
-from helpers import assert_one_line_error, run_cli
+from helpers import assert_one_line_error, run_cli, run_main
 
 pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
 
@@ -341,7 +341,7 @@ def test_cli_info_human(rm_file, capsys):
 def test_cli_info_corrupt_file_is_one_line(tmp_path):
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"\x00not a zip file" * 50)
-    rc, out, err = run_cli("hap", "info", str(bad))
+    rc, out, err = run_main("hap", "info", str(bad))
     assert_one_line_error(rc, err)
     assert "bad.npz" in err
 

@@ -9,7 +9,7 @@ from actors.scene_probe import parse_box, start_qpos
 from cbl_core.errors import CBLError
 from cbl_core.ur5_collision import UR5CollisionModel
 from hap_helpers import TASK
-from helpers import assert_one_line_error, run_cli
+from helpers import assert_one_line_error, run_cli, run_main
 
 
 def test_a_box_is_six_numbers_with_positive_half_sizes():
@@ -49,7 +49,7 @@ def test_hap_probe_bad_input():
     for args, words in ((("--task", "CBL-Nope-v0"), "unknown task"),
                         (("--task", TASK, "--add-box", "1,2"), "cx,cy,cz"),
                         (("--task", TASK, "--episodes", "0"), "episodes")):
-        rc, _, err = run_cli("hap", "probe", *args)
+        rc, _, err = run_main("hap", "probe", *args)
         assert_one_line_error(rc, err)
         assert words in err, err
     assert np.all(np.isfinite(start_qpos(TASK)))
