@@ -9,6 +9,15 @@ if str(ROOT) not in sys.path:  # so `pytest` works as well as `python -m pytest`
     sys.path.insert(0, str(ROOT))
 
 
+@pytest.fixture
+def small_world(tmp_path_factory, monkeypatch):
+    """A private skill and roadmap cache for the session (CBL_CACHE) and skills fitted from
+    6 demonstrations, so a test that trains or refines takes seconds. A module takes it
+    with `pytestmark = [..., pytest.mark.usefixtures("small_world")]`."""
+    monkeypatch.setenv("CBL_CACHE", str(tmp_path_factory.getbasetemp() / "cbl-cache"))
+    monkeypatch.setattr("actors.skills.DEMOS", 6)
+
+
 @pytest.fixture(scope="session")
 def make_cbl_env():
     """Factory: make_cbl_env(task_id, control_mode="pd_joint_pos", **kwargs) -> env.

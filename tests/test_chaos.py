@@ -15,7 +15,7 @@ from learner.checkpoint import save_checkpoint
 from learner.learner import Learner
 from learner.training_loop import checkpoint_payload
 
-from test_learner import ACT, CFG, OBS, RUN_CONFIG, _transitions
+from small_learner import ACT, CFG, OBS, RUN_CONFIG, transitions_message as _transitions
 
 
 def _case(tmp_path, name):

@@ -13,7 +13,7 @@ from helpers import free_port
 from learner.checkpoint import load_checkpoint, save_checkpoint
 from learner.learner import Learner
 from learner.training_loop import checkpoint_payload, restore
-from test_learner import ACT, CFG, OBS, RUN_CONFIG
+from small_learner import ACT, CFG, OBS, RUN_CONFIG
 
 
 def test_the_spool_keeps_what_is_not_acked_within_its_bound():

@@ -16,16 +16,11 @@ from bridge.few_shot import FewShotConfig, refine
 from cbl_core.errors import CBLError
 from helpers import assert_one_line_error, run_cli, run_main
 
-pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
+# simulator episodes, demonstrations or training: not in make test-fast
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("small_world")]
 
 TASK = "CBL-CubePushSimple-v0"
 KEYS = {"task", "ic_seed", "episodes", "success_by_episode", "first_success", "seconds"}
-
-
-@pytest.fixture(autouse=True)
-def small_world(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("CBL_CACHE", str(tmp_path_factory.getbasetemp() / "cbl-cache"))
-    monkeypatch.setattr("actors.skills.DEMOS", 6)
 
 
 def _gmm_outcomes(n: int) -> list:

@@ -11,16 +11,9 @@ import zenoh
 from cbl_core import wire
 from cbl_core.zenoh_session import open_session
 from helpers import free_port
-from learner.learner import Learner, policy_spec
-from learner.sac import SACConfig
+from small_learner import ACT, CFG, OBS, RUN_CONFIG, transitions_message as _transitions
+from learner.learner import Learner
 from learner.metrics import EpisodeWindow
-
-OBS, ACT = 6, 5
-CFG = SACConfig(hidden=32, batch_size=16, learning_starts=16, updates_per_transition=2.0)
-RUN_CONFIG = {"task": "CBL-CubePushSimple-v0", "method": "sac-gmm", "seed": 0, "skill_model": {"k": 5},
-              "episode_config": {"batch_steps": 40}, "policy_spec": policy_spec(OBS, ACT, CFG),
-              "validation": {"every": 50, "episodes": 20}}
-
 
 @pytest.fixture
 def pair():
@@ -38,15 +31,6 @@ def _get(peer, *parts, kind):
         if r.ok is not None:
             return wire.decode(r.ok.payload.to_bytes(), kind)
     raise AssertionError(f"no reply on {parts}")
-
-
-def _transitions(n, version=0, seq=0, **over):
-    f = dict(run="t1", actor_id="a0", stream=1, seq=seq, episode_ids=np.zeros(n, np.int64), weights_version=version,
-             obs=np.random.rand(n, OBS).astype(np.float32), actions=np.random.rand(n, ACT).astype(np.float32),
-             rewards=np.random.rand(n).astype(np.float32), next_obs=np.random.rand(n, OBS).astype(np.float32),
-             dones=np.zeros(n, np.float32))
-    f.update(over)
-    return wire.encode("transitions", "a0", **f)
 
 
 def _wait(cond, seconds=10.0):

@@ -12,17 +12,12 @@ from learner.checkpoint import load_checkpoint
 from learner.configs import sac_config
 from learner.metrics import read_metrics
 
-pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
+# simulator episodes, demonstrations or training: not in make test-fast
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("small_world")]
 
 TASK = "CBL-CubePushSimple-v0"
 SAME = ["episodes", "transitions", "updates", "weights_version", "success_rate", "collision_rate",
         "violation_rate", "alpha", "validation_success"]
-
-
-@pytest.fixture(autouse=True)
-def small_world(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("CBL_CACHE", str(tmp_path_factory.getbasetemp() / "cbl-cache"))
-    monkeypatch.setattr("actors.skills.DEMOS", 6)
 
 
 def test_in_process_and_zenoh_runs_are_the_same(tmp_path):

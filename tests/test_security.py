@@ -21,7 +21,7 @@ from cbl_core.transport import ZenohTransport
 from cbl_core.zenoh_session import free_port, open_session
 from learner.learner import Learner
 
-from test_learner import CFG, RUN_CONFIG, _transitions
+from small_learner import CFG, RUN_CONFIG, transitions_message as _transitions
 from helpers import run_cli, run_main
 
 pytestmark = pytest.mark.slow

@@ -22,11 +22,8 @@ EVAL_KEYS = {"task", "method", "episodes", "success_rate", "collision_rate", "vi
 
 
 @pytest.fixture(autouse=True)
-def small_world(tmp_path_factory, monkeypatch):
-    """A private cache, few demonstrations and a coarse roadmap, so each test takes seconds."""
-    cache = tmp_path_factory.getbasetemp() / "cbl-cache"
-    monkeypatch.setenv("CBL_CACHE", str(cache))
-    monkeypatch.setattr("actors.skills.DEMOS", 6)
+def coarse_roadmap(small_world, monkeypatch):
+    """The small world (tests/conftest.py) with a coarse roadmap, so each test takes seconds."""
     monkeypatch.setattr(hap_spaces, "RESOLUTION", 0.1)
 
 

@@ -24,15 +24,10 @@ from cbl_core.transport import ZenohTransport
 from helpers import free_port
 from learner.learner import Learner
 
-pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
+# simulator episodes, demonstrations or training: not in make test-fast
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("small_world")]
 
 TASK = "CBL-CubePushSimple-v0"
-
-
-@pytest.fixture(autouse=True)
-def small_world(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("CBL_CACHE", str(tmp_path_factory.getbasetemp() / "cbl-cache"))
-    monkeypatch.setattr("actors.skills.DEMOS", 6)
 
 
 def _an_ic_the_gmm_fails() -> int:

@@ -14,16 +14,10 @@ from bridge.rtde_backend import NOT_INSTALLED, SERVO_STOP_DECELERATION, RTDEBack
 from bridge.safety import SafetyLimits, SafetyMonitor
 from cbl_core import ur5_kinematics as kin
 from cbl_core.errors import CBLError
-from ur_standin import START_POSE, StandInUR
+from ur_standin import START_POSE, StandInUR, assert_ends_with_stop_then_script, make_backend
 
 PERIOD = 1 / 125.0
 WAYPOINT = 0.05  # s, the skill's period
-FakeUR5 = StandInUR  # test_safety's name for it
-
-
-def make_backend(robot, **kw):
-    return RTDEBackend("ur5.test", control_factory=robot.control, receive_factory=robot.receive,
-                       dashboard_factory=robot.dashboard, **kw)
 
 
 @pytest.fixture
@@ -31,14 +25,6 @@ def ur():
     robot = StandInUR()
     yield robot
     robot.close()
-
-
-def assert_ends_with_stop_then_script(robot):
-    names = [n for n in robot.names() if n in ("servoL", "servoStop", "stopScript")]
-    assert names.count("stopScript") == 1, robot.names()[-12:]
-    i = names.index("stopScript")
-    assert i > 0 and names[i - 1] == "servoStop", names[-5:]
-    assert "servoL" not in names[i:]
 
 
 def line(start, direction, speed, n, dt=WAYPOINT):

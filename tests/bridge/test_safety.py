@@ -16,7 +16,7 @@ from bridge.safety import BridgeAbort, SafetyLimits, SafetyMonitor
 from cbl_core import ur5_kinematics as kin
 from cbl_core.errors import CBLError
 from hap.roadmap import PoseConstraint
-from test_robot import START_POSE, FakeUR5, assert_ends_with_stop_then_script, make_backend
+from ur_standin import START_POSE, StandInUR, assert_ends_with_stop_then_script, make_backend
 
 DT = 0.1  # s, the policy's step
 # Most tests run the servo loop at 10 Hz: this host's stalls (a thread can wake 100 ms
@@ -31,7 +31,7 @@ def rig(tmp_path):
     made = []
 
     def make(limits=None, frequency=SLOW, log="run.jsonl", **kw):
-        robot = FakeUR5()
+        robot = StandInUR()
         backend = make_backend(robot, frequency=frequency)
         backend.connect()
         monitor = SafetyMonitor(limits or SafetyLimits(), backend, tmp_path / log, **kw)

@@ -292,3 +292,20 @@ class _Dashboard:
 
     def play(self):
         return self.ur.ctrl.play()
+
+
+def make_backend(robot: StandInUR, **kw):
+    """The bridge's RTDE backend on this stand-in (its three interfaces as the factories)."""
+    from bridge.rtde_backend import RTDEBackend
+
+    return RTDEBackend("ur5.test", control_factory=robot.control, receive_factory=robot.receive,
+                       dashboard_factory=robot.dashboard, **kw)
+
+
+def assert_ends_with_stop_then_script(robot: StandInUR) -> None:
+    """Every way out of a session: servoStop, then stopScript once, and no servoL after."""
+    names = [n for n in robot.names() if n in ("servoL", "servoStop", "stopScript")]
+    assert names.count("stopScript") == 1, robot.names()[-12:]
+    i = names.index("stopScript")
+    assert i > 0 and names[i - 1] == "servoStop", names[-5:]
+    assert "servoL" not in names[i:]
