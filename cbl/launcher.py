@@ -143,7 +143,7 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
 
     `transport`: "inprocess" (`cbl train --local`: one process, no sockets) or "zenoh" (the
     same loop with the learner and the actor on two Zenoh sessions over loopback; with the
-    same seed both give the same run, which tests/test_one_core.py checks).
+    same seed both give the same run, which tests/cbl/test_one_core.py checks).
 
     `threads`: torch's intra-op threads, one as in an actor process. Torch's default (one
     per core) costs little alone, but two processes that each spin one per core fight over

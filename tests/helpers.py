@@ -1,6 +1,9 @@
 """Helpers shared by several test files."""
 import subprocess
 import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]  # the repository's root
 
 
 def run_cli(*args, env=None, timeout=240):

@@ -9,7 +9,7 @@ import pytest
 
 from cbl.table1 import PAPER
 from cbl_core.names import LEARNING, TABLE1_METHODS
-from helpers import assert_one_line_error, run_cli, run_main
+from helpers import REPO, assert_one_line_error, run_cli, run_main
 
 METHODS = TABLE1_METHODS["project"]
 
@@ -23,7 +23,7 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 def test_table1_quick_end_to_end_and_resumable(tmp_path):
     out = tmp_path / "t1"
     # A row built elsewhere (the committed drawer row) stays in the table this run rewrites.
-    committed = json.loads((Path(__file__).resolve().parent.parent / "results" / "table1.json").read_text())["tasks"]
+    committed = json.loads((REPO / "results" / "table1.json").read_text())["tasks"]
     out.mkdir()
     (out / "table1.json").write_text(json.dumps({"tasks": {"CBL-DrawerPull-v0": committed["CBL-DrawerPull-v0"]}}))
     rc, stdout, err = run_cli("experiment", "table1", "--out", str(out), "--task", TASK, "--quick", "--json",
@@ -150,7 +150,7 @@ def test_cbl_eval_on_a_committed_policy_reproduces_its_table_row():
     committed policy (its median seed) over the first ICs of the table's held-out stream
     gives what the table recorded for those ICs, within sampling error."""
 
-    results = Path(__file__).resolve().parent.parent / "results"
+    results = REPO / "results"
     table = json.loads((results / "table1.json").read_text())
     # The drawer's SAC-GMM-HAP row: its policy is pi-hat, the one cbl refine and cbl bridge start from.
     task, method = "CBL-DrawerPull-v0", "sac-gmm-hap"

@@ -6,7 +6,7 @@ import pytest
 
 from cbl.cli import main
 from cbl_core import ur5_kinematics as kin
-from helpers import assert_one_line_error, run_cli, run_main
+from helpers import REPO, assert_one_line_error, run_cli, run_main
 
 pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
 
@@ -128,11 +128,9 @@ def test_help_on_every_subcommand():
 def test_deploy_zenoh_configs_parse():
     """Every role's config in deploy/zenoh opens as a Zenoh config, keeping its own mode."""
     import json
-    from pathlib import Path
-
     from cbl_core.zenoh_session import zenoh_config
 
-    files = sorted(Path(__file__).parents[1].glob("deploy/zenoh/*.json5"))
+    files = sorted(REPO.glob("deploy/zenoh/*.json5"))
     assert {f.stem for f in files} >= {"learner", "actor", "router"}
     for f in files:
         cfg = zenoh_config(config_file=str(f), connect=["tcp/127.0.0.1:7447"])

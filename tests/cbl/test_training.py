@@ -10,6 +10,7 @@ import actors  # noqa: F401
 import actors.hap_spaces as hap_spaces
 from actors.evaluation import evaluate
 from cbl.launcher import train_local
+from helpers import REPO
 from learner.metrics import METRICS
 from cbl_core.errors import CBLError
 from learner.checkpoint import load_checkpoint
@@ -91,9 +92,7 @@ def test_every_learning_method_trains_and_evaluates(method, tmp_path):
 
 def test_committed_policies_evaluate():
     """results/policies/<task>-sac-gmm-hap.pt: usable by cbl eval as they are."""
-    from pathlib import Path
-
-    found = sorted((Path(__file__).resolve().parent.parent / "results" / "policies").glob("*-sac-gmm-hap.pt"))
+    found = sorted((REPO / "results" / "policies").glob("*-sac-gmm-hap.pt"))
     assert {p.name.split("-sac-gmm-hap")[0] for p in found} == {
         "CBL-DrawerPull-v0", "CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0"}
     for p in found:

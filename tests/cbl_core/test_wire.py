@@ -9,7 +9,7 @@ import pytest
 
 from cbl_core import wire
 from cbl_core.wire import RejectCounter, WireError, decode, encode, key
-from helpers import free_port
+from helpers import REPO, free_port
 
 B, OBS, ACT = 4, 6, 35
 
@@ -180,9 +180,7 @@ def test_the_protocol_document_lists_what_the_code_accepts():
     """docs/wire-protocol.md and wire.SCHEMAS name the same kinds, each section names every
     field of its kind, and a field table names no field the code does not know."""
     import re
-    from pathlib import Path
-
-    doc = (Path(__file__).resolve().parent.parent / "docs" / "wire-protocol.md").read_text()
+    doc = (REPO / "docs" / "wire-protocol.md").read_text()
     kinds_row = next(line for line in doc.splitlines() if line.startswith("| `kind` |"))
     assert set(re.findall(r"`(\w+)`", kinds_row.split("|")[3])) == set(wire.SCHEMAS)
     sections = dict(re.findall(r"^### `(\w+)`[^\n]*\n(.*?)(?=^##|\Z)", doc, re.S | re.M))
