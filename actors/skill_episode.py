@@ -353,10 +353,10 @@ class SkillRefinementEnv(gym.Env):
         reward -= cfg.violation_penalty * info["violation"]
         # The skill's last batch is a terminal state of this MDP, not a time limit: the
         # paper's objective (eq. 2) sums over the nu batches only, and after the last one
-        # the trajectory is over. Marked as a truncation (as it once was), SAC bootstrapped
-        # past it, so an episode that merely ran out was worth about r / (1 - gamma) = 100 x
-        # its dense reward, more than a success; in our runs the policy then learned to park
-        # the tool away from the cube and avoid every termination.
+        # the trajectory is over. Marked as a truncation, SAC would bootstrap past it, and an
+        # episode that merely ran out would be worth about r / (1 - gamma) = 100 x its dense
+        # reward, more than a success: measured so, the policy learned to park the tool away
+        # from the cube and avoid every termination.
         terminated = (info["success"] or info["collision"] or info["violation"]
                       or self.batch >= cfg.batches)
         return self._last.copy(), reward, terminated, False, info

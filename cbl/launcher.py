@@ -220,8 +220,6 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
     only); `validation` ({"every", "episodes"}) the validating actor's cadence. The bounds:
     `replay_capacity` (None: the method's), each actor's `spool_messages`, and the largest
     message any role decodes, `max_message_bytes` (None: wire.MAX_MESSAGE_BYTES)."""
-    from actors.supervisor import ActorSupervisor
-
     if actors < 1:
         raise CBLError(f"--actors must be at least 1, got {actors}")
     check_budgets(budget_episodes, budget_updates, budget_seconds)
@@ -237,9 +235,42 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
                                           validation=validation, replay_capacity=replay_capacity, settings=settings)
     run = run or run_id_for(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    listen = announce_endpoint(run, run_dir, listen, progress)
-    ctx = mp.get_context("spawn")
     log = (lambda m: print(m, file=sys.stderr)) if progress else (lambda m: None)
+    # Two runs started together on one host can both find the default endpoint free, and the
+    # later learner then cannot bind it: where the user named no endpoint, take a free one.
+    for attempt in (1, 2):
+        endpoint = announce_endpoint(run, run_dir, listen, progress)
+        try:
+            summary = _learner_and_actors(run, run_config, sac_cfg, run_dir, endpoint, actors, seed, log,
+                                          budget_episodes=budget_episodes, budget_updates=budget_updates,
+                                          budget_seconds=budget_seconds, resume=resume, progress=progress,
+                                          report_every=report_every, checkpoint_every=checkpoint_every,
+                                          broadcast_every=broadcast_every, max_message_bytes=max_message_bytes,
+                                          spool_messages=spool_messages)
+            break
+        except CBLError as e:
+            if listen is not None or attempt == 2 or "the address is taken" not in str(e):
+                raise
+            log(f"{endpoint} was taken as the learner started (another run starting?): trying a free port")
+    val = run_config["validation"]
+    # Without a validated snapshot `cbl eval` takes the final weights already.
+    if int(val["every"]) > 0 and int(val["episodes"]) > 0 and summary.get("selection") is not None:
+        summary["final_validation"] = validate_final(run_dir, task, method, int(run_config["seed"]),
+                                                     int(val["episodes"]), int(summary["episodes"]))
+        if summary["final_validation"]["selected"]:
+            summary["selection"] = summary["final_validation"]["selection"]
+        atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
+    return summary
+
+
+def _learner_and_actors(run: str, run_config: dict, sac_cfg, run_dir: Path, listen: str, actors: int, seed: int,
+                        log, *, budget_episodes, budget_updates, budget_seconds, resume, progress, report_every,
+                        checkpoint_every, broadcast_every, max_message_bytes, spool_messages) -> dict:
+    """One distributed run on `listen`: the learner's process (kept alive by LearnerKeeper)
+    and the actors' supervisor, until the learner's budget; its summary."""
+    from actors.supervisor import ActorSupervisor
+
+    ctx = mp.get_context("spawn")
     learner = LearnerKeeper(ctx, _learner_entry, dict(
         run=run, run_config=run_config, sac_config=sac_cfg, run_dir=str(run_dir),
         budget_episodes=budget_episodes, budget_updates=budget_updates, budget_seconds=budget_seconds,
@@ -276,14 +307,6 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
     summary["actors"] = actors
     summary.setdefault("limits", {})["spool_messages"] = spool_messages
     summary["learner_restarts"] = learner.restarts
-    val = run_config["validation"]
-    # Without a validated snapshot `cbl eval` takes the final weights already.
-    if int(val["every"]) > 0 and int(val["episodes"]) > 0 and summary.get("selection") is not None:
-        summary["final_validation"] = validate_final(run_dir, task, method, int(run_config["seed"]),
-                                                     int(val["episodes"]), int(summary["episodes"]))
-        if summary["final_validation"]["selected"]:
-            summary["selection"] = summary["final_validation"]["selection"]
-        atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
     return summary
 
 

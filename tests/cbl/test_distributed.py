@@ -232,3 +232,35 @@ def test_plain_sac_validates_under_the_papers_settings_without_a_restart(tmp_pat
     assert res["actor_restarts"] == 0 and res["actors_seen"] == 1
     assert res["selection"] is not None and res["arm_collisions"] <= res["collisions"]
     assert res["branch_switches"] >= 0
+
+
+def test_a_learner_that_loses_the_default_endpoint_to_another_run_takes_a_free_one(tmp_path, monkeypatch):
+    """Two runs started together both find the default endpoint free; the later learner
+    cannot bind it. Where no --listen was given, the run starts again on a free port."""
+    import cbl.launcher as launcher
+    from cbl_core.errors import CBLError
+
+    tried = []
+
+    def learner_and_actors(run, run_config, sac_cfg, run_dir, listen, *args, **kwargs):
+        tried.append(listen)
+        if len(tried) == 1:
+            raise CBLError(f"the learner failed: Zenoh cannot listen on {listen}: the address is taken (another run)")
+        return {"episodes": 0, "selection": None}
+
+    monkeypatch.setattr(launcher, "_learner_and_actors", learner_and_actors)
+    taken = {"n": 0}
+
+    def announce(run, run_dir, listen, progress=True):  # the default first, then a free port
+        taken["n"] += 1
+        return launcher.DEFAULT_LISTEN if taken["n"] == 1 else f"tcp/127.0.0.1:{free_port()}"
+
+    monkeypatch.setattr(launcher, "announce_endpoint", announce)
+    assert launcher.train_distributed(TASK, "sac-gmm", 1, tmp_path, budget_episodes=1, progress=False)["episodes"] == 0
+    assert len(tried) == 2 and tried[0] == launcher.DEFAULT_LISTEN and tried[1] != tried[0]
+    tried.clear()
+    taken["n"] = 0
+    with pytest.raises(CBLError, match="taken"):  # an endpoint the user named is not swapped
+        launcher.train_distributed(TASK, "sac-gmm", 1, tmp_path, budget_episodes=1, progress=False,
+                                   listen=launcher.DEFAULT_LISTEN)
+    assert len(tried) == 1
