@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from cbl_core import wire
+from cbl_core.waiting import wait_until
 from cbl_core.delivery import Ledger, Spool, TransitionSender
 from cbl_core.transport import ZenohTransport
 from helpers import free_port
@@ -69,13 +70,6 @@ def test_acks_are_validated():
         wire.decode(wire.encode("transitions", "a0", **t), "transitions")
 
 
-def _wait(cond, seconds=10.0):
-    deadline = time.time() + seconds
-    while not cond() and time.time() < deadline:
-        time.sleep(0.02)
-    return cond()
-
-
 def test_a_learner_crash_loses_nothing_the_actor_finished_and_stores_nothing_twice(tmp_path):
     port = free_port()
     endpoint = {"listen": [f"tcp/127.0.0.1:{port}"]}
@@ -94,11 +88,11 @@ def test_a_learner_crash_loses_nothing_the_actor_finished_and_stores_nothing_twi
             next_obs=np.random.rand(2, OBS).astype(np.float32), dones=np.zeros(2, np.float32)))
 
     def ingested(learner, n):
-        return _wait(lambda: learner.ingest() >= 0 and learner.replay.inserted == n)
+        return wait_until(lambda: learner.ingest() >= 0 and learner.replay.inserted == n, 10.0)
 
     def linked(learner):  # an ack has reached the actor: the link is up
         before = sender.spool.acks
-        return _wait(lambda: learner.publish_acks() or sender.spool.acks > before)
+        return wait_until(lambda: learner.publish_acks() or sender.spool.acks > before, 10.0)
 
     try:
         assert linked(a)
@@ -112,7 +106,7 @@ def test_a_learner_crash_loses_nothing_the_actor_finished_and_stores_nothing_twi
             send()
         assert ingested(a, 20)
         a.publish_acks()
-        assert _wait(lambda: len(sender.spool) == 4)  # 0-5 checkpointed; 6-9 only stored
+        assert wait_until(lambda: len(sender.spool) == 4, 10.0)  # 0-5 checkpointed; 6-9 only stored
     finally:
         a.close()  # the crash: 6-9 are gone with it
     for _ in range(2):
@@ -122,11 +116,11 @@ def test_a_learner_crash_loses_nothing_the_actor_finished_and_stores_nothing_twi
         restore(b, load_checkpoint(tmp_path / "policy.pt"))
         assert linked(b)  # the actor's session has found the new learner
         send()  # seq 12, past what b has: out of order
-        assert _wait(lambda: b.ingest() >= 0 and b.ledger.out_of_order == 1)
+        assert wait_until(lambda: b.ingest() >= 0 and b.ledger.out_of_order == 1, 10.0)
         sender.resend_after = 0.3
         time.sleep(0.4)
         b.publish_acks()  # b has 0-5: the spool sends 6-12 again
-        assert _wait(lambda: sender.redeliver() >= 0 and b.ingest() >= 0 and b.replay.inserted == 2 * 13)
+        assert wait_until(lambda: sender.redeliver() >= 0 and b.ingest() >= 0 and b.replay.inserted == 2 * 13, 10.0)
         send()
         assert ingested(b, 2 * 14)
         assert b.ledger.stored == {"a0": 13} and b.ledger.duplicates == 0 and sender.spool.dropped == 0

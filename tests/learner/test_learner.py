@@ -9,6 +9,7 @@ import pytest
 import zenoh
 
 from cbl_core import wire
+from cbl_core.waiting import wait_until
 from cbl_core.zenoh_session import open_session
 from helpers import free_port
 from small_learner import ACT, CFG, OBS, RUN_CONFIG, transitions_message as _transitions
@@ -33,13 +34,6 @@ def _get(peer, *parts, kind):
     raise AssertionError(f"no reply on {parts}")
 
 
-def _wait(cond, seconds=10.0):
-    deadline = time.time() + seconds
-    while not cond() and time.time() < deadline:
-        time.sleep(0.02)
-    return cond()
-
-
 def test_late_joiner_gets_the_newest_weights_and_run_config(pair):
     learner, peer = pair
     for _ in range(3):
@@ -56,11 +50,11 @@ def test_rate_limiter_status_and_lag(pair):
     learner, peer = pair
     pub = peer.declare_publisher(wire.key("t1", "transitions", "a0"), congestion_control=zenoh.CongestionControl.BLOCK)
     pub.put(_transitions(8))
-    assert _wait(lambda: learner.ingest() or learner.replay.inserted == 8)
+    assert wait_until(lambda: learner.ingest() or learner.replay.inserted == 8, 10.0)
     assert learner.updates_allowed() == 0  # below learning_starts: collect only
     learner.version = 4
     pub.put(_transitions(24, version=1, seq=1))
-    assert _wait(lambda: learner.ingest() or learner.replay.inserted == 32)
+    assert wait_until(lambda: learner.ingest() or learner.replay.inserted == 32, 10.0)
     # samples per insert = 2 updates per transition, counted from learning_starts (16):
     # (32 - 16) * 2 = 32 updates, never more.
     assert learner.updates_allowed() == 32
@@ -91,7 +85,7 @@ def test_actors_wait_while_the_learner_owes_updates():
         time.sleep(0.5)
         pub = actor_link.publisher(wire.key("t1", "transitions", "a0"))
         pub(_transitions(40))
-        assert _wait(lambda: learner.ingest() or learner.replay.inserted == 40)
+        assert wait_until(lambda: learner.ingest() or learner.replay.inserted == 40, 10.0)
         st = wire.decode(actor_link.query(wire.key("t1", "status"))[0], "learner_status")
         assert st["updates_owed"] == (40 - 16) * 2 == 48 and st["max_updates_owed"] == 8
         # nobody steps the learner: the actor waits, then (stop) gives up
@@ -107,7 +101,7 @@ def test_actors_wait_while_the_learner_owes_updates():
         waited = wait_for_learner(actor_link, "t1", wire.RejectCounter())
         assert learner.updates_allowed() <= 8 + 4 and waited > 0.3
         # a learner that keeps up costs nothing, and no learner at all means go on
-        assert _wait(lambda: learner.updates_allowed() == 0)
+        assert wait_until(lambda: learner.updates_allowed() == 0, 10.0)
         assert wait_for_learner(actor_link, "t1", wire.RejectCounter()) == 0.0
         assert wait_for_learner(actor_link, "another-run", wire.RejectCounter()) == 0.0
     finally:
@@ -122,7 +116,7 @@ def test_bad_messages_are_counted_and_never_stored(pair):
            _transitions(4, actions=np.zeros((4, ACT + 1), np.float32)), _transitions(4, run="other")]
     for b in bad:
         pub.put(b)
-    assert _wait(lambda: learner.rejects.total == len(bad))
+    assert wait_until(lambda: learner.rejects.total == len(bad), 10.0)
     learner.ingest()
     assert learner.replay.inserted == 0
 
@@ -140,7 +134,7 @@ def test_validation_keeps_the_best_broadcast_weights(pair):
     for version, ok in ((v_good, 12), (learner.version, 7), (999, 20)):  # 999: never broadcast
         pub.put(wire.encode("validation", "a0", run="t1", actor_id="a0", weights_version=version,
                             episodes=20, successes=ok))
-    assert _wait(lambda: learner.best["version"] == v_good)
+    assert wait_until(lambda: learner.best["version"] == v_good, 10.0)
     time.sleep(0.3)
     assert learner.best["version"] == v_good and learner.best["success"] == 0.6
     for k, v in good.items():
@@ -151,7 +145,7 @@ def test_validation_keeps_the_best_broadcast_weights(pair):
     for version in (learner.version, v_tie):
         pub.put(wire.encode("validation", "a0", run="t1", actor_id="a0", weights_version=version,
                             episodes=20, successes=12))
-    assert _wait(lambda: learner.best["version"] == learner.version)
+    assert wait_until(lambda: learner.best["version"] == learner.version, 10.0)
     time.sleep(0.3)
     assert learner.best["version"] == learner.version and learner.best["success"] == 0.6
 
