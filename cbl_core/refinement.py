@@ -14,7 +14,8 @@ the pose means by a times a step per component and axis:
   (position_step_z, where given, for z).
 The changes accumulate over an episode's decisions, but no mean strays more than its bound
 from the base model. theta resets to the base model at every episode start. Covariances
-never change. docs/results.md measures the two scales against each other.
+never change. docs/notebook/2026-12-13-skill-refinement-what-held-it-back.md measures the
+two scales against each other.
 """
 from __future__ import annotations
 

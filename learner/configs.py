@@ -23,7 +23,8 @@ SAC_GMM = SACConfig(
     # The actor starts as "change nothing" (zero mean, std 0.1) and learns at SAC's own
     # 3e-4: with the action scaled to the demonstrations' spread (cbl_core.refinement) a
     # slower actor (1e-4, 3e-5) lagged its critic and let the means of the components an
-    # IC needs only sometimes drift (the end of the push); docs/results.md measures both.
+    # IC needs only sometimes drift (the end of the push); measured in
+    # docs/notebook/2026-12-14-skill-refinement-settings.md.
     actor_lr=3e-4,
     # ... falling linearly to a tenth of that over the run's budget: the policy settles
     # where it has learned to succeed instead of wandering off it late (at a constant rate

@@ -102,8 +102,9 @@ class CubePushShelfEnv(CBLTaskEnv):
     # straight (+x) over DEMONSTRATED_DISTANCE; only the start posture's noise varies.
     # Demonstrated over the whole range, the mixture held a component per direction at the
     # same time, whose GMR average barely pushed at all (none of 1000 training episodes
-    # succeeded, docs/results.md); with the cube's start drawn, its regression dipped 1 cm
-    # into the table at the push's end (90% of the GMM's episodes collided).
+    # succeeded, docs/notebook/2026-12-24-shelf-paper-settings-not-learned.md); with the
+    # cube's start drawn, its regression dipped 1 cm into the table at the push's end (90%
+    # of the GMM's episodes collided).
     demonstration_ic = {"cube_xy": [float(np.mean(CUBE_X_RANGE)), float(np.mean(CUBE_Y_RANGE))],
                         "push_yaw": 0.0, "push_distance": DEMONSTRATED_DISTANCE}
     # The refinement must turn the demonstrated push by up to 30 degrees and lengthen or
