@@ -176,7 +176,7 @@ def test_a_second_run_on_one_host_takes_a_free_port_and_is_found_by_its_director
         run_dir = tmp_path / "second"
         train = subprocess.Popen([sys.executable, "-m", "cbl", "train", "--task", "CBL-CubePushSimple-v0",
                                   "--method", "sac-gmm", "--actors", "1", "--run-dir", str(run_dir),
-                                  "--budget-seconds", "30", "--eval-episodes", "0", "--json"],
+                                  "--budget-seconds", "20", "--eval-episodes", "0", "--json"],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             deadline = time.time() + 60
@@ -186,7 +186,7 @@ def test_a_second_run_on_one_host_takes_a_free_port_and_is_found_by_its_director
             assert ep["run"] == "second" and ep["listen"] != DEFAULT_LISTEN and ep["listen"].startswith("tcp/127.0.0.1:")
             status = None
             while time.time() < deadline:
-                rc, out, err = run_cli("status", "--run-dir", str(run_dir), "--json", "--timeout", "2")
+                rc, out, err = run_main("status", "--run-dir", str(run_dir), "--json", "--timeout", "2")
                 if rc == 0 and json.loads(out)["learner_alive"]:
                     status = json.loads(out)
                     break

@@ -43,7 +43,7 @@ def run(tmp_path_factory):
     cfg = replace(sac_config("sac-gmm"), learning_starts=64, batch_size=64)
     # Weights every 10 updates, so versions move on however few updates a loaded machine makes.
     # Bounds other than the defaults, to see them reach every role.
-    res = train_distributed(TASK, "sac-gmm", 2, out, budget_seconds=35, sac_config=cfg,
+    res = train_distributed(TASK, "sac-gmm", 2, out, budget_episodes=40, sac_config=cfg,
                             validation={"every": 10, "episodes": 5}, broadcast_every=10,
                             listen=f"tcp/127.0.0.1:{free_port()}", progress=False, report_every=1.0,
                             spool_messages=SPOOL, max_message_bytes=MESSAGE_BYTES)
@@ -57,7 +57,7 @@ def test_transitions_arrive_and_weights_rise(run):
     out, res = run
     rows = rows_of(out)
     assert list(rows[0]) == METRICS
-    # Floors a starved machine still clears (on an idle one: about 200 and 70).
+    # Floors a starved machine still clears (40 episodes: about 120 transitions on an idle one).
     assert res["transitions"] > 30 and res["episodes"] > 10 and res["actors_seen"] == 2
     assert res["updates"] > 0 and res["weights_version"] >= 2
     assert res["rejected_messages"] == 0 and res["actor_restarts"] == 0
@@ -101,7 +101,8 @@ def test_resume_keeps_replay_and_version(run, tmp_path):
     data = load_checkpoint(tmp_path / "policy.pt")
     assert int(data["replay"]["size"]) == first["transitions"] > 0
     capacity = max(64, first["transitions"] // 2)  # a smaller replay: the resume keeps the newest rows
-    second = train_distributed(TASK, "sac-gmm", 1, tmp_path, budget_seconds=15, resume=True,
+    # A resumed run's episode budget counts the episodes before it too.
+    second = train_distributed(TASK, "sac-gmm", 1, tmp_path, budget_episodes=first["episodes"] + 15, resume=True,
                                listen=f"tcp/127.0.0.1:{free_port()}", progress=False, report_every=1.0,
                                replay_capacity=capacity)
     assert second["transitions"] > first["transitions"]  # replay kept, then grew
@@ -125,8 +126,8 @@ def _malformed(run: str, n: int) -> list:
              wire.encode("transitions", "evil", **dict(good, rewards=np.zeros(2, np.float64) + np.inf)),
              wire.encode("transitions", "evil", **dict(good, dones=np.zeros(3, np.float32))),
              wire.encode("actor_stats", "evil", run=run, actor_id="evil", episodes=1, successes=1, collisions=0,
-                         arm_collisions=0, violations=0, branch_switches=0, steps=1, steps_per_s=1.0, paced_s=0.0, weights_version=0, weights_received=0,
-                         weights_latency_s=0.0)]
+                         arm_collisions=0, violations=0, branch_switches=0, steps=1, steps_per_s=1.0, paced_s=0.0,
+                         weights_version=0, weights_received=0, weights_latency_s=0.0)]
     return [kinds[i % len(kinds)] for i in range(n)]
 
 
