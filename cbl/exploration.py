@@ -40,6 +40,7 @@ def entropy_target(sigma: float, act_dim: int) -> float:
 
 def _run_one(task, method, sigma, seed, run_dir: Path, episodes, eval_episodes, eval_seed, progress) -> dict:
     from actors.evaluation import evaluate
+    from actors.skill_episode import default_config, scene_dim
     from actors.skills import base_skill_model
     from learner.configs import sac_config
 
@@ -52,7 +53,8 @@ def _run_one(task, method, sigma, seed, run_dir: Path, episodes, eval_episodes, 
     if run_dir.exists():
         shutil.rmtree(run_dir)
     act_dim = base_skill_model(task).theta_dim()
-    cfg = replace(sac_config(method), init_std=sigma, target_entropy=entropy_target(sigma, act_dim))
+    scene = scene_dim(default_config(task, training=True))  # what make_run_config standardises too
+    cfg = replace(sac_config(method, scene_dim=scene), init_std=sigma, target_entropy=entropy_target(sigma, act_dim))
     t0 = time.perf_counter()
     s = train_local(task, method, episodes, seed, run_dir, progress=progress, sac_config=cfg)
     ev = evaluate(task, method, run_dir / "policy.pt", eval_episodes, eval_seed, which="final")

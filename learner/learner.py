@@ -62,8 +62,9 @@ def policy_spec(obs_dim: int, act_dim: int, config: SACConfig) -> dict:
 
 
 class Learner:
-    def __init__(self, run: str, run_config: dict, sac_config: SACConfig, transport, broadcast_every: int | None = wire.BROADCAST_EVERY,
-                 samples_per_insert: float | None = None, seed: int = 0, max_message_bytes: int | None = None):
+    def __init__(self, run: str, run_config: dict, sac_config: SACConfig, transport,
+                 broadcast_every: int | None = wire.BROADCAST_EVERY, samples_per_insert: float | None = None,
+                 seed: int = 0, max_message_bytes: int | None = None):
         """`transport`: a cbl_core.transport.Transport, or `open_session` arguments for Zenoh.
         The replay holds `sac_config.replay_capacity` transitions; `max_message_bytes` is
         the largest message it decodes (None: wire.MAX_MESSAGE_BYTES); `broadcast_every`:
