@@ -24,7 +24,7 @@ from .skills import base_skill_model
 
 def load_policy(data: dict, which: str = "best") -> TanhGaussianPolicy:
     """The actor of a loaded checkpoint: "best" (validated, where there is one) or "final"."""
-    from learner.checkpoint import policy_from_checkpoint
+    from cbl_core.checkpoint import policy_from_checkpoint
 
     return policy_from_checkpoint(data, which)
 
@@ -35,7 +35,7 @@ def evaluate(task: str, method: str, checkpoint=None, episodes: int = 20, seed: 
     `ics`: the held-out ICs of `seed` ("eval"), or the run's validation ICs ("validation",
     for the launcher's last validation of a run's final weights). `obs_noise`: Gaussian
     noise (m) on x_o and x_g, from each IC's own seeded generator (none by default)."""
-    from learner.checkpoint import load_checkpoint
+    from cbl_core.checkpoint import load_checkpoint
 
     check_task(task), check_method(method), check_seed(seed)
     if episodes < 1:

@@ -25,7 +25,7 @@ boxes a scene designer adds:
   from each obstacle. An obstacle the demonstrations pass by 1 cm changes nothing they
   showed; a negative one hits them.
 
-The audit (constraint_audit.py) remains the measurement: it runs the simulator, both
+The audit (cbl/experiments/hap_audit.py) remains the measurement: it runs the simulator, both
 explorations and the grid's constraints. This is a designer's estimate, and its uniform
 exploration is the wider of the audit's two.
 """

@@ -23,7 +23,7 @@ from actors.skill_episode import EpisodeConfig, default_config, evaluation_confi
 from actors.skills import base_skill_model
 from cbl_core.errors import CBLError
 from cbl_core.skill_model import SkillModel
-from learner.checkpoint import load_checkpoint
+from cbl_core.checkpoint import load_checkpoint
 from learner.configs import sac_config
 from learner.replay import ReplayBuffer
 from learner.sac import SAC, SACConfig

@@ -11,7 +11,7 @@ seconds and after every checkpoint (cbl_core.delivery). At the end it tells ever
 
 `run_learner` is the distributed learner (`cbl learner`, and the learner child of
 `cbl train`): the same core over Zenoh. `cbl train --local` is the same core over the
-in-process transport (cbl/launcher.py's `train_local`).
+in-process transport (cbl/run/launcher.py's `train_local`).
 
 Checkpoints hold the networks, optimisers, entropy temperature, counters, weights version,
 the best validated actor and the replay buffer. They are written atomically (a crash
@@ -28,7 +28,7 @@ from cbl_core import wire
 from cbl_core.atomic import atomic_write_text
 from cbl_core.errors import CBLError
 
-from .checkpoint import load_checkpoint, save_checkpoint
+from cbl_core.checkpoint import load_checkpoint, save_checkpoint
 from .learner import Learner
 from .metrics import WINDOW, EpisodeWindow, MetricsLog, RATES, plot_learning_curve
 from .sac import SACConfig

@@ -1,2 +1,2 @@
-"""`cbl bench ...` and `cbl hap coverage`: measurements of the system, not parts of it.
-Each module is one benchmark (sim, gmr, hap, pipeline) or tool (hap_coverage)."""
+"""`cbl bench ...`: measurements of the system, not parts of it. Each module is one
+benchmark (sim, gmr, hap, pipeline, robot); their targets are one table (targets.py)."""

@@ -212,7 +212,7 @@ def bench_pipeline(task: str, method: str, seconds: float = 15.0, progress: bool
     from cbl_core.zenoh_session import free_local_endpoint
     from learner.learner import Learner
 
-    from cbl.launcher import make_run_config
+    from cbl.run.launcher import make_run_config
 
     say = print if progress else (lambda *a, **k: None)
     run_config, sac_cfg = make_run_config(task, method, 0, progress)

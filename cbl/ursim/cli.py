@@ -73,11 +73,11 @@ def add_ursim_parser(sub, t) -> None:
 def _add_arguments(p, t) -> None:
     p.add_argument("--host", type=_host, default="127.0.0.1", help="the address every port binds (default 127.0.0.1)")
     p.add_argument("--model", choices=("ur5", "ur5e"), default="ur5", help="ur5 (CB-series, 125 Hz; default) or ur5e (e-Series, 500 Hz)")
-    p.add_argument("--task", type=t._task, default=None,
+    p.add_argument("--task", type=t.task, default=None,
                    help="the plant: the task's twin scene (cbl.ursim.twin_plant); default a kinematic arm at the start joints")
     p.add_argument("--discrepancy", choices=("table2", "none"), default="table2", help="the twin's discrepancies (with --task)")
-    p.add_argument("--seed", type=t._seed, default=0, help="the twin's IC stream (with --task; default 0)")
-    p.add_argument("--camera-port", type=t._positive_int, default=30100,
+    p.add_argument("--seed", type=t.seed, default=0, help="the twin's IC stream (with --task; default 0)")
+    p.add_argument("--camera-port", type=t.positive_int, default=30100,
                    help="with --task: the port of the scene's camera (rendered in a child process; default 30100), "
                    "which `cbl bridge --camera ursim` reads")
     p.add_argument("--tcp-offset", type=_tcp_offset, default=None, metavar="X,Y,Z,RX,RY,RZ",
@@ -151,7 +151,7 @@ def cmd_ursim(args) -> int:
 
 
 def main(argv=None) -> int:
-    from .. import arg_types
+    from ..cli import args as arg_types
 
     p = argparse.ArgumentParser(prog="cbl ursim", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_arguments(p, arg_types)

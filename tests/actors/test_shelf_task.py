@@ -113,7 +113,7 @@ def test_the_push_frame_reference_turns_and_stretches_the_skill_where_the_gmm_ca
 
 
 def test_the_refinement_policy_standardises_x_goal_with_x_o_and_x_g():
-    from cbl.launcher import make_run_config
+    from cbl.run.launcher import make_run_config
 
     _, sac = make_run_config(SHELF, "sac-gmm", 0, progress=False, settings="paper")
     assert sac.standardize_dims == 9  # x_o, x_g, x_goal; the progress features keep their scale

@@ -18,7 +18,7 @@ from actors.skills import base_skill_model
 from bridge.few_shot import FewShotConfig, FewShotRefiner
 from bridge.learner_link import LearnerLink
 from cbl.cli import main
-from cbl.launcher import make_run_config
+from cbl.run.launcher import make_run_config
 from cbl_core.errors import CBLError
 from cbl_core.transport import ZenohTransport
 from helpers import free_port

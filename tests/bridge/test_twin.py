@@ -191,8 +191,8 @@ def test_easing_a_batch_starts_where_the_skill_was_heading():
 
 def test_without_a_checkpoint_the_bridge_takes_the_tasks_committed_policy():
     """(The whole `cbl bridge` on the twin runs in tests/bridge/test_learner_link.py, with --connect.)"""
-    from cbl.bridge_command import _policy_file
-    from learner.checkpoint import load_checkpoint
+    from bridge.run import policy_file as _policy_file
+    from cbl_core.checkpoint import load_checkpoint
 
     path = _policy_file(TASK, "sac-gmm-hap", None)
     assert path.name == f"{TASK}-sac-gmm-hap.pt" and load_checkpoint(path, task=TASK)["method"] == "sac-gmm-hap"
@@ -209,7 +209,7 @@ def test_cbl_bridge_refuses_bad_combinations(tmp_path):
                       (["--robot", "ur-rtde://127.0.0.61", "--camera", "ursim"], "no camera server at 127.0.0.61"),
                       (["--robot", "ur-rtde://127.0.0.61", "--camera", "front"], "a camera index, twin or ursim")):
         with pytest.raises(CBLError, match=msg):
-            from cbl.bridge_command import run_bridge
+            from bridge.run import run_bridge
             a = dict(zip(argv[::2], argv[1::2]))
             run_bridge(TASK, a["--robot"], a["--camera"], checkpoint=a.get("--checkpoint"), episodes=1,
                        run_dir=tmp_path, progress=False)
@@ -247,7 +247,7 @@ def test_cbl_bridge_pulls_the_drawer_on_the_twin(tmp_path):
     """The whole bridge on the drawer's twin, with the Table II discrepancies: the committed
     pi-hat, its few-shot refinement in the mirror set from the markers, every batch through
     the safety monitor."""
-    from cbl.bridge_command import run_bridge
+    from bridge.run import run_bridge
 
     report = run_bridge("CBL-DrawerPull-v0", "twin", "twin", episodes=1, refine_episodes=1, run_dir=tmp_path,
                         progress=False)

@@ -1,4 +1,4 @@
-"""The fault-injection suite (cbl/chaos.py): each case at its quick setting, and the
+"""The fault-injection suite (cbl/chaos/cases.py): each case at its quick setting, and the
 delivery audit that judges them. make test runs the learner kill (supervision, spools and
 redelivery) and the fuzz; the other cases carry the `chaos` marker (make test-chaos, which
 CI runs after make test); `cbl chaos` runs them all at full length."""
@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from cbl.chaos import run_chaos
-from cbl.chaos_run import delivery_audit
+from cbl.chaos.cases import run_chaos
+from cbl.chaos.harness import delivery_audit
 from cbl_core.transport import InProcessTransport
-from learner.checkpoint import save_checkpoint
+from cbl_core.checkpoint import save_checkpoint
 from learner.learner import Learner
 from learner.training_loop import checkpoint_payload
 
@@ -122,7 +122,7 @@ def test_chaos_corrupt_files(tmp_path):
 
 @pytest.mark.chaos
 def test_soak_for_a_minute(tmp_path):
-    from cbl.soak import soak
+    from cbl.chaos.soak import soak
 
     res = soak(tmp_path, minutes=1.0, progress=False)
     assert res["passed"], res

@@ -163,7 +163,7 @@ def test_a_second_run_on_one_host_takes_a_free_port_and_is_found_by_its_director
     import sys
     import time
 
-    from cbl.launcher import DEFAULT_LISTEN
+    from cbl.run.launcher import DEFAULT_LISTEN
 
     host, port = DEFAULT_LISTEN[4:].rsplit(":", 1)
     with socket.socket() as s:

@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 import torch
 
-from cbl.launcher import run_id_for, train_distributed
+from cbl.run.launcher import run_id_for, train_distributed
 from cbl_core import wire
 from cbl_core.zenoh_session import open_session
 from helpers import free_port
-from learner.checkpoint import load_checkpoint
+from cbl_core.checkpoint import load_checkpoint
 from learner.configs import sac_config
 from learner.metrics import METRICS
 
@@ -238,7 +238,7 @@ def test_plain_sac_validates_under_the_papers_settings_without_a_restart(tmp_pat
 def test_a_learner_that_loses_the_default_endpoint_to_another_run_takes_a_free_one(tmp_path, monkeypatch):
     """Two runs started together both find the default endpoint free; the later learner
     cannot bind it. Where no --listen was given, the run starts again on a free port."""
-    import cbl.launcher as launcher
+    import cbl.run.launcher as launcher
     from cbl_core.errors import CBLError
 
     tried = []

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 import actors  # noqa: F401
-from cbl.launcher import train_local
-from learner.checkpoint import load_checkpoint
+from cbl.run.launcher import train_local
+from cbl_core.checkpoint import load_checkpoint
 from learner.configs import sac_config
 from learner.metrics import read_metrics
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from cbl.table1 import PAPER
+from cbl.experiments.table1 import PAPER
 from cbl_core.names import LEARNING, TABLE1_METHODS
 from helpers import REPO, assert_one_line_error, run_cli, run_main
 
@@ -84,7 +84,7 @@ def test_table1_quick_end_to_end_and_resumable(tmp_path):
 def test_table1_quick_under_the_papers_settings(tmp_path):
     """`--settings paper` (issue 29): its six columns, each run trained and recorded under
     those settings, evaluated with and without noise; another settings' table is refused."""
-    from learner.checkpoint import load_checkpoint
+    from cbl_core.checkpoint import load_checkpoint
 
     out = tmp_path / "t1-paper"
     rc, stdout, err = run_cli("experiment", "table1", "--out", str(out), "--task", TASK, "--quick",

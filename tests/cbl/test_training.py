@@ -9,11 +9,11 @@ import pytest
 import actors  # noqa: F401
 import actors.hap_spaces as hap_spaces
 from actors.evaluation import evaluate
-from cbl.launcher import train_local
+from cbl.run.launcher import train_local
 from helpers import REPO
 from learner.metrics import METRICS
 from cbl_core.errors import CBLError
-from learner.checkpoint import load_checkpoint
+from cbl_core.checkpoint import load_checkpoint
 
 pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
 

@@ -11,7 +11,7 @@ from cbl_core.waiting import wait_until
 from cbl_core.delivery import Ledger, Spool, TransitionSender
 from cbl_core.transport import ZenohTransport
 from helpers import free_port
-from learner.checkpoint import load_checkpoint, save_checkpoint
+from cbl_core.checkpoint import load_checkpoint, save_checkpoint
 from learner.learner import Learner
 from learner.training_loop import checkpoint_payload, restore
 from small_learner import ACT, CFG, OBS, RUN_CONFIG

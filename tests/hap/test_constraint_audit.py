@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from actors.constraint_audit import BatchRecord, arm_collisions, disagree_with_baseline, score, tracked_bad
+from cbl.experiments.hap_audit import BatchRecord, arm_collisions, disagree_with_baseline, score, tracked_bad
 from actors.demonstrator import R_DOWN
 from cbl_core import ur5_kinematics as kin
 from cbl_core.errors import CBLError

@@ -299,7 +299,7 @@ def test_hap_is_smoother_than_free_ik(rm):
 # ----------------------------------------------------------------------------- coverage
 def test_demo_coverage(rm, demos_dir, tmp_path):
     from actors.demo_recording import load_demos, record_demos
-    from cbl.bench.hap_coverage import demo_coverage
+    from cbl.experiments.demo_coverage import demo_coverage
     assert rm.meta["params"]["threshold"] == rm.meta["space"]["resolution"]
     res = demo_coverage(rm, demos_dir)
     _, demos = load_demos(demos_dir)

@@ -164,13 +164,13 @@ def test_a_crash_mid_checkpoint_leaves_the_previous_one(tmp_path):
     import subprocess
     import sys
 
-    from learner.checkpoint import load_checkpoint, save_checkpoint
+    from cbl_core.checkpoint import load_checkpoint, save_checkpoint
 
     path = tmp_path / "policy.pt"
     save_checkpoint(path, {"task": "t", "method": "m", "counters": {"updates": 1}})
     code = (
         "import os, signal, torch\n"
-        "from learner import checkpoint\n"
+        "from cbl_core import checkpoint\n"
         "def dying_save(obj, f):\n"
         "    open(f, 'wb').write(b'half a checkpoint')\n"
         "    os.kill(os.getpid(), signal.SIGKILL)\n"

@@ -14,6 +14,56 @@ from pathlib import Path
 from cbl_core.errors import CBLError
 from cbl_core.names import actor_base_seed
 
+from . import args as a
+
+
+
+def add_parsers(sub) -> None:
+    ln = sub.add_parser("learner", help="the learner role alone (actors join it from other hosts)",
+                        description="Serve a run: SAC updates on what the actors publish, weights "
+                        "broadcast, metrics.csv and checkpoints in RUN_DIR, stop at a budget, evaluate.")
+    ln.add_argument("--task", type=a.task, default=None, help=a.TASK_HELP + " (required unless --resume)")
+    ln.add_argument("--method", type=a.method, default=None, help=a.METHOD_HELP + " (required unless --resume)")
+    ln.add_argument("--run-dir", default=None, help="output directory (required unless --resume)")
+    ln.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue the run in RUN_DIR/policy.pt")
+    a.add_budgets(ln)
+    a.add_bounds(ln, spool=False)
+    ln.add_argument("--listen", type=a.endpoint, default=None, help=a.LISTEN_HELP)
+    ln.add_argument("--connect", type=a.endpoint, default=None, help="also connect to a router (cbl router)")
+    ln.add_argument("--run", type=a.key_part, default=None, help="run id in the key expressions (default: RUN_DIR's name)")
+    ln.add_argument("--seed", type=a.seed, default=0)
+    a.add_settings(ln)
+    ln.add_argument("--zenoh-config", type=a.existing_file, default=None, help=a.ZENOH_CONFIG_HELP)
+    ln.add_argument("--json", action="store_true")
+    ln.set_defaults(func=cmd_learner)
+    ac = sub.add_parser("actors", help="N supervised actor processes joining a learner",
+                        description="Ask the learner at ENDPOINT for the run's configuration, start N "
+                        "actor processes and restart any that exits or loses its liveliness token. "
+                        "Stops when the learner stops the run, or on Ctrl-C.")
+    a.add_joiner(ac)
+    ac.add_argument("--num", type=a.positive_int, default=max(1, os.cpu_count() or 1),
+                    help="actor processes (default: one per core)")
+    ac.add_argument("--seed", type=a.seed, default=None, help="seed of the IC streams (default from the pid)")
+    ac.add_argument("--id-prefix", type=a.key_part, default=None, help="actor id prefix (default HOST-PID-actor)")
+    a.add_bounds(ac, replay=False)
+    ac.add_argument("--wait", type=a.positive_float, default=120.0, help="seconds to wait for the learner")
+    ac.add_argument("--out", default=None, help="write actors.json (actor id -> pid) and each actor's delivery "
+                    "record (deliveries/<id>.json: messages sent, and what the learner acked) here")
+    ac.set_defaults(func=cmd_actors)
+    ro = sub.add_parser("router", help="a Zenoh router (Python session in router mode) for many hosts",
+                        description="Learner and actors on several hosts can all connect to one router "
+                        "instead of to each other.")
+    ro.add_argument("--listen", type=a.endpoint, default=None, help="default tcp/0.0.0.0:7447 (or the config file's)")
+    ro.add_argument("--seconds", type=a.positive_float, default=None, help="stop after this long (default: never)")
+    ro.add_argument("--zenoh-config", type=a.existing_file, default=None, help=a.ZENOH_CONFIG_HELP)
+    ro.set_defaults(func=cmd_router)
+    st = sub.add_parser("status", help="a live run: actors, learner version, transitions, lag",
+                        description="Live actors (from liveliness), learner version, transitions "
+                        "received, rejected messages and policy lag of the run at ENDPOINT.")
+    a.add_joiner(st)
+    st.add_argument("--timeout", type=a.positive_float, default=3.0, help="seconds to wait for answers")
+    st.set_defaults(func=cmd_status)
+
 
 def _zenoh_args(args, listen_default=None) -> dict:
     """Session options from --zenoh-config, --listen and --connect; the endpoint options
@@ -31,7 +81,7 @@ def _need_connect(args) -> None:
     """cbl actors / cbl status: --run-dir fills --connect and --run from the run's endpoint
     file; then an endpoint must be known."""
     if getattr(args, "run_dir", None):
-        from .launcher import read_endpoint
+        from cbl.run.endpoint import read_endpoint
 
         ep = read_endpoint(args.run_dir)
         args.connect = args.connect or ep["connect"]
@@ -54,8 +104,9 @@ def _stop_on_sigterm() -> None:
 def cmd_learner(args) -> int:
     from learner.training_loop import check_budgets, run_learner
 
-    from .commands import finish_distributed, resolve_run_args
-    from .launcher import DEFAULT_LISTEN, announce_endpoint, make_run_config, run_id_for
+    from .train import finish_distributed, resolve_run_args
+    from cbl.run.endpoint import DEFAULT_LISTEN, announce_endpoint, run_id_for
+    from cbl.run.launcher import make_run_config
 
     check_budgets(args.budget_episodes, args.budget_updates, args.budget_seconds)
     checkpoint = resolve_run_args(args)
@@ -125,48 +176,10 @@ def cmd_router(args) -> int:
 
 
 # ----------------------------------------------------------------------------- status
-def query_status(zenoh_args: dict, run: str | None = None, timeout: float = 3.0) -> dict:
-    """A live run's state: actors from liveliness, counters from the learner's queryable."""
-    from cbl_core import wire
-    from cbl_core.zenoh_session import open_session
-
-    session = open_session(**zenoh_args)
-    try:
-        time.sleep(0.3)  # let the links come up before asking
-        # One liveliness snapshot for runs, learner and actors, so they cannot disagree.
-        tokens = [str(r.ok.key_expr).split("/") for r in
-                  session.liveliness().get(wire.key("*", "alive", "**"), timeout=timeout) if r.ok is not None]
-        runs = sorted({t[1] for t in tokens if t[2:] == ["alive", "learner"]})
-        if run is None:
-            if not runs:
-                raise CBLError("no live cbl run (no learner liveliness token) via "
-                               + " ".join(zenoh_args.get("connect") or zenoh_args.get("listen") or ["the config"]))
-            if len(runs) > 1:
-                raise CBLError(f"several runs are live ({', '.join(runs)}); choose one with --run")
-            run = runs[0]
-        actors = sorted(t[4] for t in tokens if t[1] == run and len(t) == 5 and t[2:4] == ["alive", "actor"])
-        learner_alive = run in runs
-        rejects = wire.RejectCounter()
-        st = None
-        for r in session.get(wire.key(run, "status"), timeout=timeout):
-            if r.ok is not None:
-                st = rejects.decode(r.ok.payload.to_bytes(), "learner_status", "learner") or st
-    finally:
-        session.close()
-    out = {"run": run, "learner_alive": learner_alive, "live_actors": len(actors), "actors": actors}
-    if st is None:
-        return {**out, "learner_version": None, "transitions": None, "rejected_messages": None,
-                "policy_lag": None}
-    f = st.fields
-    return {**out, "learner_version": f["version"], "transitions": f["transitions"], "updates": f["updates"],
-            "updates_owed": f["updates_owed"], "max_updates_owed": f["max_updates_owed"],
-            "replay_size": f["replay_size"], "episodes": f["episodes"],
-            "success_rate": f["successes"] / max(1, f["episodes"]), "rejected_messages": f["rejected_messages"],
-            "duplicates": f["duplicates"], "out_of_order": f["out_of_order"], "actor_restarts": f["actor_restarts"], "policy_lag": f["policy_lag"], "uptime_s": f["uptime_s"]}
-
-
 def cmd_status(args) -> int:
     _need_connect(args)
+    from cbl.run.status import query_status
+
     st = query_status(_zenoh_args(args), args.run, args.timeout)
     if args.json:
         print(json.dumps(st))

@@ -19,7 +19,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from .chaos_run import METHOD, TASK, TrainRun, split_delivery_audit
+from cbl.chaos.harness import METHOD, TASK, TrainRun, split_delivery_audit
 
 LINK_DOWN_S = 20.0
 ROUTER_DOWN_S = 10.0
@@ -70,7 +70,7 @@ class TwoHosts:
 
 
 def _status(hosts: TwoHosts, endpoint: str) -> dict:
-    from .chaos_run import cbl_command
+    from cbl.chaos.harness import cbl_command
 
     p = subprocess.run(hosts.on(hosts.actors_ns) + cbl_command() + ["status", "--connect", endpoint, "--json"],
                        capture_output=True, text=True, timeout=60)

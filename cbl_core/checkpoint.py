@@ -1,4 +1,5 @@
-"""Checkpoints: one torch file holding everything an evaluation needs.
+"""Checkpoints: one torch file holding everything an evaluation needs. The format sits
+below the learner that writes it and the actors, bridge and studies that read it.
 
 `policy.pt` is a dict saved with torch.save (plain tensors, dicts, lists and numbers, so
 it loads with weights_only=True):
@@ -11,28 +12,40 @@ it loads with weights_only=True):
 - "counters" (episodes, transitions, updates, seconds);
 - optionally "replay" (ReplayBuffer.state_dict).
 It is written atomically: a crash mid-write leaves the previous checkpoint intact.
+The repository's committed policies (results/policies/<task>-<method>.pt) are found with
+`committed_policy`. torch is imported where a file is read or written, so that the CLI's
+parsers, which name these paths, start without it.
 """
 from __future__ import annotations
 
 import math
 from pathlib import Path
 
-import torch
-
 from cbl_core.atomic import atomic_path
 from cbl_core.errors import CBLError
 
 FORMAT = "cbl-checkpoint"
 VERSION = 1
+COMMITTED_POLICIES = Path(__file__).resolve().parents[1] / "results" / "policies"
+
+
+def committed_policy(task: str, method: str = "sac-gmm-hap") -> Path:
+    """The repository's committed policy of a method on a task (pi-hat of the bridge and the
+    bootstrap study); it may not exist."""
+    return COMMITTED_POLICIES / f"{task}-{method}.pt"
 
 
 def save_checkpoint(path, payload: dict) -> None:
+    import torch
+
     data = dict(payload, format=FORMAT, version=VERSION)
     with atomic_path(Path(path)) as tmp:
         torch.save(data, tmp)
 
 
 def _finite(obj) -> bool:
+    import torch
+
     if isinstance(obj, torch.Tensor):
         return bool(torch.isfinite(obj).all()) if obj.is_floating_point() else True
     if isinstance(obj, dict):
@@ -45,6 +58,8 @@ def _finite(obj) -> bool:
 
 
 def load_checkpoint(path, task: str | None = None, method: str | None = None) -> dict:
+    import torch
+
     path = Path(path)
     if not path.is_file():
         raise CBLError(f"checkpoint {path} not found")

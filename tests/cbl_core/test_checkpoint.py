@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from cbl_core.errors import CBLError
-from learner.checkpoint import load_checkpoint, policy_from_checkpoint, save_checkpoint
+from cbl_core.checkpoint import load_checkpoint, policy_from_checkpoint, save_checkpoint
 from learner.sac import SAC
 
 TASK = "CBL-CubePushSimple-v0"

@@ -1,7 +1,7 @@
 """One picture of several training runs: per task, validation success of the deterministic
 policy (dots) and training success of the stochastic one (lines), one colour per seed.
 
-    python -m cbl.plot_runs OUT.png RUN_DIR [RUN_DIR ...]
+    python -m cbl.experiments.plots OUT.png RUN_DIR [RUN_DIR ...]
 
 Each RUN_DIR is a training run (its metrics.csv and summary.json).
 """

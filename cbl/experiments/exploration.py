@@ -26,8 +26,8 @@ from actors.envs import check_task
 from cbl_core.atomic import atomic_path, atomic_write_text
 from cbl_core.errors import CBLError
 
-from .provenance import git_commit
-from .table1 import COLUMN_NAMES, finished_run
+from cbl.experiments.provenance import git_commit
+from cbl.experiments.table1 import COLUMN_NAMES, finished_run
 
 METHODS = ("sac-gmm", "sac-gmm-baseline-poses", "sac-gmm-hap")
 SCALES = (0.1, 0.3, 1.0)
@@ -44,7 +44,7 @@ def _run_one(task, method, sigma, seed, run_dir: Path, episodes, eval_episodes, 
     from actors.skills import base_skill_model
     from learner.configs import sac_config
 
-    from .launcher import train_local
+    from cbl.run.launcher import train_local
 
     done = run_dir / "eval.json"
     record = finished_run(run_dir, episodes, eval_episodes)

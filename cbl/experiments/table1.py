@@ -19,7 +19,7 @@ this time stays in the table where all its runs finished before, or where DIR/ta
 already holds its row (so one task can be rerun, at its own budget, into a table whose
 other rows were built elsewhere). DIR gets
 - table1.md: the paper's layout, our mean (min) over seeds beside the paper's figure
-  (cbl/table1_report.py);
+  (cbl/experiments/table1_report.py);
 - table1.json: every number, seed, budget, wall time, per-IC outcome, learning curve and
   the git commit;
 - policies/<task>-<method>.pt: the policy of each row's median seed (`policy_seed`);
@@ -40,8 +40,8 @@ from cbl_core.atomic import atomic_path, atomic_write_text
 from cbl_core.errors import CBLError
 from cbl_core.names import LEARNING, SETTINGS, TABLE1_METHODS, TASK_IDS
 
-from .provenance import git_commit
-from .table1_report import COLUMN_NAMES, PAPER, ROW_NAMES, plot_fig4, table_markdown  # noqa: F401  (re-exported)
+from cbl.experiments.provenance import git_commit
+from cbl.experiments.table1_report import COLUMN_NAMES, PAPER, ROW_NAMES, plot_fig4, table_markdown  # noqa: F401  (re-exported)
 
 FULL = {"seeds": 3, "episodes": 1000, "eval_episodes": 50, "validation": {"every": 50, "episodes": 20}}
 QUICK = {"seeds": 1, "episodes": 4, "eval_episodes": 2, "validation": {"every": 2, "episodes": 2}}
@@ -53,7 +53,7 @@ def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, e
     """Train (learning methods) and evaluate one run; its eval.json marks it finished."""
     from actors.evaluation import evaluate
 
-    from .launcher import train_distributed
+    from cbl.run.launcher import train_distributed
 
     done = run_dir / "eval.json"
     record = finished_run(run_dir, settings["episodes"], settings["eval_episodes"], settings["name"])
@@ -181,7 +181,7 @@ def _task_row(task: str, settings: dict, out_dir: Path, eval_seed: int, actors: 
 def _publish_policy(src: Path, dst: Path, task: str, method: str) -> None:
     """The run's checkpoint without its replay buffer (only a resume needs it): what
     `cbl eval` and `cbl refine` load, a quarter of the size or less."""
-    from learner.checkpoint import load_checkpoint, save_checkpoint
+    from cbl_core.checkpoint import load_checkpoint, save_checkpoint
 
     data = load_checkpoint(src, task=task, method=method)
     data.pop("replay", None)

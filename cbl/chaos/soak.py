@@ -1,6 +1,6 @@
 """`cbl soak`: a long run that must keep its memory flat.
 
-A `cbl train` of SAC-GMM on the simple push with two actors (cbl/chaos_run.py) for
+A `cbl train` of SAC-GMM on the simple push with two actors (cbl/chaos/harness.py) for
 `minutes`; every SAMPLE_EVERY s it reads the resident memory (VmRSS) of the learner and
 of each actor from /proc. Start is the first sample after WARMUP_S (imports, scenes and
 the first updates behind them), end the last one before the run stops. The replay's
@@ -15,7 +15,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from .chaos_run import TrainRun
+from cbl.chaos.harness import TrainRun
 
 SAMPLE_EVERY = 5.0
 WARMUP_S = 30.0
@@ -85,8 +85,8 @@ def _transitions(run_dir: Path) -> int:
 
 def _row_bytes(run_dir: Path) -> int:
     """Bytes of one replay row of this run: obs, action, reward, next obs, done (float32)."""
-    from .chaos_run import METHOD, TASK
-    from .launcher import make_run_config
+    from cbl.chaos.harness import METHOD, TASK
+    from cbl.run.launcher import make_run_config
 
     spec = make_run_config(TASK, METHOD, 0, progress=False)[0]["policy_spec"]
     return 4 * (2 * int(spec["obs_dim"]) + int(spec["act_dim"]) + 2)

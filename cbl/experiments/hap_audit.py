@@ -57,9 +57,9 @@ from cbl_core.names import MAX_SEED
 from cbl_core.ur5_collision import UR5CollisionModel, tool_clearance
 from cbl_core.ur5_model import CAPSULES, TOOL_LINK
 
-from .envs import check_seed, check_task
-from .skill_episode import SkillRefinementEnv, default_config
-from .skills import base_skill_model, demos_dir
+from actors.envs import check_seed, check_task
+from actors.skill_episode import SkillRefinementEnv, default_config
+from actors.skills import base_skill_model, demos_dir
 
 EXPLORATIONS = ("uniform", "initial")
 OUTCOMES = ("collision", "success", "neither")
@@ -150,7 +150,7 @@ def _baseline_of(name: str, names) -> str | None:
 def _demo_poses_flagged(task: str, constraints: dict, env) -> dict:
     """Fraction of the cached demonstrations' tool0 poses each constraint flags, each
     demonstration against the obstacles of its own IC."""
-    from .demo_recording import load_demos
+    from actors.demo_recording import load_demos
 
     _, demos = load_demos(demos_dir(task))
     flagged = {name: 0 for name in constraints}
@@ -196,7 +196,7 @@ def run_audit(task: str, episodes: int, seed: int, constraints: dict | None = No
     if constraints is None or epsilon is None:
         from hap.build import load_or_build
 
-        from .hap_spaces import task_space
+        from actors.hap_spaces import task_space
 
         roadmap, _ = load_or_build(task_space(task))
         constraints = constraints or default_constraints(roadmap)

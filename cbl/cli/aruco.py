@@ -9,7 +9,7 @@ from pathlib import Path
 
 from cbl_core.errors import CBLError
 
-from .commands import _print
+from . import args as a
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 DICT_HELP = "ArUco dictionary (default DICT_4X4_50; e.g. DICT_5X5_100, DICT_APRILTAG_36h11)"
@@ -25,21 +25,20 @@ def _id_list(text: str) -> list:
     return ids
 
 
-def _add_board(p, t) -> None:
-    p.add_argument("--squares-x", type=t._int_at_least(2), default=7, help="board squares across (default 7)")
-    p.add_argument("--squares-y", type=t._int_at_least(2), default=5, help="board squares down (default 5)")
-    p.add_argument("--square-length", type=t._positive_float, default=0.04,
+def _add_board(p) -> None:
+    p.add_argument("--squares-x", type=a.int_at_least(2), default=7, help="board squares across (default 7)")
+    p.add_argument("--squares-y", type=a.int_at_least(2), default=5, help="board squares down (default 5)")
+    p.add_argument("--square-length", type=a.positive_float, default=0.04,
                    help="printed side of a chessboard square, metres (default 0.04)")
 
 
-def add_aruco_parsers(sub, t) -> None:
-    """`t`: the CLI's argument types (cbl.cli), as attributes."""
+def add_parsers(sub) -> None:
     ar = sub.add_parser("aruco", help="ArUco perception: detect markers, calibrate the camera, print markers",
                         description="The hardware bridge's camera: marker poses in the camera frame "
                         "(metres, axis-angle), camera intrinsics (K.yaml) from a ChArUco board, and "
                         "printable boards and markers.")
     ar_sub = ar.add_subparsers(dest="aruco_command", metavar="SUBCOMMAND", required=True,
-                               parser_class=t._Parser)
+                               parser_class=a.Parser)
 
     de = ar_sub.add_parser(
         "detect", help="markers in an image and their poses in the camera frame",
@@ -50,7 +49,7 @@ def add_aruco_parsers(sub, t) -> None:
         "forward). ambiguity_ratio near 1 means the image cannot tell the pose from its mirror image.")
     de.add_argument("--image", required=True, help="the camera image (PNG, JPEG, ...)")
     de.add_argument("--intrinsics", required=True, help="K.yaml from cbl aruco calibrate (OpenCV FileStorage)")
-    de.add_argument("--marker-length", type=t._positive_float, default=None,
+    de.add_argument("--marker-length", type=a.positive_float, default=None,
                     help="printed side of a marker's black square, metres (required unless --markers gives "
                     "the lengths; it then applies to ids M.yaml does not name)")
     de.add_argument("--markers", default=None, help="M.yaml: marker roles, ids and lengths (adds a role to each)")
@@ -68,9 +67,9 @@ def add_aruco_parsers(sub, t) -> None:
     ca.add_argument("--images", required=True, help="a directory of images or a glob pattern (quote it)")
     ca.add_argument("--out", required=True, help="output K.yaml")
     ca.add_argument("--dict", default="DICT_4X4_50", help=DICT_HELP)
-    _add_board(ca, t)
+    _add_board(ca)
     ca.add_argument("--marker-length", "--board-marker-length", dest="board_marker_length",
-                    type=t._positive_float, default=0.03,
+                    type=a.positive_float, default=0.03,
                     help="printed side of the board's markers, metres (default 0.03)")
     ca.add_argument("--json", action="store_true")
     ca.set_defaults(func=cmd_aruco_calibrate)
@@ -82,14 +81,14 @@ def add_aruco_parsers(sub, t) -> None:
         "PNGs record their scale: print at 100% and check the lengths with a ruler.")
     bo.add_argument("--out", required=True, help="output directory")
     bo.add_argument("--dict", default="DICT_4X4_50", help=DICT_HELP)
-    _add_board(bo, t)
-    bo.add_argument("--board-marker-length", type=t._positive_float, default=0.03,
+    _add_board(bo)
+    bo.add_argument("--board-marker-length", type=a.positive_float, default=0.03,
                     help="printed side of the board's markers, metres (default 0.03)")
     bo.add_argument("--markers", type=_id_list, default=[0, 1, 2, 3],
                     help="ids of the single markers (default 0,1,2,3: the four roles of M.yaml)")
-    bo.add_argument("--marker-length", type=t._positive_float, default=0.05,
+    bo.add_argument("--marker-length", type=a.positive_float, default=0.05,
                     help="printed side of a single marker's black square, metres (default 0.05)")
-    bo.add_argument("--dpi", type=t._positive_float, default=300.0, help="print resolution (default 300)")
+    bo.add_argument("--dpi", type=a.positive_float, default=300.0, help="print resolution (default 300)")
     bo.add_argument("--json", action="store_true")
     bo.set_defaults(func=cmd_aruco_board)
 
@@ -133,7 +132,7 @@ def cmd_aruco_detect(args) -> int:
              + " ".join(f"{v:+.4f}" for v in r["tvec"]) + " m, rvec " + " ".join(f"{v:+.3f}" for v in r["rvec"])
              + f" rad, reprojection {r['reprojection_error']:.2f} px, ambiguity {r['ambiguity_ratio']:.2f}"
              for r in rows]
-    _print({"markers": rows, "image_size": [image.shape[1], image.shape[0]]}, args.json,
+    a.print_result({"markers": rows, "image_size": [image.shape[1], image.shape[0]]}, args.json,
            "\n".join(lines) or f"no {dictionary} markers found in {args.image}")
     return 0
 
@@ -160,7 +159,7 @@ def cmd_aruco_calibrate(args) -> int:
     res = {"out": args.out, "rms": rms, "views": len(views), "images": len(files), "image_size": list(size),
            "camera_matrix": [_floats(r) for r in K], "distortion_coefficients": _floats(dist)}
     warn = " (above 1 px: check the board options match the print, and the focus)" if rms > 1.0 else ""
-    _print(res, args.json, f"calibrated from {len(views)} of {len(files)} images at {size[0]}x{size[1]}: "
+    a.print_result(res, args.json, f"calibrated from {len(views)} of {len(files)} images at {size[0]}x{size[1]}: "
            f"rms {rms:.3f} px{warn}; fx {K[0, 0]:.1f} fy {K[1, 1]:.1f} cx {K[0, 2]:.1f} cy {K[1, 2]:.1f} "
            f"-> {args.out}")
     return 0
@@ -172,7 +171,7 @@ def cmd_aruco_board(args) -> int:
     res = board_images(args.out, args.dict, args.squares_x, args.squares_y, args.square_length,
                        args.board_marker_length, args.markers, args.marker_length, args.dpi / 0.0254)
     res["markers"] = {str(k): v for k, v in res["markers"].items()}
-    _print(res, args.json, f"wrote {res['board']} and {len(res['markers'])} marker(s) in {args.out}; print "
+    a.print_result(res, args.json, f"wrote {res['board']} and {len(res['markers'])} marker(s) in {args.out}; print "
            f"at 100% ({args.dpi:g} dpi): squares {args.square_length * 1000:g} mm, markers "
            f"{args.marker_length * 1000:g} mm")
     return 0

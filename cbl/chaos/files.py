@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .chaos_run import cbl_command
+from cbl.chaos.harness import cbl_command
 
 
 def _sha(p: Path) -> str | None:
@@ -33,8 +33,9 @@ def case_corrupt_files(run_dir: Path, quick: bool) -> dict:
     from actors.skills import demos_dir
     from bridge.aruco_files import save_intrinsics
     from hap.build import default_cache_dir
+    from cbl_core.checkpoint import committed_policy
 
-    repo = Path(__file__).resolve().parent.parent
+    repo = Path(__file__).resolve().parents[2]
     task = "CBL-CubePushSimple-v0"
     img = run_dir / "blank.png"
     import cv2
@@ -44,10 +45,10 @@ def case_corrupt_files(run_dir: Path, quick: bool) -> dict:
     save_intrinsics(intrinsics, np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]]), np.zeros(5), (640, 480))
     roadmaps = sorted(default_cache_dir().glob("*.npz"))
     files = {
-        "checkpoint": (repo / "results" / "policies" / f"{task}-sac-gmm.pt",
+        "checkpoint": (committed_policy(task, "sac-gmm"),
                        lambda f, o: ["eval", "--task", task, "--method", "sac-gmm", "--checkpoint", str(f),
                                      "--episodes", "1", "--json"]),
-        "checkpoint to resume": (repo / "results" / "policies" / f"{task}-sac-gmm.pt", None),
+        "checkpoint to resume": (committed_policy(task, "sac-gmm"), None),
         "demonstrations": (demos_dir(task) / "trajectory.h5",
                            lambda f, o: ["replay", "--traj", str(f), "--out", str(o)]),
         "roadmap": (roadmaps[0] if roadmaps else Path("roadmap.npz"), lambda f, o: ["hap", "plot", str(f), "--out", str(o)]),

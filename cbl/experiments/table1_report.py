@@ -1,4 +1,4 @@
-"""Table I and Fig. 4 drawn from a table1.json (`cbl experiment table1`, cbl/table1.py):
+"""Table I and Fig. 4 drawn from a table1.json (`cbl experiment table1`, cbl/experiments/table1.py):
 the markdown table beside the paper's figures, the reference row, the final weights, the
 noisy evaluation, the training collisions and the episodes to 70% training success, and
 the learning curves.
@@ -80,7 +80,7 @@ def _validation_commits(res: dict) -> str:
     (it runs after the learner stops, so it is the same step run later), if any."""
     found = sorted({r["final_validation_commit"] for row in res["tasks"].values()
                     for m in row["methods"].values() for r in m["runs"] if r.get("final_validation_commit")})
-    return (" Final weights of runs trained before `cbl.launcher.validate_final` validated at " +
+    return (" Final weights of runs trained before `cbl.run.launcher.validate_final` validated at " +
             ", ".join(f"`{c}`" for c in found) + ".") if found else ""
 
 

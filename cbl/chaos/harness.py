@@ -144,7 +144,7 @@ def split_delivery_audit(run_dir) -> dict:
 
 def delivery_audit(run_dir) -> dict:
     """What the actors sent against what the final checkpoint stored (module docstring)."""
-    from learner.checkpoint import load_checkpoint
+    from cbl_core.checkpoint import load_checkpoint
 
     run_dir = Path(run_dir)
     data = load_checkpoint(run_dir / "policy.pt")

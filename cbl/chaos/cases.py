@@ -2,7 +2,7 @@
 
 Each case starts what it needs (`cbl train`, or `cbl learner` and `cbl actors` in two
 network namespaces), injects its fault, lets the run finish by its own budget, and
-checks what it left (cbl/chaos_run.py's delivery audit). Every case is bounded in time
+checks what it left (cbl/chaos/harness.py's delivery audit). Every case is bounded in time
 and stops by itself; `quick` runs a shorter version of the same case (the tests).
 
 | case | fault | passes when |
@@ -26,7 +26,7 @@ from pathlib import Path
 
 from cbl_core.errors import CBLError
 
-from .chaos_run import TrainRun, delivery_audit_or_error, signal_pid
+from cbl.chaos.harness import TrainRun, delivery_audit_or_error, signal_pid
 
 
 def _endpoint() -> str:
@@ -147,7 +147,7 @@ def case_learner_stop(run_dir: Path, quick: bool) -> dict:
 
 def case_learner_resume(run_dir: Path, quick: bool) -> dict:
     """A learner host's own recovery: no `cbl train` to restart it, the operator does."""
-    from .chaos_run import METHOD, TASK, split_delivery_audit
+    from cbl.chaos.harness import METHOD, TASK, split_delivery_audit
 
     after_ckpt, down, seconds = (2, 5, 40) if quick else (10, 15, 60)
     endpoint, ldir = _endpoint(), run_dir / "learner"
@@ -192,7 +192,7 @@ def case_learner_resume(run_dir: Path, quick: bool) -> dict:
 
 
 def case_fuzz(run_dir: Path, quick: bool) -> dict:
-    from .chaos_fuzz import case_fuzz as fuzz
+    from cbl.chaos.fuzz import case_fuzz as fuzz
 
     res = fuzz(run_dir, n=300 if quick else 10_000, progress=False)
     bad = [r["key"] for r in res["keys"] if not r["passed"]]
@@ -207,19 +207,19 @@ def _figures(audit: dict) -> dict:
 
 
 def case_cut_link(run_dir: Path, quick: bool) -> dict:
-    from .chaos_net import case_cut_link as cut
+    from cbl.chaos.net import case_cut_link as cut
 
     return cut(run_dir, quick)
 
 
 def case_router_kill(run_dir: Path, quick: bool) -> dict:
-    from .chaos_net import case_router_kill as router
+    from cbl.chaos.net import case_router_kill as router
 
     return router(run_dir, quick)
 
 
 def case_corrupt_files(run_dir: Path, quick: bool) -> dict:
-    from .chaos_files import case_corrupt_files as corrupt
+    from cbl.chaos.files import case_corrupt_files as corrupt
 
     return corrupt(run_dir, quick)
 

@@ -1,5 +1,5 @@
 """`cbl chaos`, `cbl soak` and `cbl certs`: the command lines of the fault-injection suite
-(cbl/chaos.py), the soak (cbl/soak.py) and the run's certificates (cbl/certs.py)."""
+(cbl/chaos/), the soak (cbl/chaos/soak.py) and the run's certificates (cbl/certs.py)."""
 from __future__ import annotations
 
 import json
@@ -7,9 +7,11 @@ from pathlib import Path
 
 from cbl_core.atomic import atomic_write_text
 
+from . import args as a
 
-def add_chaos_parser(sub, t) -> None:
-    from .chaos import CASES
+
+def add_parsers(sub) -> None:
+    from cbl.chaos.cases import CASES
 
     ch = sub.add_parser(
         "chaos", help="fault injection: kill actors and the learner, cut links, fuzz every key",
@@ -31,7 +33,7 @@ def add_chaos_parser(sub, t) -> None:
         "a 30 s warm-up) and at the end, and their growth; the learner's is set beside the bytes of the "
         "replay rows stored meanwhile. Exits 1 where a process grew more than 50 MB beyond that.")
     sk.add_argument("--run-dir", required=True, help="the run's directory (replaced)")
-    sk.add_argument("--minutes", type=t._positive_float, default=30.0, help="length of the run (default 30)")
+    sk.add_argument("--minutes", type=a.positive_float, default=30.0, help="length of the run (default 30)")
     sk.add_argument("--json", action="store_true")
     sk.set_defaults(func=cmd_soak)
     ce = sub.add_parser(
@@ -47,13 +49,13 @@ def add_chaos_parser(sub, t) -> None:
                     help="a name or address the router is reached at (repeatable; default localhost and 127.0.0.1)")
     ce.add_argument("--listen", default="tls/localhost:7447", help="the router's endpoint (default tls/localhost:7447)")
     ce.add_argument("--connect", default=None, help="the endpoint the roles connect to (default: --listen)")
-    ce.add_argument("--days", type=t._positive_int, default=365, help="validity (default 365)")
+    ce.add_argument("--days", type=a.positive_int, default=365, help="validity (default 365)")
     ce.add_argument("--json", action="store_true")
     ce.set_defaults(func=cmd_certs)
 
 
 def cmd_chaos(args) -> int:
-    from .chaos import run_chaos
+    from cbl.chaos.cases import run_chaos
 
     rows = run_chaos(args.run_dir, args.case, quick=args.quick, progress=not args.json)
     Path(args.run_dir).mkdir(parents=True, exist_ok=True)
@@ -68,7 +70,7 @@ def cmd_chaos(args) -> int:
 def cmd_certs(args) -> int:
     from cbl_core.errors import CBLError
 
-    from .certs import make_certs, write_profiles
+    from cbl.certs import make_certs, write_profiles
 
     for ep in (args.listen, args.connect or args.listen):
         if not ep.startswith("tls/"):
@@ -86,7 +88,7 @@ def cmd_certs(args) -> int:
 def cmd_soak(args) -> int:
     import shutil
 
-    from .soak import soak
+    from cbl.chaos.soak import soak
 
     if Path(args.run_dir).exists():
         shutil.rmtree(args.run_dir)

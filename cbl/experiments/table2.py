@@ -1,5 +1,5 @@
 """`cbl experiment table2`: the paper's Table II analogue. Each method runs the hardware
-bridge (cbl/bridge_command.py) on the twin with the Table II discrepancies
+bridge (bridge/run.py) on the twin with the Table II discrepancies
 (bridge.twin.TABLE_II), on the same ICs; a method's finished report is kept and reused.
 
 `--robot ursim` runs the same episodes through the genuine ur-rtde client against
@@ -13,9 +13,9 @@ from pathlib import Path
 from cbl_core.atomic import atomic_write_text
 from cbl_core.errors import CBLError
 
-from .bridge_command import IC_STREAM, METHODS, run_bridge
-from .provenance import git_commit
-from .ursim.process import EmulatorProcess
+from bridge.run import IC_STREAM, METHODS, run_bridge
+from cbl.experiments.provenance import git_commit
+from cbl.ursim.process import EmulatorProcess
 
 DEFAULT_METHODS = ("gmm", "sac-gmm", "sac-gmm-hap")
 PAPER = {"gmm": "20%", "sac-gmm": "40%", "sac-gmm-hap": "70%"}  # the paper's Table II, real UR5

@@ -171,8 +171,8 @@ def _fuzz_key(put, key: str, receiver: str, genuine: bytes, forged, n: int, rng,
 def case_fuzz(run_dir, n: int = 10_000, progress: bool = True) -> dict:
     """Fuzz every key (module docstring); returns {"passed", "keys": [row per key], ...}."""
     from actors.actor_process import Actor
-    from cbl.chaos_run import METHOD, TASK
-    from cbl.launcher import make_run_config
+    from cbl.chaos.harness import METHOD, TASK
+    from cbl.run.launcher import make_run_config
     from cbl_core.errors import CBLError
     from cbl_core.transport import ZenohTransport
     from cbl_core.zenoh_session import free_local_endpoint

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
-import re
 import sys
 import time
 from pathlib import Path
@@ -34,51 +33,16 @@ from learner.configs import sac_config
 from learner.learner import policy_spec
 from learner.training_loop import CHECKPOINT_EVERY, check_budgets
 
+from .endpoint import DEFAULT_LISTEN, announce_endpoint, run_id_for  # noqa: F401  (run_id_for: cbl's API)
 from .learner_keeper import LearnerKeeper
 
 
-DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
-ENDPOINT_FILE = "endpoint.json"  # in RUN_DIR: where a live run listens, for cbl status / cbl actors --run-dir
 VALIDATION = {"every": 50, "episodes": 20}  # per validating actor (one per supervisor)
 LOCAL_VALIDATION = {"every": 100, "episodes": 20}  # cbl train --local
 
 
 def default_actors() -> int:
     return max(1, (os.cpu_count() or 2) - 1)
-
-
-def announce_endpoint(run: str, run_dir, listen: str | None, progress: bool = True) -> str:
-    """The endpoint this run's learner listens on (cbl_core.zenoh_session.pick_listen_endpoint),
-    written to RUN_DIR/endpoint.json so that `cbl status --run-dir` and `cbl actors
-    --run-dir` find the run; said on stderr where the default was taken."""
-    from cbl_core.zenoh_session import pick_listen_endpoint
-
-    chosen = pick_listen_endpoint(listen or DEFAULT_LISTEN, explicit=listen is not None)
-    if chosen != (listen or DEFAULT_LISTEN) and progress:
-        print(f"{DEFAULT_LISTEN} is taken (another run?): run {run} listens on {chosen}", file=sys.stderr)
-    connect = chosen.replace("0.0.0.0", "127.0.0.1")
-    atomic_write_text(Path(run_dir) / ENDPOINT_FILE, json.dumps({"run": run, "listen": chosen, "connect": connect}))
-    return chosen
-
-
-def read_endpoint(run_dir) -> dict:
-    """RUN_DIR/endpoint.json: {"run", "listen", "connect"}, or a one-line error."""
-    p = Path(run_dir) / ENDPOINT_FILE
-    try:
-        d = json.loads(p.read_text())
-        if not all(isinstance(d.get(k), str) for k in ("run", "listen", "connect")):
-            raise ValueError
-        return d
-    except FileNotFoundError:
-        raise CBLError(f"{p} not found: {run_dir} is not the directory of a distributed run") from None
-    except (ValueError, OSError, AttributeError):
-        raise CBLError(f"{p} is not a run's endpoint file (JSON with run, listen, connect)") from None
-
-
-def run_id_for(run_dir) -> str:
-    """A Zenoh-safe run id from the run directory's name."""
-    name = re.sub(r"[^A-Za-z0-9_.-]", "-", Path(run_dir).resolve().name).strip("-.")
-    return name or "run"
 
 
 def make_run_config(task: str, method: str, seed: int, progress: bool = True, checkpoint: dict | None = None,
@@ -125,7 +89,7 @@ def _theta_dim(skill_model: dict) -> int:
 
 
 def resume_checkpoint(run_dir) -> dict:
-    from learner.checkpoint import load_checkpoint
+    from cbl_core.checkpoint import load_checkpoint
 
     return load_checkpoint(Path(run_dir) / "policy.pt")
 
@@ -318,7 +282,7 @@ def validate_final(run_dir: Path, task: str, method: str, seed: int, episodes: i
     least as well as the best so far (a tie goes to the newer weights, as in the learner);
     policy.pt is rewritten atomically."""
     from actors.evaluation import evaluate
-    from learner.checkpoint import load_checkpoint, save_checkpoint
+    from cbl_core.checkpoint import load_checkpoint, save_checkpoint
 
     path = Path(run_dir) / "policy.pt"
     success = evaluate(task, method, path, episodes, seed, which="final", ics="validation")["success_rate"]
