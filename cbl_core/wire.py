@@ -105,8 +105,9 @@ SCHEMAS = {
     "control": {"run": str, "command": str},
     # per actor id: the highest contiguous seq stored, and stored and checkpointed (cbl_core.delivery)
     "acks": {"run": str, "stored": dict, "acked": dict, "streams": dict},
+    # config: the run's settings (cbl_core.run_config.RunConfig.to_dict)
     "run_config": {"run": str, "task": str, "method": str, "seed": int, "skill_model": dict,
-                   "episode_config": dict, "policy_spec": dict, "validation": dict},
+                   "episode_config": dict, "policy_spec": dict, "validation": dict, "config": dict},
     # updates_owed: the updates its rate limiter allows and it has not yet run; an actor
     # waits before its next episode while that exceeds max_updates_owed (learner/learner.py)
     "learner_status": {"run": str, "version": int, "updates": int, "updates_owed": int, "max_updates_owed": int,

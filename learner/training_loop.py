@@ -26,9 +26,10 @@ from typing import Callable
 
 from cbl_core import wire
 from cbl_core.atomic import atomic_write_text
-from cbl_core.errors import CBLError
-
 from cbl_core.checkpoint import load_checkpoint, save_checkpoint
+from cbl_core.errors import CBLError
+from cbl_core.run_config import RunConfig
+
 from .learner import Learner
 from .metrics import WINDOW, EpisodeWindow, MetricsLog, RATES, plot_learning_curve
 from .sac import SACConfig
@@ -53,15 +54,6 @@ def _replay_to_torch(d: dict) -> dict:
 
 def _replay_from_torch(d: dict) -> dict:
     return {k: (v.numpy() if hasattr(v, "numpy") else v) for k, v in d.items()}
-
-
-def check_budgets(budget_episodes, budget_updates, budget_seconds) -> None:
-    if all(b is None for b in (budget_episodes, budget_updates, budget_seconds)):
-        raise CBLError("give a budget: --budget-episodes, --budget-updates or --budget-seconds")
-    if budget_seconds is not None and budget_seconds <= 0:
-        raise CBLError(f"--budget-seconds must be positive, got {budget_seconds}")
-    if budget_episodes is not None and budget_episodes < 1:
-        raise CBLError(f"--budget-episodes must be at least 1, got {budget_episodes}")
 
 
 def restore(learner: Learner, data: dict) -> float:
@@ -97,7 +89,8 @@ def checkpoint_payload(learner: Learner, seconds: float) -> dict:
                 "updates": learner.sac.updates, "seconds": seconds, "weights_version": learner.version,
                 "actor_restarts": tot["actor_restarts"], "duplicates": learner.ledger.duplicates,
                 "out_of_order": learner.ledger.out_of_order}
-    payload = {"task": rc["task"], "method": rc["method"], "seed": rc["seed"], "skill_model": rc["skill_model"],
+    payload = {"task": rc["task"], "method": rc["method"], "seed": rc["seed"], "config": rc.get("config"),
+               "skill_model": rc["skill_model"],
                "episode_config": rc["episode_config"], "sac_config": learner.config.to_dict(),
                "sac": learner.sac.state_dict(), "replay": _replay_to_torch(learner.replay.state_dict()),
                "deliveries": learner.ledger.snapshot(), "counters": counters,
@@ -119,7 +112,6 @@ def run_training(learner: Learner, run_dir, drive: Callable[[], object], budget_
     supervisor's restart of a learner that died before its first checkpoint)."""
     from tqdm import tqdm
 
-    check_budgets(budget_episodes, budget_updates, budget_seconds)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     rc = learner.run_config
@@ -191,7 +183,8 @@ def run_training(learner: Learner, run_dir, drive: Callable[[], object], budget_
         learner.send_control("stop")
         counters = checkpoint()
         best = learner.best
-    summary = {"task": task, "method": method, "run": learner.run, "seed": rc["seed"], **counters,
+    summary = {"task": task, "method": method, "run": learner.run, "seed": rc["seed"], "config": rc.get("config"),
+               **counters,
                "final_success_rate": log.rows[-1]["success_rate"] if log.rows else 0.0,
                "rejected_messages": learner.rejects.total, "actors_seen": len(learner.actor_stats),
                "first_transitions_s": learner.first_transitions_s,
@@ -221,23 +214,22 @@ def drain_transitions(learner: Learner, seconds: float = DRAIN_S, quiet: float =
     return rows
 
 
-def run_learner(run: str, run_config: dict, sac_config: SACConfig, run_dir, budget_episodes: int | None = None,
-                budget_updates: int | None = None, budget_seconds: float | None = None,
-                zenoh_args: dict | None = None, resume: bool = False,
-                progress: bool = True, report_every: float = 2.0, checkpoint_every: float = CHECKPOINT_EVERY,
-                broadcast_every: int = wire.BROADCAST_EVERY, max_message_bytes: int | None = None,
-                append_metrics: bool = False) -> dict:
-    """The distributed learner: the core over Zenoh, stepping as transitions arrive."""
-    check_budgets(budget_episodes, budget_updates, budget_seconds)
-    learner = Learner(run, run_config, sac_config, zenoh_args or {}, broadcast_every=broadcast_every,
-                      seed=run_config["seed"], max_message_bytes=max_message_bytes)
+def run_learner(run: str, run_config: dict, sac_config: SACConfig, zenoh_args: dict | None = None,
+                resume: bool = False, progress: bool = True, report_every: float = 2.0,
+                checkpoint_every: float = CHECKPOINT_EVERY, append_metrics: bool = False) -> dict:
+    """The distributed learner: the core over Zenoh, stepping as transitions arrive, under
+    the run's settings (`run_config["config"]`, a RunConfig's dict: its directory, budgets,
+    broadcast interval and message bound)."""
+    config = RunConfig.from_dict(run_config["config"], "the run's config").require_run().require_budget()
+    learner = Learner(run, run_config, sac_config, zenoh_args or {}, broadcast_every=config.broadcast_every,
+                      seed=run_config["seed"], max_message_bytes=config.max_message_bytes)
 
     def drive():
         if learner.step() == 0:
             time.sleep(0.002)
 
     try:
-        return run_training(learner, run_dir, drive, budget_episodes, budget_updates, budget_seconds, resume=resume,
+        return run_training(learner, config.run_dir, drive, **config.budgets, resume=resume,
                             progress=progress, report_every=report_every, checkpoint_every=checkpoint_every,
                             drain=True, append_metrics=append_metrics)
     finally:

@@ -3,6 +3,7 @@ chaos and security: a small SAC, a run configuration and encoded transitions mes
 import numpy as np
 
 from cbl_core import wire
+from cbl_core.run_config import RunConfig
 from learner.learner import policy_spec
 from learner.sac import SACConfig
 
@@ -10,7 +11,8 @@ OBS, ACT = 6, 5
 CFG = SACConfig(hidden=32, batch_size=16, learning_starts=16, updates_per_transition=2.0)
 RUN_CONFIG = {"task": "CBL-CubePushSimple-v0", "method": "sac-gmm", "seed": 0, "skill_model": {"k": 5},
               "episode_config": {"batch_steps": 40}, "policy_spec": policy_spec(OBS, ACT, CFG),
-              "validation": {"every": 50, "episodes": 20}}
+              "validation": {"every": 50, "episodes": 20},
+              "config": RunConfig(task="CBL-CubePushSimple-v0", method="sac-gmm").to_dict()}
 
 
 def transitions_message(n, version=0, seq=0, **over) -> bytes:

@@ -213,9 +213,10 @@ def bench_pipeline(task: str, method: str, seconds: float = 15.0, progress: bool
     from learner.learner import Learner
 
     from cbl.run.launcher import make_run_config
+    from cbl_core.run_config import RunConfig
 
     say = print if progress else (lambda *a, **k: None)
-    run_config, sac_cfg = make_run_config(task, method, 0, progress)
+    run_config, sac_cfg = make_run_config(RunConfig(task=task, method=method), progress)
     torch.set_num_threads(1)
     ctx = mp.get_context("spawn")
     endpoint, run = free_local_endpoint(), "bench"

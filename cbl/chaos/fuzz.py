@@ -173,6 +173,7 @@ def case_fuzz(run_dir, n: int = 10_000, progress: bool = True) -> dict:
     from actors.actor_process import Actor
     from cbl.chaos.harness import METHOD, TASK
     from cbl.run.launcher import make_run_config
+    from cbl_core.run_config import RunConfig
     from cbl_core.errors import CBLError
     from cbl_core.transport import ZenohTransport
     from cbl_core.zenoh_session import free_local_endpoint
@@ -181,7 +182,7 @@ def case_fuzz(run_dir, n: int = 10_000, progress: bool = True) -> dict:
     say = print if progress else (lambda *a, **k: None)
     rng = np.random.default_rng(0)
     run = "fuzz"
-    run_config, sac_cfg = make_run_config(TASK, METHOD, 0, progress=False)
+    run_config, sac_cfg = make_run_config(RunConfig(task=TASK, method=METHOD), progress=False)
     spec = run_config["policy_spec"]
     endpoint = free_local_endpoint()
     learner = Learner(run, run_config, sac_cfg, {"listen": [endpoint]}, broadcast_every=None, seed=0)
@@ -257,7 +258,7 @@ def _fuzz_bridge(run_config: dict, agent: bytes, n: int, rng, say) -> list:
     srv.token(wire.key(run, "alive", "learner"))
     srv.serve(wire.key(run, "run_config"), lambda: wire.encode("run_config", "learner", run=run, **{
         k: run_config[k] for k in ("task", "method", "seed", "skill_model", "episode_config", "policy_spec",
-                                   "validation")}))
+                                   "validation", "config")}))
     d = msgpack.unpackb(agent, raw=False)
     d["run"] = run
     genuine = pack(d)

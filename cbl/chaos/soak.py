@@ -87,6 +87,7 @@ def _row_bytes(run_dir: Path) -> int:
     """Bytes of one replay row of this run: obs, action, reward, next obs, done (float32)."""
     from cbl.chaos.harness import METHOD, TASK
     from cbl.run.launcher import make_run_config
+    from cbl_core.run_config import RunConfig
 
-    spec = make_run_config(TASK, METHOD, 0, progress=False)[0]["policy_spec"]
+    spec = make_run_config(RunConfig(task=TASK, method=METHOD), progress=False)[0]["policy_spec"]
     return 4 * (2 * int(spec["obs_dim"]) + int(spec["act_dim"]) + 2)

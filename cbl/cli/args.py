@@ -8,9 +8,8 @@ import json
 import math
 import os
 
-from cbl_core.delivery import SPOOL_MESSAGES
 from cbl_core.names import MAX_SEED, METHODS, SETTINGS, TASK_IDS as TASKS
-from cbl_core.wire import BROADCAST_EVERY, MAX_MESSAGE_BYTES, MIN_MESSAGE_BYTES
+from cbl_core.wire import MAX_MESSAGE_BYTES, MIN_MESSAGE_BYTES
 
 TASK_HELP = " | ".join(TASKS)
 METHOD_HELP = " | ".join(METHODS)
@@ -78,13 +77,13 @@ def positive_float(text: str) -> float:
 
 def endpoint(text: str) -> str:
     """A Zenoh locator, e.g. tcp/127.0.0.1:7447 or tcp/[::1]:7447."""
-    proto, _, addr = text.partition("/")
-    host, _, port = addr.rpartition(":")
-    if proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream") or not host:
-        raise argparse.ArgumentTypeError(f"bad Zenoh endpoint {text!r} (expected e.g. tcp/127.0.0.1:7447)")
-    if not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise argparse.ArgumentTypeError(f"bad port in Zenoh endpoint {text!r}")
-    return text
+    from cbl_core.errors import CBLError
+    from cbl_core.run_config import check_endpoint
+
+    try:
+        return check_endpoint(text)
+    except CBLError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def key_part(text: str) -> str:
@@ -128,6 +127,66 @@ def print_result(obj, as_json: bool, human: str) -> None:
     print(json.dumps(obj) if as_json else human)
 
 
+# ----------------------------------------------------------------------------- run settings
+# The flag of each RunConfig field (cbl_core/run_config.py): its help and default come from
+# there, so that a setting is written once.
+RUN_FLAGS = {
+    "task": ("--task", {"type": task, "metavar": "TASK"}),
+    "method": ("--method", {"type": method, "metavar": "METHOD"}),
+    "run_dir": ("--run-dir", {}),
+    "seed": ("--seed", {"type": seed}),
+    "settings": ("--settings", {"choices": SETTINGS}),
+    "local": ("--local", {"action": "store_true"}),
+    "episodes": ("--episodes", {"type": positive_int}),
+    "actors": ("--actors", {"type": positive_int}),
+    "budget_episodes": ("--budget-episodes", {"type": positive_int}),
+    "budget_updates": ("--budget-updates", {"type": positive_int}),
+    "budget_seconds": ("--budget-seconds", {"type": positive_float}),
+    "broadcast_every": ("--broadcast-every", {"type": positive_int}),
+    "eval_episodes": ("--eval-episodes", {"type": nonneg_int}),
+    "replay_capacity": ("--replay-capacity", {"type": positive_int, "metavar": "N"}),
+    "spool_messages": ("--spool-messages", {"type": positive_int, "metavar": "N"}),
+    "max_message_bytes": ("--max-message-mb", {"type": message_mb, "metavar": "MB"}),
+    "listen": ("--listen", {"type": endpoint}),
+}
+
+
+def add_run_options(p, names, from_config: bool = True) -> None:
+    """Flags for these RunConfig fields. `from_config` (cbl train, cbl learner): a flag not
+    given is absent from the namespace, so a run file's value stands, and `--config` and
+    `--print-config` come with them; else (cbl actors, cbl bridge) it defaults as the
+    field does."""
+    import dataclasses
+
+    from cbl_core.run_config import RunConfig, field_docs
+
+    docs, defaults = field_docs(), {f.name: f.default for f in dataclasses.fields(RunConfig)}
+    for name in names:
+        flag, kw = RUN_FLAGS[name]
+        d = defaults[name]
+        shown = "" if d is None or isinstance(d, bool) else f" (default {d})"
+        if name == "max_message_bytes":
+            shown = f" (in MiB here: default {MAX_MESSAGE_BYTES / 2**20:g}, at least {MIN_MESSAGE_BYTES / 2**20:g})"
+        p.add_argument(flag, dest=name, default=argparse.SUPPRESS if from_config else d,
+                       help=docs[name].replace("%", "%%") + shown, **kw)
+    if from_config:
+        p.add_argument("--config", type=existing_file, default=None, metavar="RUN.toml",
+                       help="the run's settings from a TOML file (the keys --print-config prints); flags given override it")
+        p.add_argument("--print-config", action="store_true",
+                       help="print the resolved settings as TOML (a --config file) and exit")
+
+
+def run_config_from(args) -> tuple:
+    """(RunConfig, the names set explicitly) from `--config` and the flags given over it."""
+    from cbl_core.run_config import RunConfig, read_toml
+
+    given = {n: getattr(args, n) for n in RUN_FLAGS if hasattr(args, n)}
+    if getattr(args, "config", None):
+        data = read_toml(args.config)
+        return RunConfig.from_dict({**data, **given}, args.config), set(data) | set(given)
+    return RunConfig.from_dict(given, "the flags"), set(given)
+
+
 # ----------------------------------------------------------------------------- option groups
 def add_joiner(p) -> None:
     """What a process joining a live run needs: cbl actors, cbl status."""
@@ -138,33 +197,3 @@ def add_joiner(p) -> None:
                    help="a run directory of this host: its endpoint.json gives --connect and --run")
     p.add_argument("--zenoh-config", type=existing_file, default=None, help=ZENOH_CONFIG_HELP)
     p.add_argument("--json", action="store_true")
-
-
-def add_budgets(p) -> None:
-    """A distributed run's budgets and its broadcast and evaluation (cbl train, cbl learner)."""
-    p.add_argument("--budget-episodes", type=positive_int, default=None, help="stop after this many episodes")
-    p.add_argument("--budget-updates", type=positive_int, default=None, help="stop after this many SAC updates")
-    p.add_argument("--budget-seconds", type=positive_float, default=None, help="stop after this many seconds")
-    p.add_argument("--broadcast-every", type=positive_int, default=BROADCAST_EVERY,
-                   help=f"SAC updates between weight broadcasts (default {BROADCAST_EVERY}; fewer: less policy lag)")
-    p.add_argument("--eval-episodes", type=nonneg_int, default=20,
-                   help="evaluation ICs at the end (default 20; 0 skips it, e.g. on a host without Vulkan)")
-
-
-def add_bounds(p, replay: bool = True, spool: bool = True) -> None:
-    """The run's resource bounds (docs/reliability.md, "Bounds")."""
-    if replay:
-        p.add_argument("--replay-capacity", type=positive_int, default=None, metavar="N",
-                       help="transitions the replay holds, the oldest overwritten past it (default: the method's, 100000)")
-    if spool:
-        p.add_argument("--spool-messages", type=positive_int, default=SPOOL_MESSAGES, metavar="N", help=(
-            f"unacknowledged messages each actor keeps, the oldest dropped and counted past it (default {SPOOL_MESSAGES})"))
-    p.add_argument("--max-message-mb", type=message_mb, default=None, metavar="MB",
-                   help=f"larger incoming messages are counted and dropped (default {MAX_MESSAGE_BYTES / 2**20:g}, at least 4)")
-
-
-def add_settings(p) -> None:
-    p.add_argument("--settings", choices=SETTINGS, default=None,
-                   help="project (default): this project's exploration, its tool check in both constraints, "
-                   "constrained evaluation | paper: exploration as wide as the paper's (15 cm, 0.8 rad, no "
-                   "action cost or mean pull), the paper's constraint in training only (docs/results.md)")

@@ -47,7 +47,7 @@ def add_parsers(sub) -> None:
                     "the drawer takes the cube's friction and mass; the default) or none")
     br.add_argument("--seed", type=a.seed, default=IC_STREAM, help=f"the twin's IC stream (default {IC_STREAM})")
     br.add_argument("--run-dir", default=None, help="where the run log and report go (default runs/bridge-<time>)")
-    a.add_bounds(br, replay=False)  # of its link to a live run (--connect)
+    a.add_run_options(br, ("spool_messages", "max_message_bytes"), from_config=False)  # its link to a live run
     br.add_argument("--json", action="store_true", help="print the report as JSON")
     br.set_defaults(func=cmd_bridge)
 
@@ -59,7 +59,7 @@ def cmd_bridge(args) -> int:
                         args.refine_episodes, args.discrepancy, args.seed, args.intrinsics, args.markers,
                         args.run_dir, progress=not args.json and sys.stderr.isatty(), connect=args.connect,
                         zenoh_config=args.zenoh_config, link_bounds={
-                            "spool_messages": args.spool_messages, "max_message_bytes": args.max_message_mb})
+                            "spool_messages": args.spool_messages, "max_message_bytes": args.max_message_bytes})
     tot = report["total"]
     def pct(v):
         return "unknown" if v is None else f"{v:.0%}"

@@ -15,6 +15,7 @@ from cbl_core.errors import CBLError
 from cbl_core.names import actor_base_seed
 
 from . import args as a
+from .train import LEARNER_SETTINGS
 
 
 
@@ -22,17 +23,10 @@ def add_parsers(sub) -> None:
     ln = sub.add_parser("learner", help="the learner role alone (actors join it from other hosts)",
                         description="Serve a run: SAC updates on what the actors publish, weights "
                         "broadcast, metrics.csv and checkpoints in RUN_DIR, stop at a budget, evaluate.")
-    ln.add_argument("--task", type=a.task, default=None, help=a.TASK_HELP + " (required unless --resume)")
-    ln.add_argument("--method", type=a.method, default=None, help=a.METHOD_HELP + " (required unless --resume)")
-    ln.add_argument("--run-dir", default=None, help="output directory (required unless --resume)")
     ln.add_argument("--resume", metavar="RUN_DIR", default=None, help="continue the run in RUN_DIR/policy.pt")
-    a.add_budgets(ln)
-    a.add_bounds(ln, spool=False)
-    ln.add_argument("--listen", type=a.endpoint, default=None, help=a.LISTEN_HELP)
+    a.add_run_options(ln, LEARNER_SETTINGS)
     ln.add_argument("--connect", type=a.endpoint, default=None, help="also connect to a router (cbl router)")
     ln.add_argument("--run", type=a.key_part, default=None, help="run id in the key expressions (default: RUN_DIR's name)")
-    ln.add_argument("--seed", type=a.seed, default=0)
-    a.add_settings(ln)
     ln.add_argument("--zenoh-config", type=a.existing_file, default=None, help=a.ZENOH_CONFIG_HELP)
     ln.add_argument("--json", action="store_true")
     ln.set_defaults(func=cmd_learner)
@@ -45,7 +39,7 @@ def add_parsers(sub) -> None:
                     help="actor processes (default: one per core)")
     ac.add_argument("--seed", type=a.seed, default=None, help="seed of the IC streams (default from the pid)")
     ac.add_argument("--id-prefix", type=a.key_part, default=None, help="actor id prefix (default HOST-PID-actor)")
-    a.add_bounds(ac, replay=False)
+    a.add_run_options(ac, ("spool_messages", "max_message_bytes"), from_config=False)
     ac.add_argument("--wait", type=a.positive_float, default=120.0, help="seconds to wait for the learner")
     ac.add_argument("--out", default=None, help="write actors.json (actor id -> pid) and each actor's delivery "
                     "record (deliveries/<id>.json: messages sent, and what the learner acked) here")
@@ -102,20 +96,23 @@ def _stop_on_sigterm() -> None:
 
 # ----------------------------------------------------------------------------- learner
 def cmd_learner(args) -> int:
-    from learner.training_loop import check_budgets, run_learner
+    from learner.training_loop import run_learner
 
-    from .train import finish_distributed, resolve_run_args
     from cbl.run.endpoint import DEFAULT_LISTEN, announce_endpoint, run_id_for
     from cbl.run.launcher import make_run_config
 
-    check_budgets(args.budget_episodes, args.budget_updates, args.budget_seconds)
-    checkpoint = resolve_run_args(args)
-    run_config, sac_cfg = make_run_config(args.task, args.method, args.seed, not args.json, checkpoint,
-                                          replay_capacity=args.replay_capacity, settings=args.settings)
-    run = args.run or run_id_for(args.run_dir)
-    if args.listen or not args.zenoh_config:  # a config file's own endpoints stand as they are
-        Path(args.run_dir).mkdir(parents=True, exist_ok=True)
-        args.listen = announce_endpoint(run, args.run_dir, args.listen, progress=not args.json)
+    from .train import finish_distributed, print_config, resolve_run
+
+    config, checkpoint = resolve_run(args)
+    config.require_budget()
+    if args.print_config:
+        return print_config(config)
+    run = args.run or run_id_for(config.run_dir)
+    if config.listen or not args.zenoh_config:  # a config file's own endpoints stand as they are
+        Path(config.run_dir).mkdir(parents=True, exist_ok=True)
+        config = config.replace(listen=announce_endpoint(run, config.run_dir, config.listen, progress=not args.json))
+    run_config, sac_cfg = make_run_config(config, not args.json, checkpoint)
+    args.listen = config.listen
     zargs = _zenoh_args(args, DEFAULT_LISTEN)
     _stop_on_sigterm()
     if not args.json:
@@ -124,11 +121,8 @@ def cmd_learner(args) -> int:
               + (f", connected to {args.connect}" if args.connect else "")
               + f"; join it with: cbl actors --connect {where.replace('0.0.0.0', socket.gethostname())}",
               file=sys.stderr)
-    res = run_learner(run, run_config, sac_cfg, args.run_dir, args.budget_episodes, args.budget_updates,
-                      args.budget_seconds, zenoh_args=zargs, resume=bool(args.resume),
-                      progress=not args.json, broadcast_every=args.broadcast_every,
-                      max_message_bytes=args.max_message_mb)
-    return finish_distributed(res, args)
+    res = run_learner(run, run_config, sac_cfg, zenoh_args=zargs, resume=bool(args.resume), progress=not args.json)
+    return finish_distributed(res, args, config)
 
 
 # ----------------------------------------------------------------------------- actors
@@ -141,7 +135,7 @@ def cmd_actors(args) -> int:
     _stop_on_sigterm()
     sup = ActorSupervisor(_zenoh_args(args), args.num, run=args.run, id_prefix=prefix, base_seed=seed,
                           supervisor_id=prefix + "-sup", wait_for_learner=args.wait, run_dir=args.out,
-                          spool_messages=args.spool_messages, max_message_bytes=args.max_message_mb)
+                          spool_messages=args.spool_messages, max_message_bytes=args.max_message_bytes)
     print(f"{args.num} actors ({prefix}0..) joining run {sup.run} "
           f"({sup.run_config['method']} on {sup.run_config['task']}) at {args.connect or args.zenoh_config}", file=sys.stderr)
     try:

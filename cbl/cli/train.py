@@ -6,26 +6,22 @@ from cbl_core.errors import CBLError
 
 from . import args as a
 
+# The RunConfig fields `cbl train` takes (cbl_core/run_config.py); `cbl learner` takes LEARNER_SETTINGS.
+TRAIN_SETTINGS = ("task", "method", "run_dir", "seed", "settings", "local", "episodes", "actors", "budget_episodes",
+                  "budget_updates", "budget_seconds", "broadcast_every", "eval_episodes", "replay_capacity",
+                  "spool_messages", "max_message_bytes", "listen")
+LEARNER_SETTINGS = tuple(n for n in TRAIN_SETTINGS if n not in ("local", "episodes", "actors", "spool_messages"))
+
 
 def add_parsers(sub) -> None:
     tr = sub.add_parser("train", help="train a refinement policy (Table I methods)",
                         description="Train METHOD on TASK. Writes RUN_DIR/metrics.csv, RUN_DIR/policy.pt "
-                        "(policy, skill model, configuration), RUN_DIR/learning_curve.png.")
-    tr.add_argument("--local", action="store_true", help="single process (no Zenoh); uses --episodes")
+                        "(policy, skill model, configuration), RUN_DIR/summary.json (with the run's settings), "
+                        "RUN_DIR/learning_curve.png. Settings come from the flags, or from --config RUN.toml "
+                        "with the flags given overriding it; --print-config shows the result.")
     tr.add_argument("--resume", metavar="RUN_DIR", default=None,
-                    help="continue a distributed run from RUN_DIR/policy.pt (task and method from it)")
-    tr.add_argument("--actors", type=a.positive_int, default=None,
-                    help="actor processes (default: the cores left after the learner, at least 1)")
-    a.add_budgets(tr)
-    a.add_bounds(tr)
-    tr.add_argument("--listen", type=a.endpoint, default=None, help=a.LISTEN_HELP + "; where the default is taken, "
-                    "a free port on 127.0.0.1, written to RUN_DIR/endpoint.json")
-    tr.add_argument("--task", type=a.task, default=None, help=a.TASK_HELP + " (required unless --resume)")
-    tr.add_argument("--method", type=a.method, default=None, help=a.METHOD_HELP + " (required unless --resume)")
-    tr.add_argument("--episodes", type=a.positive_int, default=1000, help="training episodes (default 1000)")
-    tr.add_argument("--seed", type=a.seed, default=0)
-    a.add_settings(tr)
-    tr.add_argument("--run-dir", default=None, help="output directory (required unless --resume)")
+                    help="continue a distributed run from RUN_DIR/policy.pt (task, method, seed and settings from it)")
+    a.add_run_options(tr, TRAIN_SETTINGS)
     tr.add_argument("--json", action="store_true")
     tr.set_defaults(func=cmd_train)
 
@@ -57,61 +53,52 @@ def add_parsers(sub) -> None:
     rf.set_defaults(func=cmd_refine)
 
 
-def resolve_run_args(args):
-    """--resume RUN_DIR fills --task, --method and --run-dir from its checkpoint (returned,
-    else None); then all three must be there. For cbl train and cbl learner."""
+def resolve_run(args) -> tuple:
+    """(RunConfig, the checkpoint resumed or None) of cbl train and cbl learner: --config and
+    the flags over it; with --resume RUN_DIR, the task, method, seed and settings of its
+    checkpoint. Then task, method and run directory must be known."""
+    config, explicit = a.run_config_from(args)
     checkpoint = None
-    if args.resume and args.settings is not None:
-        raise CBLError("--settings does not combine with --resume: a resumed run keeps the settings it started with")
-    args.settings = args.settings or "project"
     if args.resume:
-        from cbl.run.launcher import resume_checkpoint
+        from cbl.run.launcher import resumed_config
 
-        checkpoint = resume_checkpoint(args.resume)
-        args.task, args.method, args.run_dir = checkpoint["task"], checkpoint["method"], args.resume
-    missing = [n for n in ("task", "method", "run_dir") if getattr(args, n) is None]
-    if missing:
-        raise CBLError("missing " + ", ".join("--" + n.replace("_", "-") for n in missing))
-    return checkpoint
+        config, checkpoint = resumed_config(config, args.resume, explicit)
+    return config.require_run(), checkpoint
 
 
-def finish_distributed(res: dict, args) -> int:
-    """Evaluate (unless --eval-episodes 0) and print the end of a distributed run."""
+def print_config(config) -> int:
+    """--print-config: the resolved settings as a run file."""
+    print(config.to_toml(), end="")
+    return 0
+
+
+def finish_distributed(res: dict, args, config) -> int:
+    """Evaluate (unless the config's eval_episodes is 0) and print the end of a distributed run."""
     from actors.evaluation import evaluate
 
-    if args.eval_episodes:
-        res["evaluation"] = evaluate(res["task"], res["method"], res["checkpoint"], args.eval_episodes, args.seed)
+    if config.eval_episodes:
+        res["evaluation"] = evaluate(res["task"], res["method"], res["checkpoint"], config.eval_episodes, config.seed)
     print_training_result(res, args.json)
     return 0
 
 
 def cmd_train(args) -> int:
-    if args.resume and args.local:
+    config, checkpoint = resolve_run(args)
+    if args.resume and config.local:
         raise CBLError("--resume continues a distributed run; it does not combine with --local")
-    checkpoint = resolve_run_args(args)
-    if not args.local:
-        return _train_distributed(args, checkpoint)
+    if args.print_config:
+        return print_config(config)
+    if not config.local:
+        from cbl.run.launcher import train_distributed
+
+        return finish_distributed(train_distributed(config, progress=not args.json, checkpoint=checkpoint), args, config)
     from cbl.run.launcher import train_local
 
-    res = train_local(args.task, args.method, args.episodes, args.seed, args.run_dir,
-                      progress=not args.json, replay_capacity=args.replay_capacity, settings=args.settings)
+    res = train_local(config, progress=not args.json)
     a.print_result(res, args.json, f"trained {res['method']} on {res['task']} for {res['episodes']} episodes "
                    f"({res['transitions']} transitions, {res['updates']} updates, {res['seconds']:.0f} s); "
                    f"final training success rate {res['final_success_rate']:.0%} -> {res['checkpoint']}")
     return 0
-
-
-def _train_distributed(args, checkpoint) -> int:
-    from cbl.run.launcher import default_actors, train_distributed
-
-    res = train_distributed(args.task, args.method, args.actors or default_actors(), args.run_dir,
-                            args.budget_episodes, args.budget_updates, args.budget_seconds,
-                            listen=args.listen, seed=args.seed, progress=not args.json,
-                            resume=bool(args.resume), broadcast_every=args.broadcast_every,
-                            checkpoint=checkpoint, replay_capacity=args.replay_capacity,
-                            spool_messages=args.spool_messages, max_message_bytes=args.max_message_mb,
-                            settings=args.settings)
-    return finish_distributed(res, args)
 
 
 def print_training_result(res: dict, as_json: bool) -> None:

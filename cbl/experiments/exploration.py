@@ -45,6 +45,7 @@ def _run_one(task, method, sigma, seed, run_dir: Path, episodes, eval_episodes, 
     from learner.configs import sac_config
 
     from cbl.run.launcher import train_local
+    from cbl_core.run_config import RunConfig
 
     done = run_dir / "eval.json"
     record = finished_run(run_dir, episodes, eval_episodes)
@@ -56,7 +57,8 @@ def _run_one(task, method, sigma, seed, run_dir: Path, episodes, eval_episodes, 
     scene = scene_dim(default_config(task, training=True))  # what make_run_config standardises too
     cfg = replace(sac_config(method, scene_dim=scene), init_std=sigma, target_entropy=entropy_target(sigma, act_dim))
     t0 = time.perf_counter()
-    s = train_local(task, method, episodes, seed, run_dir, progress=progress, sac_config=cfg)
+    s = train_local(RunConfig(task=task, method=method, run_dir=str(run_dir), seed=seed, local=True,
+                              episodes=episodes).checked(), progress=progress, sac_config=cfg)
     ev = evaluate(task, method, run_dir / "policy.pt", eval_episodes, eval_seed, which="final")
     n = max(1, s["episodes"])
     record = {"task": task, "method": method, "sigma": sigma, "seed": seed, "episodes": s["episodes"],

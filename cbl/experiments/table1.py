@@ -54,6 +54,7 @@ def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, e
     from actors.evaluation import evaluate
 
     from cbl.run.launcher import train_distributed
+    from cbl_core.run_config import RunConfig
 
     done = run_dir / "eval.json"
     record = finished_run(run_dir, settings["episodes"], settings["eval_episodes"], settings["name"])
@@ -65,9 +66,9 @@ def _run_one(task: str, method: str, seed: int, run_dir: Path, settings: dict, e
     t0 = time.perf_counter()
     summary = {}
     if method in LEARNING:
-        summary = train_distributed(task, method, actors, run_dir, budget_episodes=settings["episodes"],
-                                    seed=seed, progress=progress, validation=settings["validation"],
-                                    settings=settings["name"])
+        config = RunConfig(task=task, method=method, run_dir=str(run_dir), seed=seed, settings=settings["name"],
+                           actors=actors, budget_episodes=settings["episodes"]).checked()
+        summary = train_distributed(config, progress=progress, validation=settings["validation"])
     train_s = time.perf_counter() - t0
     ckpt = run_dir / "policy.pt" if method in LEARNING else None
     best = evaluate(task, method, ckpt, settings["eval_episodes"], eval_seed)

@@ -26,12 +26,12 @@ from actors.skill_episode import EpisodeConfig, default_config, observation_dim,
 from actors.skills import base_skill_model
 from cbl_core import wire
 from cbl_core.atomic import atomic_write_text
-from cbl_core.delivery import SPOOL_MESSAGES
 from cbl_core.errors import CBLError
+from cbl_core.run_config import RunConfig
 from cbl_core.waiting import wait_until
 from learner.configs import sac_config
 from learner.learner import policy_spec
-from learner.training_loop import CHECKPOINT_EVERY, check_budgets
+from learner.training_loop import CHECKPOINT_EVERY
 
 from .endpoint import DEFAULT_LISTEN, announce_endpoint, run_id_for  # noqa: F401  (run_id_for: cbl's API)
 from .learner_keeper import LearnerKeeper
@@ -45,18 +45,21 @@ def default_actors() -> int:
     return max(1, (os.cpu_count() or 2) - 1)
 
 
-def make_run_config(task: str, method: str, seed: int, progress: bool = True, checkpoint: dict | None = None,
-                    sac_config_override=None, episode_config_override=None, validation: dict | None = None,
-                    replay_capacity: int | None = None, settings: str = "project"):
-    """(run_config, sac_config) for a new run, or for one resumed from `checkpoint`.
-    `settings` (cbl_core.names.SETTINGS): this project's or the paper's, for the episode
-    and SAC alike; the overrides (a SACConfig, an EpisodeConfig) replace them, for probes;
-    `replay_capacity` (--replay-capacity) that of the replay, also on a resume."""
+def make_run_config(config: RunConfig, progress: bool = True, checkpoint: dict | None = None,
+                    sac_config_override=None, episode_config_override=None, validation: dict | None = None):
+    """(run_config, sac_config) for a new run of `config`, or for one resumed from `checkpoint`:
+    what every role needs, built once before any starts (the skill model, the episode and
+    SAC settings of the method under `config.settings`, the policy's sizes) and the config
+    itself. The overrides (a SACConfig, an EpisodeConfig) replace the derived settings, for
+    probes; `config.replay_capacity` applies on a resume too."""
     from dataclasses import replace
 
     from learner.sac import SACConfig
 
-    check_task(task), check_method(method), check_seed(seed)
+    task, method = config.task, config.method
+    if task is None or method is None:
+        raise CBLError("a run needs --task and --method")
+    check_task(task), check_method(method), check_seed(config.seed)
     if method not in LEARNING:
         raise CBLError(f"method {method} does not learn; evaluate it with cbl eval")
     constraint_for(task, method)  # builds (or finds) the roadmap once, before the actors need it
@@ -65,21 +68,33 @@ def make_run_config(task: str, method: str, seed: int, progress: bool = True, ch
         sac_cfg = SACConfig(**checkpoint["sac_config"])
     else:
         skill_model = base_skill_model(task, progress=progress).to_dict()
-        episode_config = (episode_config_override or default_config(task, training=True, settings=settings)).to_dict()
-        sac_cfg = sac_config_override or sac_config(method, settings, scene_dim(EpisodeConfig(**episode_config)))
-    if replay_capacity is not None:
-        if replay_capacity < 1:
-            raise CBLError(f"--replay-capacity must be at least 1, got {replay_capacity}")
-        sac_cfg = replace(sac_cfg, replay_capacity=int(replay_capacity))
+        episode_config = (episode_config_override
+                          or default_config(task, training=True, settings=config.settings)).to_dict()
+        sac_cfg = sac_config_override or sac_config(method, config.settings, scene_dim(EpisodeConfig(**episode_config)))
+    if config.replay_capacity is not None:
+        sac_cfg = replace(sac_cfg, replay_capacity=int(config.replay_capacity))
     if method == "sac":
         obs_dim, act_dim = ee_obs_dim(EpisodeConfig(**episode_config)), EE_ACT_DIM
     else:
         act_dim = _theta_dim(skill_model)
         obs_dim = observation_dim(EpisodeConfig(**episode_config), act_dim)
-    cfg = {"task": task, "method": method, "seed": seed, "skill_model": skill_model,
+    cfg = {"task": task, "method": method, "seed": config.seed, "skill_model": skill_model,
            "episode_config": episode_config, "policy_spec": policy_spec(obs_dim, act_dim, sac_cfg),
-           "validation": dict(validation or VALIDATION)}
+           "validation": dict(validation or VALIDATION), "config": config.to_dict()}
     return cfg, sac_cfg
+
+
+def resumed_config(config: RunConfig, run_dir, explicit: set = frozenset()) -> tuple:
+    """(the config, the checkpoint) of a run resumed from RUN_DIR/policy.pt: its task, method,
+    seed and settings are the checkpoint's (what the run is); the rest is `config`'s.
+    `explicit`: the settings the user gave, of which `settings` cannot change on a resume."""
+    if "settings" in explicit:
+        raise CBLError("--settings does not combine with --resume: a resumed run keeps the settings it started with")
+    checkpoint = resume_checkpoint(run_dir)
+    kept = checkpoint.get("config") or {}
+    return config.replace(task=checkpoint["task"], method=checkpoint["method"], run_dir=str(run_dir),
+                          seed=int(checkpoint.get("seed", config.seed)),
+                          settings=kept.get("settings", config.settings)), checkpoint
 
 
 def _theta_dim(skill_model: dict) -> int:
@@ -95,11 +110,10 @@ def resume_checkpoint(run_dir) -> dict:
 
 
 # ----------------------------------------------------------------------------- cbl train --local
-def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progress: bool = True,
-                log_every: int = 10, sac_config=None, episode_config=None,
-                validate_every: int = LOCAL_VALIDATION["every"],
+def train_local(config: RunConfig, progress: bool = True, log_every: int = 10, sac_config=None,
+                episode_config=None, validate_every: int = LOCAL_VALIDATION["every"],
                 validate_episodes: int = LOCAL_VALIDATION["episodes"], transport: str = "inprocess",
-                threads: int = 1, replay_capacity: int | None = None, settings: str = "project") -> dict:
+                threads: int = 1) -> dict:
     """The one training core (learner/training_loop.py) with one actor in step (Sample
     Factory's serial mode): one actor episode, then every update the rate limiter allows,
     then a broadcast, so each episode acts with the newest weights. The actor's ICs are the
@@ -121,17 +135,15 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
     from learner.learner import Learner
     from learner.training_loop import run_training
 
-    if episodes < 1:
-        raise CBLError(f"--episodes must be at least 1, got {episodes}")
+    config.require_run()
     if threads < 1:
         raise CBLError(f"threads must be at least 1, got {threads}")
     if transport not in ("inprocess", "zenoh"):
         raise CBLError(f"transport must be 'inprocess' or 'zenoh', got {transport!r}")
     torch.set_num_threads(threads)
-    run_config, sac_cfg = make_run_config(task, method, seed, progress, sac_config_override=sac_config,
+    run_config, sac_cfg = make_run_config(config, progress, sac_config_override=sac_config,
                                           episode_config_override=episode_config,
-                                          validation={"every": validate_every, "episodes": validate_episodes},
-                                          replay_capacity=replay_capacity, settings=settings)
+                                          validation={"every": validate_every, "episodes": validate_episodes})
     if transport == "inprocess":
         learner_link = actor_link = InProcessTransport()
     else:
@@ -139,11 +151,11 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
         learner_link = ZenohTransport(listen=[endpoint])
         actor_link = ZenohTransport(connect=[endpoint])
     run = "local"
-    learner = Learner(run, run_config, sac_cfg, learner_link, broadcast_every=None, seed=seed)
+    learner = Learner(run, run_config, sac_cfg, learner_link, broadcast_every=None, seed=config.seed)
     actor = None
     try:
         _wait(lambda: actor_link.query(wire.key(run, "run_config"), timeout=1.0), "the learner")
-        actor = Actor(run, "actor0", actor_link, seed, run_config, validate=validate_every > 0)
+        actor = Actor(run, "actor0", actor_link, config.seed, run_config, validate=validate_every > 0)
 
         def drive():
             actor.run_episode()
@@ -153,7 +165,7 @@ def train_local(task: str, method: str, episodes: int, seed: int, run_dir, progr
                 learner.broadcast()
                 _wait(lambda: actor.weights.version >= learner.version, "the weights")
 
-        return run_training(learner, run_dir, drive, budget_episodes=episodes, progress=progress,
+        return run_training(learner, config.run_dir, drive, budget_episodes=config.episodes, progress=progress,
                             report_every=None, log_every=log_every, checkpoint_every=None)
     finally:
         if actor is not None:
@@ -171,55 +183,40 @@ def _wait(ready, what: str, timeout: float = 30.0) -> None:
 
 
 # ----------------------------------------------------------------------------- cbl train
-def train_distributed(task: str, method: str, actors: int, run_dir, budget_episodes: int | None = None,
-                      budget_updates: int | None = None, budget_seconds: float | None = None,
-                      listen: str | None = None, seed: int = 0, run: str | None = None,
-                      progress: bool = True, report_every: float = 2.0, checkpoint_every: float = CHECKPOINT_EVERY,
-                      resume: bool = False, broadcast_every: int = wire.BROADCAST_EVERY, checkpoint: dict | None = None,
-                      sac_config=None, validation: dict | None = None, replay_capacity: int | None = None,
-                      spool_messages: int = SPOOL_MESSAGES, max_message_bytes: int | None = None,
-                      settings: str = "project") -> dict:
-    """`listen`: the learner's endpoint (None: DEFAULT_LISTEN, or a free port on its address
-    when another run holds it). `sac_config` replaces the method's SAC settings (a new run
-    only); `validation` ({"every", "episodes"}) the validating actor's cadence. The bounds:
-    `replay_capacity` (None: the method's), each actor's `spool_messages`, and the largest
-    message any role decodes, `max_message_bytes` (None: wire.MAX_MESSAGE_BYTES)."""
-    if actors < 1:
-        raise CBLError(f"--actors must be at least 1, got {actors}")
-    check_budgets(budget_episodes, budget_updates, budget_seconds)
-    run_dir = Path(run_dir)
-    if not resume:
-        checkpoint = None
-    elif checkpoint is None:  # the CLI passes the one it already read
-        checkpoint = resume_checkpoint(run_dir)
-    if checkpoint is not None:
-        task, method, seed = checkpoint["task"], checkpoint["method"], int(checkpoint.get("seed", seed))
-    run_config, sac_cfg = make_run_config(task, method, seed, progress, checkpoint,
+def train_distributed(config: RunConfig, progress: bool = True, *, checkpoint: dict | None = None,
+                      run: str | None = None, report_every: float = 2.0, checkpoint_every: float = CHECKPOINT_EVERY,
+                      sac_config=None, validation: dict | None = None) -> dict:
+    """A distributed run of `config` on this host: the learner in a child process, listening
+    on `config.listen` (None: DEFAULT_LISTEN, or a free port on its address when another run
+    holds it), and `config.actors` supervised actors. `checkpoint`: the one a resume starts
+    from (resumed_config). `sac_config` replaces the method's SAC settings (a new run only);
+    `validation` ({"every", "episodes"}) the validating actor's cadence."""
+    config.require_run().require_budget()
+    config = config.replace(actors=config.actors or default_actors())
+    run_dir = Path(config.run_dir)
+    run_config, sac_cfg = make_run_config(config, progress, checkpoint,
                                           sac_config_override=None if checkpoint is not None else sac_config,
-                                          validation=validation, replay_capacity=replay_capacity, settings=settings)
+                                          validation=validation)
     run = run or run_id_for(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     log = (lambda m: print(m, file=sys.stderr)) if progress else (lambda m: None)
     # Two runs started together on one host can both find the default endpoint free, and the
     # later learner then cannot bind it: where the user named no endpoint, take a free one.
     for attempt in (1, 2):
-        endpoint = announce_endpoint(run, run_dir, listen, progress)
+        endpoint = announce_endpoint(run, run_dir, config.listen, progress)
         try:
-            summary = _learner_and_actors(run, run_config, sac_cfg, run_dir, endpoint, actors, seed, log,
-                                          budget_episodes=budget_episodes, budget_updates=budget_updates,
-                                          budget_seconds=budget_seconds, resume=resume, progress=progress,
-                                          report_every=report_every, checkpoint_every=checkpoint_every,
-                                          broadcast_every=broadcast_every, max_message_bytes=max_message_bytes,
-                                          spool_messages=spool_messages)
+            summary = _learner_and_actors(run, run_config, sac_cfg, config, endpoint, log,
+                                          resume=checkpoint is not None, progress=progress,
+                                          report_every=report_every, checkpoint_every=checkpoint_every)
             break
         except CBLError as e:
-            if listen is not None or attempt == 2 or "the address is taken" not in str(e):
+            if config.listen is not None or attempt == 2 or "the address is taken" not in str(e):
                 raise
             log(f"{endpoint} was taken as the learner started (another run starting?): trying a free port")
     val = run_config["validation"]
     # Without a validated snapshot `cbl eval` takes the final weights already.
     if int(val["every"]) > 0 and int(val["episodes"]) > 0 and summary.get("selection") is not None:
-        summary["final_validation"] = validate_final(run_dir, task, method, int(run_config["seed"]),
+        summary["final_validation"] = validate_final(run_dir, config.task, config.method, config.seed,
                                                      int(val["episodes"]), int(summary["episodes"]))
         if summary["final_validation"]["selected"]:
             summary["selection"] = summary["final_validation"]["selection"]
@@ -227,29 +224,27 @@ def train_distributed(task: str, method: str, actors: int, run_dir, budget_episo
     return summary
 
 
-def _learner_and_actors(run: str, run_config: dict, sac_cfg, run_dir: Path, listen: str, actors: int, seed: int,
-                        log, *, budget_episodes, budget_updates, budget_seconds, resume, progress, report_every,
-                        checkpoint_every, broadcast_every, max_message_bytes, spool_messages) -> dict:
+def _learner_and_actors(run: str, run_config: dict, sac_cfg, config: RunConfig, listen: str, log, *,
+                        resume, progress, report_every, checkpoint_every) -> dict:
     """One distributed run on `listen`: the learner's process (kept alive by LearnerKeeper)
     and the actors' supervisor, until the learner's budget; its summary."""
     from actors.supervisor import ActorSupervisor
 
     ctx = mp.get_context("spawn")
+    run_dir, actors = Path(config.run_dir), config.actors
     learner = LearnerKeeper(ctx, _learner_entry, dict(
-        run=run, run_config=run_config, sac_config=sac_cfg, run_dir=str(run_dir),
-        budget_episodes=budget_episodes, budget_updates=budget_updates, budget_seconds=budget_seconds,
+        run=run, run_config=run_config, sac_config=sac_cfg,
         zenoh_args={"listen": [listen]}, resume=resume, progress=progress, report_every=report_every,
-        checkpoint_every=checkpoint_every, broadcast_every=broadcast_every, max_message_bytes=max_message_bytes,
-        threads=max(1, (os.cpu_count() or 2) - actors),
+        checkpoint_every=checkpoint_every, threads=max(1, (os.cpu_count() or 2) - actors),
         error_file=str(run_dir / ".learner-error")), run_dir, log)
     for stale in ("summary.json", ".learner-error"):
         (run_dir / stale).unlink(missing_ok=True)
     learner.start()
     try:
         sup = ActorSupervisor({"connect": [listen.replace("0.0.0.0", "127.0.0.1")]}, actors, run=run, id_prefix="actor",
-                              base_seed=seed, run_dir=run_dir, supervisor_id="launcher",
-                              abort=lambda: learner.poll(), spool_messages=spool_messages,
-                              max_message_bytes=max_message_bytes)
+                              base_seed=config.seed, run_dir=run_dir, supervisor_id="launcher",
+                              abort=lambda: learner.poll(), spool_messages=config.spool_messages,
+                              max_message_bytes=config.max_message_bytes)
         try:
             # The learner's `control` `stop` ends the supervisor too; polling restarts a dead learner.
             sup.run_until_stopped(should_stop=learner.poll, log=log)
@@ -269,7 +264,7 @@ def _learner_and_actors(run: str, run_config: dict, sac_cfg, run_dir: Path, list
         raise CBLError(f"the learner failed: {learner.failure or 'it wrote no summary'}")
     summary = json.loads((run_dir / "summary.json").read_text())
     summary["actors"] = actors
-    summary.setdefault("limits", {})["spool_messages"] = spool_messages
+    summary.setdefault("limits", {})["spool_messages"] = config.spool_messages
     summary["learner_restarts"] = learner.restarts
     return summary
 

@@ -114,8 +114,9 @@ def test_the_push_frame_reference_turns_and_stretches_the_skill_where_the_gmm_ca
 
 def test_the_refinement_policy_standardises_x_goal_with_x_o_and_x_g():
     from cbl.run.launcher import make_run_config
+    from cbl_core.run_config import RunConfig
 
-    _, sac = make_run_config(SHELF, "sac-gmm", 0, progress=False, settings="paper")
+    _, sac = make_run_config(RunConfig(task=SHELF, method="sac-gmm", settings="paper"), progress=False)
     assert sac.standardize_dims == 9  # x_o, x_g, x_goal; the progress features keep their scale
-    _, sac = make_run_config("CBL-CubePushSimple-v0", "sac-gmm", 0, progress=False)
+    _, sac = make_run_config(RunConfig(task="CBL-CubePushSimple-v0", method="sac-gmm"), progress=False)
     assert sac.standardize_dims == 6

@@ -19,6 +19,7 @@ from bridge.few_shot import FewShotConfig, FewShotRefiner
 from bridge.learner_link import LearnerLink
 from cbl.cli import main
 from cbl.run.launcher import make_run_config
+from cbl_core.run_config import RunConfig
 from cbl_core.errors import CBLError
 from cbl_core.transport import ZenohTransport
 from helpers import free_port
@@ -49,7 +50,7 @@ def _wait_for(cond, timeout=20.0):
 
 def test_the_bridge_refines_from_the_runs_agent_and_feeds_its_learner(tmp_path, capsys):
     failing = _an_ic_the_gmm_fails()
-    run_config, sac_cfg = make_run_config(TASK, "sac-gmm", 0, progress=False)
+    run_config, sac_cfg = make_run_config(RunConfig(task=TASK, method="sac-gmm"), progress=False)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     learner = Learner("bridge-test", run_config, sac_cfg, ZenohTransport(listen=[endpoint]))
     link = refiner = None
@@ -117,7 +118,7 @@ def test_an_agent_that_does_not_fit_the_run_is_counted_and_dropped():
     in one line and counts the reply; it never loads it."""
     from cbl_core import wire
 
-    run_config, sac_cfg = make_run_config(TASK, "sac-gmm", 0, progress=False)
+    run_config, sac_cfg = make_run_config(RunConfig(task=TASK, method="sac-gmm"), progress=False)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     fake = ZenohTransport(listen=[endpoint])
     link = None

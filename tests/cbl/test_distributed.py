@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 import torch
 
-from cbl.run.launcher import run_id_for, train_distributed
+from cbl.run.launcher import resumed_config, run_id_for, train_distributed
+from cbl_core.run_config import RunConfig
 from cbl_core import wire
 from cbl_core.zenoh_session import open_session
 from helpers import free_port
@@ -43,10 +44,10 @@ def run(tmp_path_factory):
     cfg = replace(sac_config("sac-gmm"), learning_starts=64, batch_size=64)
     # Weights every 10 updates, so versions move on however few updates a loaded machine makes.
     # Bounds other than the defaults, to see them reach every role.
-    res = train_distributed(TASK, "sac-gmm", 2, out, budget_episodes=40, sac_config=cfg,
-                            validation={"every": 10, "episodes": 5}, broadcast_every=10,
-                            listen=f"tcp/127.0.0.1:{free_port()}", progress=False, report_every=1.0,
-                            spool_messages=SPOOL, max_message_bytes=MESSAGE_BYTES)
+    config = RunConfig(task=TASK, method="sac-gmm", run_dir=str(out), actors=2, budget_episodes=40, broadcast_every=10,
+                       listen=f"tcp/127.0.0.1:{free_port()}", spool_messages=SPOOL, max_message_bytes=MESSAGE_BYTES)
+    res = train_distributed(config, progress=False, sac_config=cfg, validation={"every": 10, "episodes": 5},
+                            report_every=1.0)
     return out, res
 
 
@@ -102,9 +103,10 @@ def test_resume_keeps_replay_and_version(run, tmp_path):
     assert int(data["replay"]["size"]) == first["transitions"] > 0
     capacity = max(64, first["transitions"] // 2)  # a smaller replay: the resume keeps the newest rows
     # A resumed run's episode budget counts the episodes before it too.
-    second = train_distributed(TASK, "sac-gmm", 1, tmp_path, budget_episodes=first["episodes"] + 15, resume=True,
-                               listen=f"tcp/127.0.0.1:{free_port()}", progress=False, report_every=1.0,
-                               replay_capacity=capacity)
+    config, checkpoint = resumed_config(RunConfig(actors=1, budget_episodes=first["episodes"] + 15,
+                                                  listen=f"tcp/127.0.0.1:{free_port()}", replay_capacity=capacity),
+                                        tmp_path)
+    second = train_distributed(config, progress=False, checkpoint=checkpoint, report_every=1.0)
     assert second["transitions"] > first["transitions"]  # replay kept, then grew
     assert second["limits"]["replay_capacity"] == capacity
     assert int(load_checkpoint(tmp_path / "policy.pt")["replay"]["size"]) == min(capacity, second["transitions"])
@@ -144,8 +146,8 @@ def test_faults_in_a_running_system(tmp_path):
     # and its replacement start before the budget ends.
     cfg = replace(sac_config("sac-gmm"), learning_starts=64, batch_size=64)
     t = threading.Thread(target=lambda: out.update(res=train_distributed(
-        TASK, "sac-gmm", 2, tmp_path, budget_seconds=90, listen=f"tcp/127.0.0.1:{port}", progress=False,
-        report_every=1.0, sac_config=cfg)))
+        RunConfig(task=TASK, method="sac-gmm", run_dir=str(tmp_path), actors=2, budget_seconds=90,
+                  listen=f"tcp/127.0.0.1:{port}"), progress=False, report_every=1.0, sac_config=cfg)))
     t.start()
     deadline = time.time() + 40
     while time.time() < deadline and not (rows_of(tmp_path) and int(rows_of(tmp_path)[-1]["episodes"]) >= 10):
@@ -228,8 +230,9 @@ def test_roles_on_their_own_through_a_router(tmp_path):
 def test_plain_sac_validates_under_the_papers_settings_without_a_restart(tmp_path):
     """The paper's settings lift the constraint for validation; plain SAC's env has none to
     lift, and its validating actor must neither crash nor be restarted."""
-    res = train_distributed(TASK, "sac", 1, tmp_path, budget_episodes=4, validation={"every": 2, "episodes": 1},
-                            listen=f"tcp/127.0.0.1:{free_port()}", progress=False, settings="paper")
+    res = train_distributed(RunConfig(task=TASK, method="sac", run_dir=str(tmp_path), actors=1, budget_episodes=4,
+                                      listen=f"tcp/127.0.0.1:{free_port()}", settings="paper"),
+                            progress=False, validation={"every": 2, "episodes": 1})
     assert res["actor_restarts"] == 0 and res["actors_seen"] == 1
     assert res["selection"] is not None and res["arm_collisions"] <= res["collisions"]
     assert res["branch_switches"] >= 0
@@ -257,11 +260,11 @@ def test_a_learner_that_loses_the_default_endpoint_to_another_run_takes_a_free_o
         return launcher.DEFAULT_LISTEN if taken["n"] == 1 else f"tcp/127.0.0.1:{free_port()}"
 
     monkeypatch.setattr(launcher, "announce_endpoint", announce)
-    assert launcher.train_distributed(TASK, "sac-gmm", 1, tmp_path, budget_episodes=1, progress=False)["episodes"] == 0
+    one = RunConfig(task=TASK, method="sac-gmm", run_dir=str(tmp_path), actors=1, budget_episodes=1)
+    assert launcher.train_distributed(one, progress=False)["episodes"] == 0
     assert len(tried) == 2 and tried[0] == launcher.DEFAULT_LISTEN and tried[1] != tried[0]
     tried.clear()
     taken["n"] = 0
     with pytest.raises(CBLError, match="taken"):  # an endpoint the user named is not swapped
-        launcher.train_distributed(TASK, "sac-gmm", 1, tmp_path, budget_episodes=1, progress=False,
-                                   listen=launcher.DEFAULT_LISTEN)
+        launcher.train_distributed(one.replace(listen=launcher.DEFAULT_LISTEN), progress=False)
     assert len(tried) == 1

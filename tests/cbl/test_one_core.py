@@ -8,6 +8,7 @@ import torch
 
 import actors  # noqa: F401
 from cbl.run.launcher import train_local
+from cbl_core.run_config import RunConfig
 from cbl_core.checkpoint import load_checkpoint
 from learner.configs import sac_config
 from learner.metrics import read_metrics
@@ -25,8 +26,8 @@ def test_in_process_and_zenoh_runs_are_the_same(tmp_path):
     runs = {}
     for transport in ("inprocess", "zenoh"):
         out = tmp_path / transport
-        summary = train_local(TASK, "sac-gmm", 10, seed=3, run_dir=out, progress=False, log_every=2,
-                              sac_config=cfg, validate_every=5, validate_episodes=2, transport=transport)
+        summary = train_local(RunConfig(task=TASK, method="sac-gmm", episodes=10, seed=3, run_dir=str(out), local=True),
+                              progress=False, log_every=2, sac_config=cfg, validate_every=5, validate_episodes=2, transport=transport)
         runs[transport] = (summary, read_metrics(out), load_checkpoint(out / "policy.pt"))
     (s1, m1, c1), (s2, m2, c2) = runs["inprocess"], runs["zenoh"]
     assert s1["updates"] > 20 and s1["episodes"] == 10 and s1["rejected_messages"] == 0

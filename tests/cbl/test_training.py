@@ -10,6 +10,7 @@ import actors  # noqa: F401
 import actors.hap_spaces as hap_spaces
 from actors.evaluation import evaluate
 from cbl.run.launcher import train_local
+from cbl_core.run_config import RunConfig
 from helpers import REPO
 from learner.metrics import METRICS
 from cbl_core.errors import CBLError
@@ -35,8 +36,8 @@ def trained(tmp_path_factory):
     mp.setenv("CBL_CACHE", str(tmp_path_factory.getbasetemp() / "cbl-cache"))
     mp.setattr("actors.skills.DEMOS", 6)
     run = tmp_path_factory.mktemp("run")
-    res = train_local(TASK, "sac-gmm", episodes=12, seed=0, run_dir=run, progress=False, log_every=4,
-                      validate_every=6, validate_episodes=2)
+    res = train_local(RunConfig(task=TASK, method="sac-gmm", episodes=12, seed=0, run_dir=str(run), local=True),
+                      progress=False, log_every=4, validate_every=6, validate_episodes=2)
     mp.undo()
     assert os.path.isdir(run)
     return run, res
@@ -83,8 +84,8 @@ def test_gmm_needs_no_checkpoint_and_never_violates():
 
 @pytest.mark.parametrize("method", ["sac", "sac-gmm-hap", "sac-gmm-baseline-poses"])
 def test_every_learning_method_trains_and_evaluates(method, tmp_path):
-    res = train_local(TASK, method, episodes=2, seed=1, run_dir=tmp_path, progress=False, log_every=1,
-                      validate_every=0)
+    res = train_local(RunConfig(task=TASK, method=method, episodes=2, seed=1, run_dir=str(tmp_path), local=True),
+                      progress=False, log_every=1, validate_every=0)
     assert res["episodes"] == 2 and (tmp_path / "policy.pt").is_file()
     ev = evaluate(TASK, method, tmp_path / "policy.pt", episodes=1, seed=0)
     assert set(ev) == EVAL_KEYS and np.isfinite(ev["mean_return"])
@@ -107,8 +108,8 @@ def test_the_papers_settings_train_wide_under_the_papers_constraint_and_evaluate
     from actors.methods import constraint_for
     from actors.skill_episode import EpisodeConfig, default_config
 
-    res = train_local(TASK, "sac-gmm-hap", episodes=2, seed=1, run_dir=tmp_path, progress=False, log_every=1,
-                      validate_every=0, settings="paper")
+    res = train_local(RunConfig(task=TASK, method="sac-gmm-hap", episodes=2, seed=1, run_dir=str(tmp_path),
+                                local=True, settings="paper"), progress=False, log_every=1, validate_every=0)
     data = load_checkpoint(tmp_path / "policy.pt")
     cfg = EpisodeConfig(**data["episode_config"])
     assert res["episodes"] == 2 and cfg.constraint_mode == "paper" and not cfg.constrain_evaluation
