@@ -1,6 +1,6 @@
-"""Actors: the simulated tasks, the UR5 agent and its pose-tracking controller, the
-scripted demonstrator, the skill-refinement episode of each method, evaluation, and the
-actor process.
+"""Actors: the simulated world (the tasks, the UR5 agent and its pose-tracking
+controller, the scripted demonstrator, the skill-refinement episode of each method,
+evaluation, the scene probe) and the actor role (the actor process and its supervisor).
 
 Importing this package registers the `ur5_pusher` agent and the `CBL-*-v0` tasks with
 ManiSkill.

@@ -147,7 +147,7 @@ class Actor:
         self._put_validation = t.publisher(wire.key(run, "validation", actor_id))
 
         task, method = run_config["task"], run_config["method"]
-        cfg = EpisodeConfig(**run_config["episode_config"])
+        cfg = EpisodeConfig.from_dict(run_config["episode_config"])
         self.env = make_method_env(task, method, SkillModel.from_dict(run_config["skill_model"]), cfg,
                                    constraint_for(task, method, cfg))
         self.acting_version, self.acting_taken = -1, 0

@@ -46,7 +46,7 @@ def evaluate(task: str, method: str, checkpoint=None, episodes: int = 20, seed: 
     if checkpoint is not None:
         data = load_checkpoint(checkpoint, task=task, method=method)
         model = SkillModel.from_dict(data["skill_model"])
-        cfg = EpisodeConfig(**data["episode_config"])
+        cfg = EpisodeConfig.from_dict(data["episode_config"])
         if method in LEARNING:
             if "sac" not in data:
                 raise CBLError(f"{checkpoint} holds no policy")

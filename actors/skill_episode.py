@@ -64,9 +64,9 @@ class EpisodeConfig:
     action_penalty: float = 0.5
     # s also holds the episode's progress: the batch index over nu and the accumulated delta
     # theta (each entry over its bound), both times 0.1 to sit on the metre scale of x_o and
-    # x_g. Without them the value of s depends on what s does not show. Every task's
-    # default (TASK_DEFAULTS); False here so that checkpoints from before it load as trained.
-    progress_obs: bool = False
+    # x_g. Without them the value of s depends on what s does not show. A stored config
+    # from before this field trained without it (from_dict).
+    progress_obs: bool = True
     # s also holds x_goal, the goal from the target (3), after x_o and x_g, with their noise:
     # for a task whose goal is not fixed relative to its target (the shelf push draws the
     # push's direction and distance apart from the cube's start), without it no s could
@@ -128,16 +128,22 @@ class EpisodeConfig:
         d["delta"] = self.delta.to_dict()
         return d
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "EpisodeConfig":
+        """A stored config (a run's `run_config`, a checkpoint); one without `progress_obs`
+        dates from before it and trained without it."""
+        return cls(**{"progress_obs": False, **d})
+
 
 # Per task: N x nu covers the demonstrations' length (push 108 steps, drawer 126). Three
 # decisions per episode (before progress_obs, nu = 6 and nu = 2 were less stable). The
 # progress in s: without it the difficult push's final weights fell to 74% and 90% in two
 # seeds that held 100% with it (docs/results.md measures it on every task).
 TASK_DEFAULTS = {
-    "CBL-DrawerPull-v0": EpisodeConfig(batch_steps=50, batches=3, progress_obs=True),
-    "CBL-CubePushSimple-v0": EpisodeConfig(batch_steps=40, batches=3, progress_obs=True),
-    "CBL-CubePushDifficult-v0": EpisodeConfig(batch_steps=40, batches=3, progress_obs=True),
-    "CBL-CubePushShelf-v0": EpisodeConfig(batch_steps=40, batches=3, progress_obs=True, goal_obs=True,
+    "CBL-DrawerPull-v0": EpisodeConfig(batch_steps=50, batches=3),
+    "CBL-CubePushSimple-v0": EpisodeConfig(batch_steps=40, batches=3),
+    "CBL-CubePushDifficult-v0": EpisodeConfig(batch_steps=40, batches=3),
+    "CBL-CubePushShelf-v0": EpisodeConfig(batch_steps=40, batches=3, goal_obs=True,
                                           hap_branch=True),
 }
 TRAIN_NOISE = 0.005  # m: observation noise while training (paper section IV-A)

@@ -21,6 +21,7 @@ from mani_skill.agents.registration import register_agent
 from mani_skill.utils import sapien_utils
 
 from .pose_controller import DRIVE_DAMPING, DRIVE_STIFFNESS, PDTool0PoseIKControllerConfig
+from .sapien_handles import entities
 
 URDF_PATH = Path(cbl_core.__file__).parent / "assets" / "ur5_pusher.urdf"
 
@@ -69,5 +70,5 @@ class UR5Pusher(BaseAgent):
         # SAPIEN's URDF loader ignores <limit velocity>: apply the UR5's 180 deg/s here.
         for joint in self.robot.get_active_joints():
             i = kin.JOINT_NAMES.index(joint.name)
-            for j in joint._objs:
+            for j in entities(joint):
                 j.set_max_velocity(float(kin.JOINT_VELOCITY_LIMIT[i]))

@@ -55,7 +55,7 @@ class FewShotRefiner:
         if agent is not None:
             method = agent["method"]
             model = SkillModel.from_dict(agent["skill_model"])
-            ep_cfg = EpisodeConfig(**agent["episode_config"])
+            ep_cfg = EpisodeConfig.from_dict(agent["episode_config"])
             self.sac_config, self.start = SACConfig(**agent["sac_config"]), agent["sac"]
         else:
             check_method(method)

@@ -16,19 +16,19 @@ import numpy as np
 from cbl_core.errors import CBLError
 
 
-def _as_pose(pose) -> np.ndarray:
+def as_pose(pose) -> np.ndarray:
     p = np.asarray(pose, dtype=float).reshape(-1)
     if p.shape != (6,) or not np.all(np.isfinite(p)):
         raise CBLError(f"a pose is 6 finite numbers [x, y, z, rx, ry, rz], got {np.asarray(pose).tolist()}")
     return p
 
 
-def _one_line(e: BaseException) -> str:
+def one_line(e: BaseException) -> str:
     text = str(e).strip().splitlines()
     return f"{type(e).__name__}: {text[0] if text else ''}".rstrip(": ")
 
 
-def _in_range(name: str, value, lo: float, hi: float, unit: str, lo_open: bool = False) -> float:
+def in_range(name: str, value, lo: float, hi: float, unit: str, lo_open: bool = False) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError):

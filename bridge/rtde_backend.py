@@ -41,7 +41,7 @@ from cbl_core.realtime import make_realtime
 
 from . import connect_checks as checks
 from .controller_state import RUNTIME_STOPPED, ControllerState, OutputAge, assess
-from .robot import BLOCKING_CALL_TIMEOUT, RobotBackend, _as_pose, _in_range, _one_line, bounded_call
+from .robot import BLOCKING_CALL_TIMEOUT, RobotBackend, as_pose, in_range, one_line, bounded_call
 
 NOT_INSTALLED = "ur-rtde is not installed: pip install 'cbl[robot]' (ur-rtde)"
 # ur-rtde's own range checks (rtde_control_interface.h): servoL verifies lookahead in
@@ -95,19 +95,19 @@ class RTDEBackend(RobotBackend):
         if not isinstance(host, str) or not host.strip():
             raise CBLError(f"RTDE host must be a robot's address, got {host!r}")
         self.host = host.strip()
-        self.frequency = _in_range("frequency", frequency, 0.0, FREQUENCY_MAX, "Hz", lo_open=True)
-        self.speed = _in_range("speed", speed, 0.0, SPEED_MAX, "m/s", lo_open=True)
-        self.acceleration = _in_range("acceleration", acceleration, 0.0, ACCELERATION_MAX, "m/s^2",
+        self.frequency = in_range("frequency", frequency, 0.0, FREQUENCY_MAX, "Hz", lo_open=True)
+        self.speed = in_range("speed", speed, 0.0, SPEED_MAX, "m/s", lo_open=True)
+        self.acceleration = in_range("acceleration", acceleration, 0.0, ACCELERATION_MAX, "m/s^2",
                                       lo_open=True)
-        self.lookahead = _in_range("lookahead", lookahead, *LOOKAHEAD_RANGE, "s")
-        self.gain = _in_range("gain", gain, *GAIN_RANGE, "")
-        self.angular_speed = _in_range("angular_speed", angular_speed, 0.0, ANGULAR_SPEED_MAX, "rad/s",
+        self.lookahead = in_range("lookahead", lookahead, *LOOKAHEAD_RANGE, "s")
+        self.gain = in_range("gain", gain, *GAIN_RANGE, "")
+        self.angular_speed = in_range("angular_speed", angular_speed, 0.0, ANGULAR_SPEED_MAX, "rad/s",
                                        lo_open=True)
         self.period = 1.0 / self.frequency
-        self.waypoint_period = _in_range("waypoint_period", waypoint_period, 0.0, 1.0, "s", lo_open=True)
+        self.waypoint_period = in_range("waypoint_period", waypoint_period, 0.0, 1.0, "s", lo_open=True)
         # The loop kicks once a cycle: the watchdog must allow a few missed cycles.
         most = self.frequency / 4.0
-        self.watchdog_frequency = _in_range("watchdog_frequency", min(WATCHDOG_FREQUENCY, most) if watchdog_frequency
+        self.watchdog_frequency = in_range("watchdog_frequency", min(WATCHDOG_FREQUENCY, most) if watchdog_frequency
                                             is None else watchdog_frequency, 0.0, most, "Hz", lo_open=True)
         self._factories = (control_factory, receive_factory, dashboard_factory)
         self._lock = threading.RLock()       # every control call and the loop's state
@@ -181,7 +181,7 @@ class RTDEBackend(RobotBackend):
                 raise CBLError("the controller refused setWatchdog")
             self._armed = True
             self._kick()  # armed now: the loop's first cycle may come later than the watchdog allows
-            self._commanded = _as_pose(receive.getActualTCPPose())
+            self._commanded = as_pose(receive.getActualTCPPose())
             self.controller = {"model": "UR5", "version": ".".join(map(str, version)),
                                "series": checks.controller_series(version), "frequency": self.frequency}
         except CBLError:
@@ -189,7 +189,7 @@ class RTDEBackend(RobotBackend):
             raise
         except Exception as e:
             self._shutdown()
-            raise CBLError(f"cannot connect to the UR5 at {self.host}: {_one_line(e)}") from None
+            raise CBLError(f"cannot connect to the UR5 at {self.host}: {one_line(e)}") from None
         self._atexit = functools.partial(_close_at_exit, weakref.ref(self))
         atexit.register(self._atexit)  # a forgotten close still stops the robot at exit
         self._thread = threading.Thread(target=self._run, name=f"rtde-servo-{self.host}", daemon=True)
@@ -245,7 +245,7 @@ class RTDEBackend(RobotBackend):
 
     def _check_open(self) -> None:
         if self.error is not None:
-            raise CBLError(f"the RTDE servo loop stopped: {_one_line(self.error)}")
+            raise CBLError(f"the RTDE servo loop stopped: {one_line(self.error)}")
         if self._shut or self._control is None:
             raise CBLError("the RTDE backend is not connected" if not self._shut else
                            "the RTDE backend is closed")
@@ -297,7 +297,7 @@ class RTDEBackend(RobotBackend):
     def servo_to(self, pose) -> bool:
         """The next waypoint, to be reached one waypoint period from now; False (and no
         motion) while held by `stop`, a stop or a refusal."""
-        pose = _as_pose(pose)
+        pose = as_pose(pose)
         with self._lock:
             self._check_open()
             if self._held:
@@ -322,7 +322,7 @@ class RTDEBackend(RobotBackend):
         with self._lock:
             self._check_open()
             self._segment = None
-            self._commanded = _as_pose(self._receive.getActualTCPPose())
+            self._commanded = as_pose(self._receive.getActualTCPPose())
 
     def resume(self) -> bool:
         """Accept waypoints again, starting from where the robot is. False while the
@@ -344,7 +344,7 @@ class RTDEBackend(RobotBackend):
                     # ur-rtde's reuploadScript stops a program its cached state still shows as
                     # running through the dashboard, which throws when the program has just
                     # ended: the next resume, on fresher state, uploads it plainly.
-                    self._emit("upload_failed", _one_line(e))
+                    self._emit("upload_failed", one_line(e))
                     return False
                 verdict = assess(self._read_state(), self.period)
             if verdict.kind != "move":
@@ -354,7 +354,7 @@ class RTDEBackend(RobotBackend):
                     return False
                 self._armed = True
                 self._kick()
-            self._commanded = _as_pose(self._receive.getActualTCPPose())
+            self._commanded = as_pose(self._receive.getActualTCPPose())
             self._held, self._segment, self._refused, self._hold_reason = False, None, None, None
             self._hold_code, self._expect_restart = None, False
             return True
@@ -473,5 +473,5 @@ class RTDEBackend(RobotBackend):
         finally:
             self._shutdown()
         if self.error is not None:
-            self._emit("fault", _one_line(self.error))
+            self._emit("fault", one_line(self.error))
 

@@ -25,7 +25,7 @@ import numpy as np
 from cbl_core import ur5_kinematics as kin
 from cbl_core.errors import CBLError
 
-from .safety_limits import _REL, BridgeAbort, RunLog, SafetyLimits
+from .safety_limits import REL_SLACK, BridgeAbort, RunLog, SafetyLimits
 
 __all__ = ["BridgeAbort", "RunLog", "SafetyLimits", "SafetyMonitor"]
 
@@ -263,11 +263,11 @@ class SafetyMonitor:
 
             checks = [(np.isfinite(P).all(1), lambda i: "not a finite pose"),
                       (np.all((pos >= lo) & (pos <= hi), 1), box),
-                      (dpos / dt <= L.max_speed * (1 + _REL),
+                      (dpos / dt <= L.max_speed * (1 + REL_SLACK),
                        lambda i: f"speed {dpos[i] / dt:.3f} m/s > {L.max_speed:g} m/s"),
-                      (drot / dt <= L.max_angular_speed * (1 + _REL),
+                      (drot / dt <= L.max_angular_speed * (1 + REL_SLACK),
                        lambda i: f"angular speed {drot[i] / dt:.3f} rad/s > {L.max_angular_speed:g} rad/s"),
-                      (acc <= L.max_acceleration * (1 + _REL),
+                      (acc <= L.max_acceleration * (1 + REL_SLACK),
                        lambda i: f"acceleration {acc[i]:.3f} m/s^2 > {L.max_acceleration:g} m/s^2")]
         k, reason = len(P), None
         for ok, why in checks:  # the first pose refused; at one pose, the first check
@@ -301,7 +301,7 @@ class SafetyMonitor:
                 return i, "no IK solution within the joint limits", qs
             step = step[int(np.argmin(np.max(np.abs(step), axis=1)))]
             speed = float(np.max(np.abs(step))) / dt
-            if speed > L.max_joint_speed * (1 + _REL):
+            if speed > L.max_joint_speed * (1 + REL_SLACK):
                 return i, (f"joint speed {speed:.2f} rad/s > {L.max_joint_speed:.2f} rad/s "
                            "(a singularity or a branch change)"), qs
             q_prev = q_prev + step

@@ -44,7 +44,7 @@ MAX_HAND_EYE_ERROR = 0.03
 # SenseAct's rule: more stops than this within the window is the setup failing, not bad luck.
 MAX_PROTECTIVE_STOPS = 3
 PROTECTIVE_STOP_WINDOW = 60.0  # s
-_REL = 1e-9  # floating-point slack on every "at most" comparison
+REL_SLACK = 1e-9  # floating-point slack on every "at most" comparison
 
 
 class BridgeAbort(CBLError):

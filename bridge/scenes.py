@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from actors.sapien_handles import entities
 from cbl_core.errors import CBLError
 
 PUSH_TASKS = ("CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0")
@@ -98,7 +99,7 @@ class PushScene:
         """The physx body whose mass and friction the twin changes."""
         import sapien
 
-        return u.cube._objs[0].find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
+        return entities(u.cube)[0].find_component_by_type(sapien.physx.PhysxRigidDynamicComponent)
 
 
 class DrawerScene:
@@ -144,7 +145,7 @@ class DrawerScene:
         return {"obstacle": u.cabinet_body, "object": u.drawer}
 
     def twin_object(self, u):
-        return u.drawer._objs[0]
+        return entities(u.drawer)[0]
 
 
 def scene_for(task: str):

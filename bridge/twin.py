@@ -27,7 +27,7 @@ from cbl_core import ur5_kinematics as kin
 from cbl_core.errors import CBLError
 
 from .perception import MARKER_IDS
-from .robot import RobotBackend, _as_pose
+from .robot import RobotBackend, as_pose
 from .scenes import scene_for
 RESET_SECONDS = 30.0  # s of twin time to put the scene back between episodes, as a person would
 MIN_SIM_FREQ = 500  # Hz: the physics rate of a twin run at its own control rate (UR servo rates divide it)
@@ -144,9 +144,7 @@ class TwinWorld:
         that rate and which took 40% of the period's work; only the arm-contact check. The
         task's `evaluate` runs when `success` or `collision` is read. True on a contact."""
         u = self.u
-        u._step_action(np.asarray(q_target, np.float32))
-        u._elapsed_steps += 1
-        now = u.latch_collision()
+        now = u.step_servo_action(np.asarray(q_target, np.float32))
         self.time += self.period
         self.last_info = None
         return bool(now[0])
@@ -257,7 +255,7 @@ class TwinRobot(RobotBackend):
         self._check_open()
         if self._held or self._stopped_in_contact:
             return False
-        q, ok = kin.nearest_ik(_as_pose(pose), self._q_target)
+        q, ok = kin.nearest_ik(as_pose(pose), self._q_target)
         if not bool(ok):
             raise CBLError("no IK solution for the pose")
         step = np.linalg.norm(kin.fk(q)[:3] - kin.fk(self._q_target)[:3])

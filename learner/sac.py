@@ -238,7 +238,8 @@ class SAC:
 
     @torch.no_grad()
     def _soft_update(self) -> None:
-        torch._foreach_lerp_(self._target_params, self._critic_params, self.config.tau)
+        for target, online in zip(self._target_params, self._critic_params):
+            target.lerp_(online, self.config.tau)
 
     def state_dict(self) -> dict:
         return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),

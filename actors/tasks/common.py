@@ -33,6 +33,7 @@ from cbl_core.names import noise_seed
 from cbl_core.ur5_model import TOOL_LINK
 
 from ..pose_controller import CONTROL_FREQ
+from ..sapien_handles import physx_bodies
 from ..ur5_agent import UR5Pusher
 
 # Table top (z = 0) under the robot and the workspace in front of it (+x).
@@ -150,9 +151,9 @@ class CBLTaskEnv(BaseEnv):
         self._obstacle_bodies = bodies
         robot_links = [l for l in self.agent.robot.get_links() if l.name != "base_link"]
         self._robot_links = robot_links
-        self._robot_components = {b for l in robot_links for b in l._bodies}
-        self._arm_components = {b for l in robot_links if l.name != TOOL_LINK for b in l._bodies}
-        self._obstacle_components = {b for o in bodies for b in o._bodies}
+        self._robot_components = {b for l in robot_links for b in physx_bodies(l)}
+        self._arm_components = {b for l in robot_links if l.name != TOOL_LINK for b in physx_bodies(l)}
+        self._obstacle_components = {b for o in bodies for b in physx_bodies(o)}
 
     # ----------------------------------------------------------------- episodes
     def _uniform(self, env_idx, low, high, options: dict | None = None) -> torch.Tensor:
@@ -237,6 +238,14 @@ class CBLTaskEnv(BaseEnv):
 
     def _collision_now(self) -> torch.Tensor:
         return self.robot_obstacle_impulse() > self.collision_impulse_threshold
+
+    def step_servo_action(self, action) -> torch.Tensor:
+        """One period of the controller and the physics, without `BaseEnv.step`'s evaluation,
+        observation and reward (`cbl ursim`'s twin at the servo rate, bridge.twin); this
+        step's latched arm-obstacle contact."""
+        self._step_action(action)
+        self._elapsed_steps += 1
+        return self.latch_collision()
 
     def latch_collision(self) -> torch.Tensor:
         """This step's arm-obstacle contact, latched into the episode's collision flag. Right

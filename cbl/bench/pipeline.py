@@ -53,7 +53,7 @@ def _bare_entry(run_config: dict, steps, stop) -> None:
 
     torch.set_num_threads(1)
     task, method = run_config["task"], run_config["method"]
-    cfg = EpisodeConfig(**run_config["episode_config"])
+    cfg = EpisodeConfig.from_dict(run_config["episode_config"])
     env = make_method_env(task, method, SkillModel.from_dict(run_config["skill_model"]), cfg,
                           constraint_for(task, method, cfg))
     zero = np.zeros(env.action_space.shape, np.float32)

@@ -43,7 +43,7 @@ from cbl_core.names import LEARNING, SETTINGS, TABLE1_METHODS, TASK_IDS
 from cbl.experiments.provenance import git_commit
 from cbl.experiments.table1_report import COLUMN_NAMES, PAPER, ROW_NAMES, plot_fig4, table_markdown  # noqa: F401  (re-exported)
 
-FULL = {"seeds": 3, "episodes": 1000, "eval_episodes": 50, "validation": {"every": 50, "episodes": 20}}
+FULL = {"seeds": 3, "episodes": 1000, "eval_episodes": 50, "validation": None}  # None: the launcher's VALIDATION
 QUICK = {"seeds": 1, "episodes": 4, "eval_episodes": 2, "validation": {"every": 2, "episodes": 2}}
 EVAL_NOISE = 0.005  # m on x_o and x_g: the training noise (paper section IV-A), at evaluation
 

@@ -64,20 +64,20 @@ def make_run_config(config: RunConfig, progress: bool = True, checkpoint: dict |
         raise CBLError(f"method {method} does not learn; evaluate it with cbl eval")
     constraint_for(task, method)  # builds (or finds) the roadmap once, before the actors need it
     if checkpoint is not None:
-        skill_model, episode_config = checkpoint["skill_model"], checkpoint["episode_config"]
+        skill_model, episode = checkpoint["skill_model"], EpisodeConfig.from_dict(checkpoint["episode_config"])
         sac_cfg = SACConfig(**checkpoint["sac_config"])
     else:
         skill_model = base_skill_model(task, progress=progress).to_dict()
-        episode_config = (episode_config_override
-                          or default_config(task, training=True, settings=config.settings)).to_dict()
-        sac_cfg = sac_config_override or sac_config(method, config.settings, scene_dim(EpisodeConfig(**episode_config)))
+        episode = episode_config_override or default_config(task, training=True, settings=config.settings)
+        sac_cfg = sac_config_override or sac_config(method, config.settings, scene_dim(episode))
     if config.replay_capacity is not None:
         sac_cfg = replace(sac_cfg, replay_capacity=int(config.replay_capacity))
     if method == "sac":
-        obs_dim, act_dim = ee_obs_dim(EpisodeConfig(**episode_config)), EE_ACT_DIM
+        obs_dim, act_dim = ee_obs_dim(episode), EE_ACT_DIM
     else:
         act_dim = _theta_dim(skill_model)
-        obs_dim = observation_dim(EpisodeConfig(**episode_config), act_dim)
+        obs_dim = observation_dim(episode, act_dim)
+    episode_config = episode.to_dict()
     cfg = {"task": task, "method": method, "seed": config.seed, "skill_model": skill_model,
            "episode_config": episode_config, "policy_spec": policy_spec(obs_dim, act_dim, sac_cfg),
            "validation": dict(validation or VALIDATION), "config": config.to_dict()}

@@ -172,13 +172,21 @@ def test_episode_gym_api_and_theta_reset(skill_env):
     np.testing.assert_array_equal(skill_env.refinement.theta, skill_env.refinement.base)
 
 
+def test_progress_observation_is_the_default_and_a_stored_config_without_it_has_none():
+    assert EpisodeConfig().progress_obs
+    stored = EpisodeConfig(batch_steps=40).to_dict()
+    assert EpisodeConfig.from_dict(stored) == EpisodeConfig(batch_steps=40)
+    del stored["progress_obs"]  # a checkpoint from before the field
+    assert not EpisodeConfig.from_dict(stored).progress_obs
+
+
 def test_progress_observation_shows_batch_and_accumulated_theta(model):
     env = SkillRefinementEnv(TASK, model, config=EpisodeConfig(progress_obs=True))
     try:
         k = env.refinement.action_dim
         obs, _ = env.reset(seed=1)
         assert obs.shape == (6 + 1 + k,) and np.all(obs[6:] == 0)
-        assert observation_dim(env.config, k) == obs.shape[0] and observation_dim(EpisodeConfig(), k) == 6
+        assert observation_dim(env.config, k) == obs.shape[0] and observation_dim(EpisodeConfig(progress_obs=False), k) == 6
         a = np.zeros(k, np.float32)
         a[model.k:] = 0.5
         obs, *_ = env.step(a)

@@ -9,6 +9,7 @@ import torch
 from cbl_core import ur5_kinematics as kin
 from cbl_core import ur5_model
 from cbl_core.ur5_model import TCP_OFFSET
+from actors.sapien_handles import entities
 
 pytestmark = pytest.mark.slow  # simulator episodes, demonstrations or training: not in make test-fast
 
@@ -99,7 +100,7 @@ def test_sim_joint_order_limits_and_effort(env, ik_env):
         np.testing.assert_allclose(lim[:, 0], kin.JOINT_LOWER, atol=1e-6)
         np.testing.assert_allclose(lim[:, 1], kin.JOINT_UPPER, atol=1e-6)
         for i, j in enumerate(joints):
-            px = j._objs[0]
+            px = entities(j)[0]
             np.testing.assert_allclose(np.ravel(px.get_limits()), [kin.JOINT_LOWER[i], kin.JOINT_UPPER[i]],
                                        atol=1e-6)
             # SAPIEN ignores the URDF effort; the controllers' drives apply it.
@@ -109,7 +110,7 @@ def test_sim_joint_order_limits_and_effort(env, ik_env):
 def test_sim_joint_velocity_limit(env):
     env.reset(seed=0)
     for i, j in enumerate(env.unwrapped.agent.robot.get_active_joints()):
-        assert j._objs[0].get_max_velocity() == pytest.approx(kin.JOINT_VELOCITY_LIMIT[i], rel=1e-5)
+        assert entities(j)[0].get_max_velocity() == pytest.approx(kin.JOINT_VELOCITY_LIMIT[i], rel=1e-5)
 
 
 # ----------------------------------------------------------------------------- IK controller

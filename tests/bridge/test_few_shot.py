@@ -62,7 +62,7 @@ def test_a_success_must_hold_on_every_variant_of_the_ic():
     try:
         refiner.env.reset(seed=ok_seed)
         u = refiner.env.env.unwrapped
-        ic = {"cube_xy": u.cube.pose.p[0, :2].tolist(), "goal_xy": u._goal_xy[0].tolist(),
+        ic = {"cube_xy": u.cube.pose.p[0, :2].tolist(), "goal_xy": u.goal_xy().tolist(),
               "robot_qpos": u.agent.robot.get_qpos()[0].tolist()}
         alone = refiner.run(ok_seed, 1, initial_condition=ic)
         far = dict(ic, cube_xy=[ic["cube_xy"][0], ic["cube_xy"][1] + 0.10])  # 10 cm beside the goal

@@ -13,6 +13,7 @@ from bridge.aruco_files import load_markers
 from bridge.mirror import SimMirror
 from bridge.perception import ScenePerception
 from bridge.safety import SafetyLimits, SafetyMonitor
+from actors.sapien_handles import entities
 from bridge.twin import TABLE_II, TwinDiscrepancy, TwinRobot, TwinWorld
 from cbl_core.errors import CBLError
 
@@ -50,7 +51,7 @@ def test_the_twin_puts_its_discrepancies_on_the_ic(world):
     # the robot's base stands off the origin, so the scene is shifted in the base frame
     np.testing.assert_allclose(world.body_pose("base")[:3, 3], TABLE_II.base_offset, atol=1e-6)
     np.testing.assert_allclose(truth["object"][:2, 3], np.asarray(ic["cube_xy"]) - TABLE_II.base_offset[:2], atol=2e-3)
-    body = world.u.cube._objs[0].find_component_by_type(__import__("sapien").physx.PhysxRigidDynamicComponent)
+    body = entities(world.u.cube)[0].find_component_by_type(__import__("sapien").physx.PhysxRigidDynamicComponent)
     assert body.mass == pytest.approx(world._nominal_mass * TABLE_II.mass_scale, rel=1e-5)
     assert body.collision_shapes[0].physical_material.static_friction == pytest.approx(
         world._nominal_friction[0] * TABLE_II.friction_scale, rel=1e-5)

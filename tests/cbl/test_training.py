@@ -111,7 +111,7 @@ def test_the_papers_settings_train_wide_under_the_papers_constraint_and_evaluate
     res = train_local(RunConfig(task=TASK, method="sac-gmm-hap", episodes=2, seed=1, run_dir=str(tmp_path),
                                 local=True, settings="paper"), progress=False, log_every=1, validate_every=0)
     data = load_checkpoint(tmp_path / "policy.pt")
-    cfg = EpisodeConfig(**data["episode_config"])
+    cfg = EpisodeConfig.from_dict(data["episode_config"])
     assert res["episodes"] == 2 and cfg.constraint_mode == "paper" and not cfg.constrain_evaluation
     assert (cfg.delta.position_bound, cfg.delta.rotation_bound, cfg.action_penalty, cfg.violation_penalty,
             cfg.collision_penalty) == (0.15, 0.8, 0.0, 0.0, 0.0)

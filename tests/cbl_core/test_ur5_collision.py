@@ -8,6 +8,7 @@ from cbl_core import ur5_kinematics as kin
 from cbl_core import ur5_model
 from cbl_core.ur5_collision import Box, UR5CollisionModel, segment_distance
 from cbl_core.ur5_model import CAPSULES, PUSHER_RADIUS, TCP_OFFSET
+from actors.sapien_handles import entities, physx_bodies
 
 PUSH = "CBL-CubePushDifficult-v0"
 SIM_TASK = "CBL-CubePushSimple-v0"
@@ -293,7 +294,7 @@ def test_model_capsules_are_the_sim_collision_shapes(sim, model):
         got = {}
         for link in robot.get_links():
             L = _pose_matrix(link.pose.p[0].numpy(), link.pose.q[0].numpy())
-            for shape in link._objs[0].get_collision_shapes():
+            for shape in entities(link)[0].get_collision_shapes():
                 assert isinstance(shape, sapien.physx.PhysxCollisionShapeCapsule), (link.name, shape)
                 S = L @ _pose_matrix(shape.local_pose.p, shape.local_pose.q)
                 ends = [S[:3, :3] @ np.array([sgn * shape.half_length, 0, 0]) + S[:3, 3] for sgn in (-1, 1)]
@@ -314,7 +315,7 @@ def test_task_space_obstacles_are_the_sim_boxes(sim):
     from actors.hap_spaces import task_space
     boxes = {b.name: b for b in task_space(SIM_TASK).obstacles}
     for name, actor in (("wall", sim.wall), ("table", sim.table)):
-        shapes = actor._objs[0].find_component_by_type(sapien.physx.PhysxRigidBaseComponent).get_collision_shapes()
+        shapes = entities(actor)[0].find_component_by_type(sapien.physx.PhysxRigidBaseComponent).get_collision_shapes()
         assert len(shapes) == 1 and isinstance(shapes[0], sapien.physx.PhysxCollisionShapeBox)
         pose = actor.pose
         np.testing.assert_allclose(pose.p[0].numpy() + shapes[0].local_pose.p, boxes[name].centre, atol=1e-6)
@@ -335,7 +336,7 @@ def _sim_separation(sim, bodies):
 def test_obstacle_contact_agrees_with_sim(sim, model):
     from actors.hap_spaces import task_space
     boxes = {b.name: b for b in task_space(SIM_TASK).obstacles}
-    bodies = {"wall": set(sim.wall._bodies), "table": set(sim.table._bodies)}
+    bodies = {"wall": set(physx_bodies(sim.wall)), "table": set(physx_bodies(sim.table))}
     rng = np.random.default_rng(9)
     n = {"clear": 0, "penetrating": 0}
     for _ in range(60):

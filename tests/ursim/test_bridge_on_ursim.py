@@ -25,7 +25,7 @@ from cbl_core import ur5_kinematics as K
 from cbl_core.errors import CBLError
 
 sys.path.insert(0, os.path.dirname(__file__))
-from ursim_proc import ENV, ROOT, Sim, _die_with_parent, kill_tree, wait_for  # noqa: E402
+from ursim_proc import ENV, ROOT, Sim, die_with_parent, kill_tree, wait_for  # noqa: E402
 from bridge_helpers import (STEP_LIMIT_MM, WAYPOINT, backends, children, connected, line,  # noqa: E402,F401
                             resumed, settles_at, sims, stream)
 
@@ -206,7 +206,7 @@ def test_sigkill_of_the_bridge_stops_the_program_within_the_watchdog(sims, child
     sim = sims()
     child = subprocess.Popen([sys.executable, "-c", CHILD, sim.host], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True, start_new_session=True,
-                             preexec_fn=_die_with_parent)
+                             preexec_fn=die_with_parent)
     children.append(child)
     r = rtde_receive.RTDEReceiveInterface(sim.host, 125.0)
     try:
@@ -287,7 +287,7 @@ def _bridge(host, run_dir, episodes):
     return subprocess.Popen([sys.executable, "-m", "cbl", "bridge", "--task", TASK, "--robot", f"ur-rtde://{host}",
                              "--camera", "ursim", "--episodes", str(episodes), "--json", "--run-dir", str(run_dir)],
                             cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True, preexec_fn=_die_with_parent)
+                            start_new_session=True, preexec_fn=die_with_parent)
 
 
 @pytest.mark.robot

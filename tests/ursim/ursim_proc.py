@@ -30,7 +30,7 @@ def next_host() -> str:
     return f"127.0.0.{40 + (h - 40) % 210}"
 
 
-def _die_with_parent() -> None:
+def die_with_parent() -> None:
     """In the child before exec: SIGKILL when the test process dies (even by a segfault of
     ur-rtde, which no fixture teardown survives)."""
     try:
@@ -78,7 +78,7 @@ class Sim:
         self.args = args
         self.proc = subprocess.Popen([sys.executable, "-u", "-m", "cbl.ursim.cli", "--host", self.host, "--json", *args],
                                      cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
-                                     start_new_session=True, preexec_fn=_die_with_parent)
+                                     start_new_session=True, preexec_fn=die_with_parent)
         self.stderr_lines: list = []
         self._err = threading.Thread(target=self._drain_stderr, daemon=True)
         self._err.start()
