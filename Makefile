@@ -32,7 +32,8 @@ demo: setup
 	$(CBL) eval --task CBL-CubePushDifficult-v0 --method gmm --episodes 20 --seed 0
 	@echo "pictures in $(OUT)/, demonstrations in $(DEMOS)/, training run in $(OUT)/train-difficult-sac-gmm-hap/"
 
-# Everything but the paper's experiments end to end (under 10 minutes on 2 cores).
+# Everything but the paper's experiments, the chaos cases and the long robot cases (under 6
+# minutes on 2 cores).
 test: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not experiment and not chaos and not robot" --durations=20
 
@@ -52,8 +53,9 @@ test-robot: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m robot
 
 # The quick loop while editing (under a minute): SAC, replay, checkpoints, wire protocol,
-# the learner over Zenoh, UR5 kinematics and collision model; no simulator, no training
-# (the chaos, experiment and robot cases count as slow: tests/conftest.py).
+# run settings, the learner over Zenoh, UR5 kinematics and collision model, the bridge
+# against its stand-in controller; no simulator, no training, no emulator process (the
+# chaos, experiment and robot cases and tests/ursim/ count as slow: tests/conftest.py).
 test-fast: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not slow" --durations=10
 
