@@ -176,7 +176,7 @@ def test_a_second_run_on_one_host_takes_a_free_port_and_is_found_by_its_director
         run_dir = tmp_path / "second"
         train = subprocess.Popen([sys.executable, "-m", "cbl", "train", "--task", "CBL-CubePushSimple-v0",
                                   "--method", "sac-gmm", "--actors", "1", "--run-dir", str(run_dir),
-                                  "--budget-seconds", "20", "--eval-episodes", "0", "--json"],
+                                  "--budget-seconds", "12", "--eval-episodes", "0", "--json"],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             deadline = time.time() + 60
