@@ -1,7 +1,6 @@
 """Few-shot refinement on one IC (`cbl refine`): it rescues an IC the GMM fails on a tiny
 budget, keeps a success, and refuses bad input with one line."""
 import json
-import os
 
 import numpy as np
 import pytest
@@ -14,7 +13,7 @@ from actors.skill_episode import default_config
 from actors.skills import base_skill_model
 from bridge.few_shot import FewShotConfig, refine
 from cbl_core.errors import CBLError
-from helpers import assert_one_line_error, run_cli, run_main
+from helpers import assert_one_line_error, run_main
 
 # simulator episodes, demonstrations or training: not in make test-fast
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("small_world")]
@@ -91,10 +90,9 @@ def test_refine_contract_and_bad_input(tmp_path):
 
 
 def test_refine_cli_prints_the_contract():
-    # The cache the tests above filled (6 demonstrations), so the subprocess records none.
-    env = dict(os.environ)
-    rc, out, err = run_cli("refine", "--task", TASK, "--method", "sac-gmm", "--ic-seed", str(eval_ic_seed(0, 0)),
-                           "--episodes", "1", "--json", env=env)
+    # The cache the tests above filled (6 demonstrations), so the command records none.
+    rc, out, err = run_main("refine", "--task", TASK, "--method", "sac-gmm", "--ic-seed", str(eval_ic_seed(0, 0)),
+                            "--episodes", "1", "--json")
     assert rc == 0, err
     res = json.loads(out)
     assert KEYS <= set(res) and res["episodes"] == 1 and isinstance(res["success_by_episode"][0], bool)

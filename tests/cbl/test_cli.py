@@ -155,8 +155,9 @@ def test_a_taken_listen_gives_one_line(role, tmp_path):
 
 
 def test_a_second_run_on_one_host_takes_a_free_port_and_is_found_by_its_directory(tmp_path):
-    """The default endpoint is taken: cbl train listens on a free port, writes it into the
-    run directory, and cbl status --run-dir finds the live run there."""
+    """The default endpoint is taken: a run's learner (`cbl learner`, as `cbl train` starts
+    it, with no actors to wait for) listens on a free port, writes it into the run
+    directory, and cbl status --run-dir finds the live run there."""
     import json
     import socket
     import subprocess
@@ -174,9 +175,9 @@ def test_a_second_run_on_one_host_takes_a_free_port_and_is_found_by_its_director
         except OSError:
             pass  # something already holds it, which is the case under test too
         run_dir = tmp_path / "second"
-        train = subprocess.Popen([sys.executable, "-m", "cbl", "train", "--task", "CBL-CubePushSimple-v0",
-                                  "--method", "sac-gmm", "--actors", "1", "--run-dir", str(run_dir),
-                                  "--budget-seconds", "12", "--eval-episodes", "0", "--json"],
+        train = subprocess.Popen([sys.executable, "-m", "cbl", "learner", "--task", "CBL-CubePushSimple-v0",
+                                  "--method", "sac-gmm", "--run-dir", str(run_dir),
+                                  "--budget-seconds", "8", "--eval-episodes", "0", "--json"],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             deadline = time.time() + 60

@@ -13,7 +13,7 @@ from cbl_core.ur5_collision import TOOL_RADII, Box, tool_clear, tool_clearance
 from cbl_core.ur5_model import PADDLE_RADIUS, PUSHER_LENGTH
 from hap.roadmap import PoseConstraint
 from hap_helpers import OTHER_TASK, TASK
-from helpers import assert_one_line_error, run_cli, run_main
+from helpers import assert_one_line_error, run_main
 
 DOWN = kin.matrix_to_axis_angle(R_DOWN)
 TABLE = Box("table", (0.0, 0.0, -0.05), (2.0, 2.0, 0.05))  # top face at z = 0
@@ -156,8 +156,8 @@ def full_records(path):
 @pytest.mark.slow
 def test_hap_audit_cli_on_a_coarse_roadmap(rm_file, tmp_path):
     out = tmp_path / "audit.json"
-    rc, stdout, err = run_cli("hap", "audit", "--task", TASK, "--episodes", "2", "--seed", "3",
-                              "--roadmap", str(rm_file), "--out", str(out), "--json", timeout=900)
+    rc, stdout, err = run_main("hap", "audit", "--task", TASK, "--episodes", "2", "--seed", "3",
+                               "--roadmap", str(rm_file), "--out", str(out), "--json")
     assert rc == 0, err
     res = json.loads(stdout)
     assert (res["task"], res["episodes"], res["seed"]) == (TASK, 2, 3)

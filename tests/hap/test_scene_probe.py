@@ -9,7 +9,7 @@ from actors.scene_probe import parse_box, start_qpos
 from cbl_core.errors import CBLError
 from cbl_core.ur5_collision import UR5CollisionModel
 from hap_helpers import TASK
-from helpers import assert_one_line_error, run_cli, run_main
+from helpers import assert_one_line_error, run_main
 
 
 def test_a_box_is_six_numbers_with_positive_half_sizes():
@@ -21,8 +21,7 @@ def test_a_box_is_six_numbers_with_positive_half_sizes():
 
 
 def _probe(*extra):
-    rc, out, err = run_cli("hap", "probe", "--task", TASK, "--episodes", "12", "--seed", "2", *extra, "--json",
-                           timeout=600)
+    rc, out, err = run_main("hap", "probe", "--task", TASK, "--episodes", "12", "--seed", "2", *extra, "--json")
     assert rc == 0, err
     return json.loads(out)
 
