@@ -9,7 +9,7 @@ DEMOS   ?= demos
 NUM     ?= 30
 TRAIN_SECONDS ?= 240
 
-.PHONY: setup demo test test-fast test-experiments test-chaos test-robot bench roadmaps clean
+.PHONY: setup demo test test-fast test-experiments test-chaos test-robot test-long bench roadmaps clean
 
 setup: $(STAMP)
 
@@ -51,6 +51,11 @@ test-chaos: setup
 # stops, the watchdog, SIGKILL and SIGTERM of the bridge, frozen output (a few minutes).
 test-robot: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m robot
+
+# test-experiments, test-chaos and test-robot in one pytest session (one collection):
+# what CI runs after make test.
+test-long: setup
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "experiment or chaos or robot" --durations=20
 
 # The quick loop while editing (under a minute): SAC, replay, checkpoints, wire protocol,
 # run settings, the learner over Zenoh, UR5 kinematics and collision model, the bridge
