@@ -71,7 +71,7 @@ def _summary(run: TrainRun) -> dict:
 
 # ----------------------------------------------------------------------------- cases
 def case_actor_kill(run_dir: Path, quick: bool) -> dict:
-    kills, seconds = (2, 60) if quick else (10, 150)
+    kills, seconds = (2, 45) if quick else (10, 150)
     run = TrainRun.train(run_dir, seconds, _endpoint())
     rng = random.Random(0)
     done, learner0 = 0, None
@@ -130,7 +130,7 @@ def case_learner_kill(run_dir: Path, quick: bool) -> dict:
 
 
 def case_learner_stop(run_dir: Path, quick: bool) -> dict:
-    pause, seconds = (12, 60) if quick else (20, 90)
+    pause, seconds = (12, 45) if quick else (20, 90)
     run = TrainRun.train(run_dir, seconds, _endpoint())
     try:
         run.wait_until(lambda: run.episodes() > 0, 240, "the first episodes")

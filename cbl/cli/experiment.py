@@ -1,5 +1,5 @@
-"""The `cbl experiment ...` parsers and commands: the studies that make the paper's figures
-(cbl/experiments/bootstrap.py, cbl/experiments/table1.py, cbl/experiments/exploration.py), wired to the CLI."""
+"""`cbl experiment bootstrap|table1|table2|exploration`: the studies that make the paper's
+figures (cbl/experiments/), wired to the CLI (parsers and handlers)."""
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,4 +1,4 @@
-"""The `cbl hap ...` handlers: build, inspect, plot, audit and probe a task's HAP roadmap."""
+"""`cbl hap ...`: build, inspect, plot, audit and probe a task's HAP roadmap (parsers and handlers)."""
 from __future__ import annotations
 
 import json
@@ -6,7 +6,6 @@ import json
 from cbl_core.errors import CBLError
 
 from . import args as a
-
 
 
 def add_parsers(sub) -> None:

@@ -106,7 +106,8 @@ def test_resume_keeps_replay_and_version(run, tmp_path):
     config, checkpoint = resumed_config(RunConfig(actors=1, budget_episodes=first["episodes"] + 15,
                                                   listen=f"tcp/127.0.0.1:{free_port()}", replay_capacity=capacity),
                                         tmp_path)
-    second = train_distributed(config, progress=False, checkpoint=checkpoint, report_every=1.0)
+    second = train_distributed(config, progress=False, checkpoint=checkpoint, report_every=1.0,
+                               validation={"every": 10, "episodes": 5})
     assert second["transitions"] > first["transitions"]  # replay kept, then grew
     assert second["limits"]["replay_capacity"] == capacity
     assert int(load_checkpoint(tmp_path / "policy.pt")["replay"]["size"]) == min(capacity, second["transitions"])
