@@ -1,14 +1,17 @@
-"""`cbl train` without --local, `cbl learner` and `cbl actors`: wiring of the roles.
+"""Training runs on this host, from a RunConfig (cbl_core/run_config.py): `cbl train`
+distributed and `--local`, and what `cbl learner` needs before it serves a run.
 
-`cbl train` on one host is `cbl learner` plus `cbl actors` on loopback: the launcher
-starts the learner as a child process (`spawn`) listening on `tcp/127.0.0.1:7447` by
-default (so other processes on the machine can join the run), and supervises N actor
-processes beside it (actors/supervisor.py) until the learner reaches its budget. Zenoh
-runs in peer mode with no router. Then the launcher evaluates the checkpoint.
+`make_run_config` builds what every role needs before any starts: the base skill model,
+the method's episode and SAC settings under the config's `settings`, the policy's sizes,
+and for the constrained methods the HAP roadmap cache. The learner serves it to the actors
+as the run's `run_config`.
 
-The launcher builds what every role needs before any starts: the base skill model and,
-for the constrained methods, the HAP roadmap cache. The learner serves these to the
-actors as the run's `run_config`.
+`train_distributed` is `cbl learner` plus `cbl actors` on loopback: the learner in a child
+process (`spawn`, kept alive by LearnerKeeper) listening on `tcp/127.0.0.1:7447` by
+default (so other processes on the machine can join the run), and N supervised actor
+processes beside it (actors/supervisor.py) until the learner reaches its budget; then it
+validates the final weights (`validate_final`). Zenoh runs in peer mode with no router.
+`train_local` runs the same training core with one actor in step, in one process.
 """
 from __future__ import annotations
 
