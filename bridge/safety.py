@@ -25,9 +25,14 @@ import numpy as np
 from cbl_core import ur5_kinematics as kin
 from cbl_core.errors import CBLError
 
-from .safety_limits import REL_SLACK, BridgeAbort, RunLog, SafetyLimits
+from .run_log import RunLog
+from .safety_limits import REL_SLACK, SafetyLimits
 
 __all__ = ["BridgeAbort", "RunLog", "SafetyLimits", "SafetyMonitor"]
+
+
+class BridgeAbort(CBLError):
+    """The bridge must end: too many protective stops, an emergency stop or a dead servo loop."""
 
 log = logging.getLogger(__name__)
 

@@ -1,19 +1,14 @@
-"""The bridge's safety limits and its run log.
+"""The bridge's safety limits.
 
 `SafetyLimits`: the workspace box, speed and acceleration limits, joint limits, marker age,
 the hand-eye agreement and protective stops per window, validated from a dict; a value that loosens a default
 must be named as an explicit override (`bridge.safety.SafetyMonitor` logs each one).
-`RunLog`: every command and every refusal as one JSON line, flushed per line.
 """
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import threading
-import time
 from collections.abc import Mapping
-from pathlib import Path
 
 import numpy as np
 
@@ -45,10 +40,6 @@ MAX_HAND_EYE_ERROR = 0.03
 MAX_PROTECTIVE_STOPS = 3
 PROTECTIVE_STOP_WINDOW = 60.0  # s
 REL_SLACK = 1e-9  # floating-point slack on every "at most" comparison
-
-
-class BridgeAbort(CBLError):
-    """The bridge must end: too many protective stops, an emergency stop or a dead servo loop."""
 
 
 # How a value loosens its default: "<" a smaller one (on any axis), ">" a larger one. The
@@ -139,30 +130,3 @@ class SafetyLimits:
 
 
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(SafetyLimits)}
-
-
-class RunLog:
-    """The run log: one JSON object per line (time, kind, pose, reason, ...), flushed per line."""
-
-    def __init__(self, path):
-        self.path, self._lock = Path(path), threading.Lock()
-        self.counts = {}  # lines written, by kind
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = open(self.path, "a", encoding="utf-8")
-        except OSError as e:
-            raise CBLError(f"cannot open the run log {self.path}: {e.strerror or e}") from None
-
-    def write(self, kind: str, pose=None, reason=None, **extra) -> None:
-        if pose is not None:  # NaN is not JSON: a non-finite coordinate is written as null
-            pose = [float(x) if math.isfinite(x) else None for x in np.ravel(pose).astype(float)]
-        line = json.dumps({"time": time.time(), "kind": kind, "pose": pose, "reason": reason, **extra})
-        with self._lock:
-            self.counts[kind] = self.counts.get(kind, 0) + 1
-            if not self._file.closed:
-                self._file.write(line + "\n")
-                self._file.flush()
-
-    def close(self) -> None:
-        with self._lock:
-            self._file.close()

@@ -12,7 +12,8 @@ handlers; the work lives in the roles and studies they call.
 | experiment bootstrap, table1, table2, exploration | experiment.py |
 | aruco detect, calibrate, board | aruco.py |
 | bridge | bridge.py |
-| chaos, soak, certs | chaos.py |
+| chaos, soak | chaos.py |
+| certs | certs.py |
 | ursim | cbl/ursim/cli.py (the emulator starts without the rest of the CLI) |
 
 Every failure the user can cause (bad values, missing or corrupt files) ends with one line
@@ -28,9 +29,9 @@ from cbl_core.errors import CBLError
 
 from cbl.ursim.cli import add_ursim_parser
 
-from . import args, aruco, bench, bridge, chaos, demos, experiment, hap, roles, train, ur5
+from . import args, aruco, bench, bridge, certs, chaos, demos, experiment, hap, roles, train, ur5
 
-GROUPS = (ur5, demos, train, experiment, aruco, bridge, chaos)  # in --help's order
+GROUPS = (ur5, demos, train, experiment, aruco, bridge, chaos, certs)  # in --help's order
 LATER_GROUPS = (roles, hap, bench)
 
 
