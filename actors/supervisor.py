@@ -3,12 +3,19 @@
 It asks the learner for the run's `run_config` (waiting until a learner answers), starts
 `num` actor processes with the `spawn` start method and keeps them running:
 - an actor whose process exits, whose liveliness token `cbl/<run>/alive/actor/<id>` is
-  lost while its process still runs (a hung actor; judged only while the supervisor sees
-  the learner's token, so a cut link or a learner restart leaves the actors acting into
-  their spools), or whose token does not
+  lost while its process still runs (a hung actor; judged only while the learner answers
+  the supervisor's `status` queries, so a cut link or a learner restart leaves the actors
+  acting into their spools), or whose token does not
   appear within `startup_timeout` seconds, is killed if need be and restarted after a
   backoff (1, 2, 4 ... 30 s for failures in a row; back to 1 s after a minute's run)
   under a new id (`<id>r<n>`) and seed;
+- the learner's presence is taken from its answers, which under the secured profile only
+  the learner's certificate may give, never from its liveliness token alone, which a
+  stolen certificate might declare on an open network; the token's loss still counts at
+  once, as a cut link's first sign;
+- with per-process identities (`cbl certs --actors N`), each actor opens its session with
+  its own profile and speaks as that profile's id (`profiles`); the supervisor's own
+  session is the first's.
 - restarts are counted and published as `supervisor_stats` every second, so the learner's
   metrics carry them;
 - the first actor of each supervisor validates (see actors/actor_process.py).
@@ -34,7 +41,9 @@ from .actor_process import actor_main  # light at import: the heavy imports happ
 
 STARTUP_TIMEOUT = 180.0  # s: building the env (and loading the HAP cache) takes ~10 s here
 STABLE_AFTER = 60.0  # s: an actor that ran this long before failing restarts after 1 s again
-LINK_GRACE = 5.0  # s after the learner's token (re)appears before missing actor tokens count
+LINK_GRACE = 5.0  # s of the learner answering before missing actor tokens count
+LEARNER_POLL_S = 1.0  # s between the supervisor's status queries
+LEARNER_ANSWER_S = 2.0  # s a status query waits for the learner's answer
 
 
 def backoff_s(failures: int) -> float:
@@ -81,11 +90,18 @@ class ActorSupervisor:
     def __init__(self, zenoh_args: dict, num: int, run: str | None = None, id_prefix: str = "actor",
                  base_seed: int = 0, run_dir=None, supervisor_id: str | None = None,
                  wait_for_learner: float = 120.0, startup_timeout: float = STARTUP_TIMEOUT,
-                 abort=lambda: False, spool_messages: int = SPOOL_MESSAGES, max_message_bytes: int | None = None):
-        """`spool_messages` and `max_message_bytes`: each actor's bounds (Actor)."""
+                 abort=lambda: False, spool_messages: int = SPOOL_MESSAGES, max_message_bytes: int | None = None,
+                 profiles: list | None = None):
+        """`spool_messages` and `max_message_bytes`: each actor's bounds (Actor). `profiles`:
+        [(actor id, session arguments)] of per-process identities, one actor each (then
+        `num` is their number and `id_prefix` unused); without, actor i is `<id_prefix><i>`
+        on `zenoh_args`."""
+        if profiles is not None:
+            num = len(profiles)
         if num < 1:
             raise CBLError(f"--num must be at least 1, got {num}")
         self.zenoh_args, self.num, self.id_prefix, self.base_seed = zenoh_args, num, id_prefix, base_seed
+        self.slots = list(profiles) if profiles is not None else [(f"{id_prefix}{i}", zenoh_args) for i in range(num)]
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.supervisor_id = supervisor_id or f"{id_prefix}-sup"
         self.startup_timeout = startup_timeout
@@ -99,7 +115,7 @@ class ActorSupervisor:
         self.restarts = 0
         self._alive: set = set()
         self._lost: set = set()
-        self._learner_since = None  # monotonic time the learner's token (re)appeared; None: not seen
+        self._learner_since = None  # monotonic time since which the learner answers; None: it does not
         self._lock = threading.Lock()
         self.stopped = threading.Event()
         self._rejects = wire.RejectCounter()
@@ -112,6 +128,8 @@ class ActorSupervisor:
         self._stats_pub = self.session.declare_publisher(wire.key(self.run, "stats", "supervisor",
                                                                   self.supervisor_id))
         self._ctx = mp.get_context("spawn")
+        self._watcher = threading.Thread(target=self._watch_learner, name="learner-watch", daemon=True)
+        self._watcher.start()
 
     def _on_liveliness(self, sample):
         import zenoh
@@ -128,12 +146,34 @@ class ActorSupervisor:
     def _on_learner_liveliness(self, sample):
         import zenoh
 
-        with self._lock:
-            self._learner_since = time.monotonic() if sample.kind == zenoh.SampleKind.PUT else None
+        if sample.kind != zenoh.SampleKind.PUT:  # a token's loss is trusted at once; its presence is not
+            with self._lock:
+                self._learner_since = None
 
-    def _judges_tokens(self) -> bool:
-        """Whether a missing actor token means a hung actor: only while this supervisor has
-        seen the learner's token for LINK_GRACE s. Without it the link (or the learner) is
+    def learner_answers(self) -> bool:
+        """Whether the run's learner answers a `status` query now: a well-formed status of
+        this run, which only the learner's certificate may give under the secured profile."""
+        for reply in self.session.get(wire.key(self.run, "status"), timeout=LEARNER_ANSWER_S):
+            if reply.ok is not None and self._rejects.decode(reply.ok.payload.to_bytes(), "learner_status",
+                                                             "learner", run=self.run) is not None:
+                return True
+        return False
+
+    def _watch_learner(self) -> None:
+        while not self.stopped.wait(LEARNER_POLL_S):
+            try:
+                answers = self.learner_answers()
+            except Exception:  # noqa: BLE001 - a closing session ends the watch
+                return
+            with self._lock:
+                if not answers:
+                    self._learner_since = None
+                elif self._learner_since is None:
+                    self._learner_since = time.monotonic()
+
+    def judges_tokens(self) -> bool:
+        """Whether a missing actor token means a hung actor: only while the learner has
+        answered this supervisor for LINK_GRACE s. Without it the link (or the learner) is
         down, every token goes at once, and the actors, acting into their spools, must be
         left alone."""
         with self._lock:
@@ -145,14 +185,15 @@ class ActorSupervisor:
             self.stopped.set()
 
     def _start(self, slot: int, generation: int, failures: int = 0):
-        aid = f"{self.id_prefix}{slot}" + (f"r{generation}" if generation else "")
+        base_id, zenoh_args = self.slots[slot]
+        aid = base_id + (f"r{generation}" if generation else "")
         with self._lock:
             self._lost.discard(aid)
         record = None if self.run_dir is None else str(self.run_dir / "deliveries" / f"{aid}.json")
         if record is not None:
             Path(record).parent.mkdir(parents=True, exist_ok=True)
         p = self._ctx.Process(target=actor_main, daemon=True, name=aid, args=(
-            self.run, aid, self.zenoh_args, self.base_seed * 1000 + slot * 100 + generation, self.run_config,
+            self.run, aid, zenoh_args, self.base_seed * 1000 + slot * 100 + generation, self.run_config,
             slot == 0), kwargs={"delivery_file": record, **self.bounds})
         p.start()
         return {"proc": p, "id": aid, "started": time.monotonic(), "generation": generation, "restart_at": None,
@@ -169,7 +210,7 @@ class ActorSupervisor:
             return "exited"
         with self._lock:
             lost, alive = aid in self._lost, aid in self._alive
-        if lost and self._judges_tokens():
+        if lost and self.judges_tokens():
             return "lost its liveliness token"
         if not alive and time.monotonic() - s["started"] > self.startup_timeout:
             return f"no liveliness token after {self.startup_timeout:.0f} s"
@@ -216,6 +257,8 @@ class ActorSupervisor:
                                         restarts=self.restarts))
 
     def close(self) -> None:
+        self.stopped.set()
+        self._watcher.join(timeout=LEARNER_ANSWER_S + 1)
         for s in self._subs:
             s.undeclare()
         self.session.close()

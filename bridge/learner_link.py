@@ -47,7 +47,7 @@ class LearnerLink:
             self.transport.close()
             raise CBLError(f"the run at {endpoint or zenoh_config} trains {self.run_config['method']} on {self.run_config['task']}, "
                            f"not {method} on {task}")
-        self.bridge_id = bridge_id or f"{socket.gethostname()}-{os.getpid()}-bridge"
+        self.bridge_id = bridge_id or _profile_bridge_id(zenoh_config) or f"{socket.gethostname()}-{os.getpid()}-bridge"
         self.rejects = wire.RejectCounter(max_bytes=max_message_bytes)
         t = self.transport
         t.token(wire.key(self.run, "alive", "actor", self.bridge_id))
@@ -113,3 +113,14 @@ class LearnerLink:
 
     def close(self) -> None:
         self.transport.close()
+
+
+def _profile_bridge_id(zenoh_config) -> str | None:
+    """The bridge id a per-bridge profile's certificate names (cbl certs --bridges M: bridge<j>),
+    the only one the secured router lets it speak as; None for a shared certificate."""
+    from cbl_core.identity import profile_identity
+
+    found = profile_identity(zenoh_config)
+    if found is not None and found[0] != "bridge":
+        raise CBLError(f"{zenoh_config} is the {found[0]} {found[1]}'s profile, not a bridge's")
+    return None if found is None else found[1]

@@ -64,6 +64,10 @@ class RunConfig:
     """unacknowledged messages each actor keeps, the oldest dropped and counted past it (cbl_core.delivery)"""
     max_message_bytes: int | None = None
     """larger incoming messages are counted and dropped (none: cbl_core.wire.MAX_MESSAGE_BYTES, 64 MiB)"""
+    max_messages_per_s: float | None = 100.0
+    """messages per second one sender identity (an actor and its restarts) may send the learner, averaged
+    over 5 s: the excess is counted and dropped, and an actor's spool sends it again (none: no limit;
+    learner/rate_limit.py)"""
     listen: str | None = None
     """the learner's Zenoh endpoint (none: tcp/127.0.0.1:7447, or a free port where that is taken)"""
 
@@ -111,8 +115,10 @@ class RunConfig:
             v = getattr(self, name)
             if v is not None and v < lo:
                 bad(name, f"must be at least {lo}, got {v}")
-        if self.budget_seconds is not None and not (math.isfinite(self.budget_seconds) and self.budget_seconds > 0):
-            bad("budget_seconds", f"must be positive, got {self.budget_seconds}")
+        for name in ("budget_seconds", "max_messages_per_s"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                bad(name, f"must be positive, got {v}")
         if self.listen is not None:
             try:
                 check_endpoint(self.listen)

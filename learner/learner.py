@@ -9,7 +9,10 @@ I/O (every key expression and message: docs/wire-protocol.md):
 - it subscribes to `cbl/<run>/transitions/*`, `cbl/<run>/stats/actor/*`,
   `cbl/<run>/stats/supervisor/*` and `cbl/<run>/validation/*`, each through `_subscribe`:
   callbacks only decode (bad messages are counted by `RejectCounter`, never raised) and
-  queue or record; `ingest` moves the queue into the replay buffer;
+  queue or record; `ingest` moves the queue into the replay buffer. A message whose
+  actor id is not its key's is refused (under the secured profile the router binds each
+  key to one certificate, docs/security.md), and each sender identity's message rate is
+  limited before decoding (learner/rate_limit.py);
 - it broadcasts `weights` on `cbl/<run>/weights`, with an increasing version, and answers
   `cbl/<run>/weights/latest` with the newest, and `cbl/<run>/agent/latest` with the whole
   agent of that version (actor, critics, temperature: the bridge refines from it);
@@ -48,8 +51,10 @@ import numpy as np
 
 from cbl_core import wire
 from cbl_core.delivery import Ledger
+from cbl_core.identity import identity_of
 from cbl_core.transport import as_transport
 
+from .rate_limit import IdentityRateLimit
 from .replay import ReplayBuffer
 from .sac import SAC, SACConfig
 
@@ -64,10 +69,11 @@ def policy_spec(obs_dim: int, act_dim: int, config: SACConfig) -> dict:
 class Learner:
     def __init__(self, run: str, run_config: dict, sac_config: SACConfig, transport,
                  broadcast_every: int | None = wire.BROADCAST_EVERY, samples_per_insert: float | None = None,
-                 seed: int = 0, max_message_bytes: int | None = None):
+                 seed: int = 0, max_message_bytes: int | None = None, max_messages_per_s: float | None = None):
         """`transport`: a cbl_core.transport.Transport, or `open_session` arguments for Zenoh.
         The replay holds `sac_config.replay_capacity` transitions; `max_message_bytes` is
-        the largest message it decodes (None: wire.MAX_MESSAGE_BYTES); `broadcast_every`:
+        the largest message it decodes (None: wire.MAX_MESSAGE_BYTES); `max_messages_per_s`:
+        what one sender identity may send it (None: no limit; learner/rate_limit.py); `broadcast_every`:
         updates between weight broadcasts (None: only when `broadcast()` is called)."""
         spec = run_config["policy_spec"]
         self.run, self.obs_dim, self.act_dim = run, int(spec["obs_dim"]), int(spec["act_dim"])
@@ -83,6 +89,7 @@ class Learner:
         # predecessor may have broadcast since: the epoch tells followers its weights are newer.
         self.epoch = time.time_ns() // 1_000_000
         self.rejects = wire.RejectCounter(max_bytes=max_message_bytes)
+        self.rate_limit = IdentityRateLimit(max_messages_per_s)
         self._queue: deque = deque()
         self._lock = threading.Lock()
         self.ledger = Ledger()  # touched on the learner's thread only (ingest, checkpoints, acks)
@@ -120,6 +127,9 @@ class Learner:
         counted and dropped; a good one goes to `handle(message)` (on the transport's thread)."""
         def on_sample(key: str, payload: bytes):
             sender = key.rsplit("/", 1)[-1]
+            if not self.rate_limit.admit(identity_of(sender)):  # before decoding: a flood costs little
+                self.rejects.reject(sender, kind, "over its rate limit")
+                return
             m = self.rejects.decode(payload, kind, sender, dims=dims, run=self.run)
             if m is None:
                 return

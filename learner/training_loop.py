@@ -186,9 +186,11 @@ def run_training(learner: Learner, run_dir, drive: Callable[[], object], budget_
     summary = {"task": task, "method": method, "run": learner.run, "seed": rc["seed"], "config": rc.get("config"),
                **counters,
                "final_success_rate": log.rows[-1]["success_rate"] if log.rows else 0.0,
-               "rejected_messages": learner.rejects.total, "actors_seen": len(learner.actor_stats),
+               "rejected_messages": learner.rejects.total, "rate_limited": learner.rate_limit.dropped,
+               "actors_seen": len(learner.actor_stats),
                "first_transitions_s": learner.first_transitions_s,
-               "limits": {"replay_capacity": learner.replay.capacity, "max_message_bytes": learner.rejects.max_bytes},
+               "limits": {"replay_capacity": learner.replay.capacity, "max_message_bytes": learner.rejects.max_bytes,
+                          "max_messages_per_s": learner.rate_limit.max_per_s},
                "selection": None if best["actor"] is None else {
                    "validation_success": best["success"], "weights_version": best["version"],
                    "episode": best["at_episode"]},
@@ -222,7 +224,8 @@ def run_learner(run: str, run_config: dict, sac_config: SACConfig, zenoh_args: d
     broadcast interval and message bound)."""
     config = RunConfig.from_dict(run_config["config"], "the run's config").require_run().require_budget()
     learner = Learner(run, run_config, sac_config, zenoh_args or {}, broadcast_every=config.broadcast_every,
-                      seed=run_config["seed"], max_message_bytes=config.max_message_bytes)
+                      seed=run_config["seed"], max_message_bytes=config.max_message_bytes,
+                      max_messages_per_s=config.max_messages_per_s)
 
     def drive():
         if learner.step() == 0:

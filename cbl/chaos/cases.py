@@ -14,6 +14,7 @@ and stops by itself; `quick` runs a shorter version of the same case (the tests)
 | cut-link | the veth between learner and actors hosts down 20 s | both reconnect, 0 lost, 0 doubled |
 | router-kill | the router between them killed, restarted after 10 s | the same |
 | fuzz | 10,000 fuzzed messages on every key | every one accounted for, replay untouched, all still work |
+| flood | through the secured router, actor2's certificate sends its own keys at 10x an actor's rate for 30 s | the learner's update rate within 20% of a calm run's, the excess over its per-identity limit dropped, the other actors lose nothing |
 | corrupt-files | truncated and garbage checkpoint, demonstrations, roadmap, config | a one-line error, the good file untouched |
 """
 from __future__ import annotations
@@ -218,6 +219,12 @@ def case_router_kill(run_dir: Path, quick: bool) -> dict:
     return router(run_dir, quick)
 
 
+def case_flood(run_dir: Path, quick: bool) -> dict:
+    from cbl.chaos.flood import case_flood as flood
+
+    return flood(run_dir, quick)
+
+
 def case_corrupt_files(run_dir: Path, quick: bool) -> dict:
     from cbl.chaos.files import case_corrupt_files as corrupt
 
@@ -226,7 +233,7 @@ def case_corrupt_files(run_dir: Path, quick: bool) -> dict:
 
 CASES = {"actor-kill": case_actor_kill, "learner-kill": case_learner_kill, "learner-stop": case_learner_stop,
          "learner-resume": case_learner_resume, "cut-link": case_cut_link, "router-kill": case_router_kill, "fuzz": case_fuzz,
-         "corrupt-files": case_corrupt_files}
+         "flood": case_flood, "corrupt-files": case_corrupt_files}
 
 
 def run_chaos(run_dir, case: str | None = None, quick: bool = False, progress: bool = True) -> list:

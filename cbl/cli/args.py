@@ -147,6 +147,7 @@ RUN_FLAGS = {
     "replay_capacity": ("--replay-capacity", {"type": positive_int, "metavar": "N"}),
     "spool_messages": ("--spool-messages", {"type": positive_int, "metavar": "N"}),
     "max_message_bytes": ("--max-message-mb", {"type": message_mb, "metavar": "MB"}),
+    "max_messages_per_s": ("--max-messages-per-s", {"type": positive_float, "metavar": "N"}),
     "listen": ("--listen", {"type": endpoint}),
 }
 
@@ -188,12 +189,19 @@ def run_config_from(args) -> tuple:
 
 
 # ----------------------------------------------------------------------------- option groups
-def add_joiner(p) -> None:
-    """What a process joining a live run needs: cbl actors, cbl status."""
+def add_joiner(p, profiles: bool = False) -> None:
+    """What a process joining a live run needs: cbl actors, cbl status. `profiles`: the
+    command takes one --zenoh-config per process (cbl actors, per-actor identities)."""
     p.add_argument("--connect", type=endpoint, default=None, metavar="ENDPOINT",
                    help="the learner's or a router's endpoint (required unless --zenoh-config gives one)")
     p.add_argument("--run", type=key_part, default=None, help="run id (default: the only live run)")
     p.add_argument("--run-dir", default=None,
                    help="a run directory of this host: its endpoint.json gives --connect and --run")
-    p.add_argument("--zenoh-config", type=existing_file, default=None, help=ZENOH_CONFIG_HELP)
+    if profiles:
+        p.add_argument("--zenoh-config", type=existing_file, action="append", default=None, metavar="FILE",
+                       help=ZENOH_CONFIG_HELP + "; repeat it with one per-actor profile per actor (cbl certs "
+                       "--actors N writes DIR/zenoh/actor-<i>.json5): each actor then speaks as its "
+                       "certificate's id, actor<i>")
+    else:
+        p.add_argument("--zenoh-config", type=existing_file, default=None, help=ZENOH_CONFIG_HELP)
     p.add_argument("--json", action="store_true")

@@ -34,9 +34,9 @@ def add_parsers(sub) -> None:
                         description="Ask the learner at ENDPOINT for the run's configuration, start N "
                         "actor processes and restart any that exits or loses its liveliness token. "
                         "Stops when the learner stops the run, or on Ctrl-C.")
-    a.add_joiner(ac)
-    ac.add_argument("--num", type=a.positive_int, default=max(1, os.cpu_count() or 1),
-                    help="actor processes (default: one per core)")
+    a.add_joiner(ac, profiles=True)
+    ac.add_argument("--num", type=a.positive_int, default=None,
+                    help="actor processes (default: one per core, or one per per-actor --zenoh-config)")
     ac.add_argument("--seed", type=a.seed, default=None, help="seed of the IC streams (default from the pid)")
     ac.add_argument("--id-prefix", type=a.key_part, default=None, help="actor id prefix (default HOST-PID-actor)")
     a.add_run_options(ac, ("spool_messages", "max_message_bytes"), from_config=False)
@@ -130,14 +130,19 @@ def cmd_actors(args) -> int:
     from actors.supervisor import ActorSupervisor
 
     _need_connect(args)
-    prefix = args.id_prefix or f"{socket.gethostname()}-{os.getpid()}-actor"
+    profiles = _actor_profiles(args)
+    args.num = len(profiles) if profiles else (args.num or max(1, os.cpu_count() or 1))
+    prefix = profiles[0][0] if profiles else (args.id_prefix or f"{socket.gethostname()}-{os.getpid()}-actor")
     seed = args.seed if args.seed is not None else actor_base_seed(os.getpid())
     _stop_on_sigterm()
-    sup = ActorSupervisor(_zenoh_args(args), args.num, run=args.run, id_prefix=prefix, base_seed=seed,
-                          supervisor_id=prefix + "-sup", wait_for_learner=args.wait, run_dir=args.out,
-                          spool_messages=args.spool_messages, max_message_bytes=args.max_message_bytes)
-    print(f"{args.num} actors ({prefix}0..) joining run {sup.run} "
-          f"({sup.run_config['method']} on {sup.run_config['task']}) at {args.connect or args.zenoh_config}", file=sys.stderr)
+    sup = ActorSupervisor(profiles[0][1] if profiles else _zenoh_args(args), args.num, run=args.run,
+                          id_prefix=prefix, base_seed=seed, supervisor_id=prefix + "-sup", wait_for_learner=args.wait,
+                          run_dir=args.out, spool_messages=args.spool_messages,
+                          max_message_bytes=args.max_message_bytes, profiles=profiles)
+    ids = ", ".join(p[0] for p in profiles) if profiles else prefix + "0.."
+    where = args.connect or ("their profiles' endpoints" if profiles else args.zenoh_config)
+    print(f"{args.num} actors ({ids}) joining run {sup.run} ({sup.run_config['method']} on "
+          f"{sup.run_config['task']}) at {where}", file=sys.stderr)
     try:
         restarts = sup.run_until_stopped(log=lambda m: print(m, file=sys.stderr))
     except KeyboardInterrupt:
@@ -147,6 +152,40 @@ def cmd_actors(args) -> int:
     print(json.dumps({"run": sup.run, "actors": args.num, "restarts": restarts}) if args.json
           else f"actors stopped ({restarts} restarts)")
     return 0
+
+
+def _actor_profiles(args) -> list | None:
+    """[(actor id, session arguments)] from per-actor profiles (cbl certs --actors N), whose
+    certificates name the ids; None for one shared profile (or none), whose actors take
+    ids from --id-prefix. The single --zenoh-config of a shared profile is made a plain
+    path again for _zenoh_args."""
+    from cbl_core.identity import profile_identity
+
+    files = args.zenoh_config or []
+    found = [profile_identity(f) for f in files]
+    if not any(found):
+        if len(files) > 1:
+            raise CBLError("several --zenoh-config files are for per-actor identities (cbl certs --actors N); "
+                           f"{files[0]} has a shared certificate: give it once")
+        args.zenoh_config = files[0] if files else None
+        return None
+    if not all(found):
+        raise CBLError(f"{files[found.index(None)]} has no per-actor certificate: give only per-actor profiles "
+                       "(DIR/zenoh/actor-<i>.json5) or one shared one")
+    for f, (role, ident) in zip(files, found):
+        if role != "actor":
+            raise CBLError(f"{f} is the {role} {ident}'s profile, not an actor's")
+    ids = [ident for _, ident in found]
+    if len(set(ids)) != len(ids):
+        twice = sorted({i for i in ids if ids.count(i) > 1})
+        raise CBLError(f"two --zenoh-config files speak for the same actor ({', '.join(twice)}): each actor "
+                       "needs its own")
+    if args.num is not None and args.num != len(ids):
+        raise CBLError(f"--num {args.num} but {len(ids)} per-actor profiles: one actor runs per profile")
+    if args.id_prefix:
+        raise CBLError("--id-prefix does not apply with per-actor profiles: their certificates name the ids")
+    return [(ident, {"config_file": f, **({"connect": [args.connect]} if args.connect else {})})
+            for f, ident in zip(files, ids)]
 
 
 # ----------------------------------------------------------------------------- router

@@ -9,7 +9,7 @@ from . import args as a
 # The RunConfig fields `cbl train` takes (cbl_core/run_config.py); `cbl learner` takes LEARNER_SETTINGS.
 TRAIN_SETTINGS = ("task", "method", "run_dir", "seed", "settings", "local", "episodes", "actors", "budget_episodes",
                   "budget_updates", "budget_seconds", "broadcast_every", "eval_episodes", "replay_capacity",
-                  "spool_messages", "max_message_bytes", "listen")
+                  "spool_messages", "max_message_bytes", "max_messages_per_s", "listen")
 LEARNER_SETTINGS = tuple(n for n in TRAIN_SETTINGS if n not in ("local", "episodes", "actors", "spool_messages"))
 
 

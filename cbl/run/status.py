@@ -27,15 +27,15 @@ def query_status(zenoh_args: dict, run: str | None = None, timeout: float = 3.0)
                 raise CBLError(f"several runs are live ({', '.join(runs)}); choose one with --run")
             run = runs[0]
         actors = sorted(t[4] for t in tokens if t[1] == run and len(t) == 5 and t[2:4] == ["alive", "actor"])
-        learner_alive = run in runs
         rejects = wire.RejectCounter()
         st = None
         for r in session.get(wire.key(run, "status"), timeout=timeout):
             if r.ok is not None:
-                st = rejects.decode(r.ok.payload.to_bytes(), "learner_status", "learner") or st
+                st = rejects.decode(r.ok.payload.to_bytes(), "learner_status", "learner", run=run) or st
     finally:
         session.close()
-    out = {"run": run, "learner_alive": learner_alive, "live_actors": len(actors), "actors": actors}
+    # Alive: its token and its own answer (a token alone any peer of an open network may declare).
+    out = {"run": run, "learner_alive": run in runs and st is not None, "live_actors": len(actors), "actors": actors}
     if st is None:
         return {**out, "learner_version": None, "transitions": None, "rejected_messages": None,
                 "policy_lag": None}
@@ -44,4 +44,5 @@ def query_status(zenoh_args: dict, run: str | None = None, timeout: float = 3.0)
             "updates_owed": f["updates_owed"], "max_updates_owed": f["max_updates_owed"],
             "replay_size": f["replay_size"], "episodes": f["episodes"],
             "success_rate": f["successes"] / max(1, f["episodes"]), "rejected_messages": f["rejected_messages"],
-            "duplicates": f["duplicates"], "out_of_order": f["out_of_order"], "actor_restarts": f["actor_restarts"], "policy_lag": f["policy_lag"], "uptime_s": f["uptime_s"]}
+            "duplicates": f["duplicates"], "out_of_order": f["out_of_order"], "actor_restarts": f["actor_restarts"],
+            "policy_lag": f["policy_lag"], "uptime_s": f["uptime_s"]}

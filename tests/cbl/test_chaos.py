@@ -128,3 +128,10 @@ def test_soak_for_a_minute(tmp_path):
     assert res["passed"], res
     assert {"learner", "actor0", "actor1"} <= set(res["processes"]) and res["transitions_in_window"] > 0
     assert all(p["start_mb"] > 100 for p in res["processes"].values())  # real processes' memory, read from /proc
+
+
+@pytest.mark.chaos
+def test_chaos_flood(tmp_path):
+    row = _case(tmp_path, "flood")
+    assert row["rate_limited"] > 0 and row["lost"] == 0 and row["duplicated"] == 0
+    assert abs(row["update_rate_ratio"] - 1.0) <= 0.2
