@@ -16,7 +16,7 @@ from .errors import CBLError
 
 PER_IDENTITY_ROLES = ("actor", "bridge")
 _CN = re.compile(r"^cbl-(actor|bridge)-(\d+)$")
-_RESTART = re.compile(r"r\d+$")
+_RESTART = re.compile(r"(?<=\d)r\d+$")  # the supervisor's `<id>r<n>`; every actor id ends in its slot's digits
 
 
 def common_name(role: str, index: int | None = None) -> str:
@@ -32,7 +32,7 @@ def wire_id(role: str, index: int) -> str:
 def identity_of(sender: str) -> str:
     """The identity a sender id belongs to: a restarted actor's `<id>r<n>` is still `<id>`'s
     (the learner's rate limit counts an identity's restarts together)."""
-    return _RESTART.sub("", sender) or sender
+    return _RESTART.sub("", sender)
 
 
 def certificate_identity(cert_file) -> tuple[str, str] | None:

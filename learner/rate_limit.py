@@ -8,8 +8,9 @@ counted and dropped (RejectCounter reason "over its rate limit"). An honest acto
 nothing by it: a dropped transitions message is not acknowledged, so its spool sends it
 again (cbl_core.delivery).
 
-The default (RunConfig.max_messages_per_s, 100 per second) is about 20 times what an actor
-sends: 8 transitions to a message, and one count message per episode.
+The default (RunConfig.max_messages_per_s, 100 per second) is about 12 times what an actor
+sends: at most 8 transitions to a message and one count message per episode, 8 messages per
+second on the simple push (`cbl chaos --case flood`'s calm run, 2026-12-25).
 """
 from __future__ import annotations
 

@@ -291,11 +291,21 @@ def test_eight_actor_identities_train_through_the_secured_router_with_nothing_lo
         time.sleep(2.0)
         learner = TrainRun(run_dir / "learner", [
             "learner", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir", str(run_dir / "learner"),
-            "--run", "eight", "--zenoh-config", files["zenoh-learner"], "--budget-episodes", "24",
+            "--run", "eight", "--zenoh-config", files["zenoh-learner"], "--budget-episodes", "40",
             "--eval-episodes", "0", "--json"], log_name="learner.log")
         profiles = [a for i in range(8) for a in ("--zenoh-config", files[f"zenoh-actor-{i}"])]
         actors = TrainRun(run_dir / "actors", ["actors", *profiles, "--seed", "0", "--out", str(run_dir / "actors"),
                                                "--wait", "240", "--json"], log_name="actors.log")
+        seen: dict = {}
+
+        def all_eight_live() -> bool:  # cbl status with the observer's certificate, while it runs
+            try:
+                seen.update(query_status({"config_file": files["zenoh-observer"]}, "eight"))
+            except CBLError:
+                return False
+            return seen["live_actors"] == 8 and bool(seen["transitions"])
+        assert _wait(all_eight_live, 240), seen
+        assert seen["learner_alive"] and seen["actors"] == [f"actor{i}" for i in range(8)]
         rc = learner.wait(540)
         rc_actors = actors.wait(120)
     finally:
@@ -303,6 +313,7 @@ def test_eight_actor_identities_train_through_the_secured_router_with_nothing_lo
             if p is not None:
                 p.kill()
     assert rc == 0 and rc_actors == 0, (learner.tail(3), actors.tail(3))
+    assert json.loads(actors.stdout) == {"run": "eight", "actors": 8, "restarts": 0}
     summary = json.loads((run_dir / "learner" / "summary.json").read_text())
     assert summary["actors_seen"] == 8 and summary["rejected_messages"] == 0, summary
     pids = json.loads((run_dir / "actors" / "actors.json").read_text())

@@ -9,13 +9,17 @@ actor0 and actor1, each through a `cbl router` with the generated access control
   counts, at 10 r for FLOOD_S seconds, while the learner limits each identity to 3 r
   (`--max-messages-per-s`, learner/rate_limit.py). Its transitions message repeats one
   seq, so past the first it stores nothing: what it costs is what the flood costs.
-It passes when the learner's update rate stays within 20% of the calm run's, the learner
-counted and dropped the excess, and the two honest actors lost nothing and doubled nothing.
+It passes when the learner's update rate over the flood (the FLOOD_S seconds from its first
+updates) stays within 20% of the calm run's over the same seconds, the learner counted and
+dropped the excess, and the two honest actors lost nothing and doubled nothing.
 """
 from __future__ import annotations
 
 import csv
 import json
+import os
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -38,7 +42,7 @@ def case_flood(run_dir: Path, quick: bool) -> dict:
 
     from cbl.certs import make_certs, write_profiles
 
-    flood_s, seconds = (15.0, 40.0) if quick else (30.0, 60.0)
+    flood_s, seconds = (15.0, 45.0) if quick else (30.0, 65.0)  # the learner's updates begin ~20 s in
     endpoint = f"tls/localhost:{free_port()}"
     certs = run_dir / "certs"
     make_certs(certs, actors=3)
@@ -47,10 +51,10 @@ def case_flood(run_dir: Path, quick: bool) -> dict:
                       log_name="router.log")
     try:
         time.sleep(2.0)
-        calm = _run(run_dir / "calm", "calm", profiles, seconds)
+        calm = _run(run_dir / "calm", "calm", profiles, seconds, flood_s)
         rate = calm["actor_messages_per_s"]
         limit = max(MIN_LIMIT, LIMIT_FACTOR * rate)
-        flood = _run(run_dir / "flood", "flood", profiles, seconds, limit=limit,
+        flood = _run(run_dir / "flood", "flood", profiles, seconds, flood_s, limit=limit,
                      flood=(FLOOD_FACTOR * rate, flood_s))
     finally:
         router.kill()
@@ -75,9 +79,10 @@ def case_flood(run_dir: Path, quick: bool) -> dict:
             "passed": not why, "why": "; ".join(why)}
 
 
-def _run(run_dir: Path, run: str, profiles: dict, seconds: float, limit: float | None = None,
+def _run(run_dir: Path, run: str, profiles: dict, seconds: float, window_s: float, limit: float | None = None,
          flood: tuple | None = None) -> dict:
-    """One secured run: router already up, learner and two actors; optionally the flood."""
+    """One secured run: router already up, learner and two actors; optionally the flood,
+    from the learner's first updates for `window_s`, over which the update rate is taken."""
     ldir = run_dir / "learner"
     extra = [] if limit is None else ["--max-messages-per-s", f"{limit:.3f}"]
     learner = TrainRun(ldir, ["learner", "--task", TASK, "--method", METHOD, "--run-dir", str(ldir), "--run", run,
@@ -89,15 +94,22 @@ def _run(run_dir: Path, run: str, profiles: dict, seconds: float, limit: float |
                       log_name="actors.log")
     flooder, rc, rc_actors = None, None, None
     try:
-        if flood is not None:
-            learner.wait_until(lambda: learner.episodes() > 0, 240, "the first episodes")
-            flooder = Flooder(profiles["actor-2"], run, "actor2", *flood)
-            flooder.start()
+        if flood is not None:  # from the learner's first updates on: the window the rates compare
+            learner.wait_until(lambda: len(_rows(ldir / "metrics.csv")) > 0, 300, "the first updates")
+            # its own process at the lowest CPU priority: a peer on another host, so that what
+            # is measured is the flood's cost to the learner's host (the router and the learner)
+            flooder = subprocess.Popen([sys.executable, "-m", "cbl.chaos.flood", profiles["actor-2"], run, "actor2",
+                                        str(flood[0]), str(flood[1])], stdout=subprocess.PIPE, text=True,
+                                       preexec_fn=lambda: os.nice(19))
         rc = learner.wait(seconds + 300)
         rc_actors = actors.wait(120)
     finally:
+        sent = None
         if flooder is not None:
-            flooder.stop()
+            try:
+                sent = int(flooder.communicate(timeout=flood[1] + 60)[0].strip().splitlines()[-1])
+            except (subprocess.TimeoutExpired, ValueError, IndexError):
+                flooder.kill()
         for p in (learner, actors):
             p.kill()
     if rc != 0 or rc_actors != 0:
@@ -107,33 +119,46 @@ def _run(run_dir: Path, run: str, profiles: dict, seconds: float, limit: float |
     if audit.get("error"):
         return {"error": audit["error"]}
     honest = [json.loads(f.read_text()) for f in sorted((run_dir / "actors" / "deliveries").glob("*.json"))]
-    span = _training_span(ldir / "metrics.csv")
+    span = _sending_span(ldir / "metrics.csv")
     messages = sum(r["sent"] for r in honest) + summary["episodes"]  # transitions, and one count per episode
     rows_flood = ROWS if flood is not None else 0  # the flood's one stored message
-    return {"updates_per_s": _update_rate(ldir / "metrics.csv"),
+    return {"updates_per_s": _update_rate(ldir / "metrics.csv", window_s),
             "actor_messages_per_s": messages / max(1e-9, span) / max(1, len(honest)),
             "lost": audit["lost"], "duplicated": audit["duplicated"] + abs(audit["rows_sent"] + rows_flood
                                                                             - audit["replay_rows"]),
-            "flood_sent": None if flooder is None else flooder.sent,
+            "flood_sent": sent,
             "rate_limited": summary.get("rate_limited")}
 
 
 def _rows(metrics) -> list:
-    with open(metrics) as f:
-        return [r for r in csv.DictReader(f) if float(r["updates"]) > 0]
+    """The metrics rows from the learner's first updates on."""
+    try:
+        with open(metrics) as f:
+            return [r for r in csv.DictReader(f) if float(r["updates"]) > 0]
+    except (OSError, ValueError, KeyError):
+        return []
 
 
-def _training_span(metrics) -> float:
-    rows = _rows(metrics)
+def _sending_span(metrics) -> float:
+    """Seconds from the first metrics row with transitions to the last row."""
+    try:
+        with open(metrics) as f:
+            rows = [r for r in csv.DictReader(f) if float(r["transitions"]) > 0]
+    except (OSError, ValueError, KeyError):
+        return 0.0
     return float(rows[-1]["time"]) - float(rows[0]["time"]) if len(rows) > 1 else 0.0
 
 
-def _update_rate(metrics) -> float:
-    """SAC updates per second from the first metrics row with updates to the last."""
+def _update_rate(metrics, window_s: float) -> float:
+    """SAC updates per second over the `window_s` seconds after the learner's first updates
+    (its rows every 2 s: the last row within the window)."""
     rows = _rows(metrics)
     if len(rows) < 2:
         return 0.0
-    return (float(rows[-1]["updates"]) - float(rows[0]["updates"])) / max(1e-9, _training_span(metrics))
+    t0 = float(rows[0]["time"])
+    inside = [r for r in rows if float(r["time"]) <= t0 + window_s] or rows[:2]
+    last = inside[-1] if len(inside) > 1 else rows[1]
+    return (float(last["updates"]) - float(rows[0]["updates"])) / max(1e-9, float(last["time"]) - t0)
 
 
 class Flooder:
@@ -181,7 +206,26 @@ class Flooder:
             if delay > 0:
                 self._stop.wait(delay)
 
+    def wait(self) -> None:
+        self._thread.join(timeout=self.seconds + 30)
+
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5)
         self.transport.close()
+
+
+def main(argv: list) -> int:
+    """`python -m cbl.chaos.flood PROFILE RUN ACTOR_ID RATE SECONDS`: flood, then print the
+    number of messages sent."""
+    profile, run, actor_id, rate, seconds = argv
+    flooder = Flooder(profile, run, actor_id, float(rate), float(seconds))
+    flooder.start()
+    flooder.wait()
+    flooder.stop()
+    print(flooder.sent, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
