@@ -52,10 +52,20 @@ test-chaos: setup
 test-robot: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m robot
 
-# test-experiments, test-chaos and test-robot in one pytest session (one collection):
-# what CI runs after make test.
+# test-experiments, test-chaos and test-robot: what CI runs after make test. First, alone,
+# the cases whose timing is what they check: the robot path against `cbl ursim` and the
+# flood (an update rate against a calm run's). Then two pytest sessions side by side: the
+# fault-injection cases of tests/cbl/test_chaos.py (budgeted in seconds; they check
+# delivery, not speed) beside the experiments and the other long cases.
+LONG_A := tests/cbl/test_paper_experiments.py tests/bridge tests/cbl/test_distributed.py tests/test_security.py
 test-long: setup
-	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "experiment or chaos or robot" --durations=20
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m robot --durations=5
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests/cbl/test_chaos.py -m chaos -k flood --durations=5
+	@log=$$(mktemp); \
+	OMP_NUM_THREADS=1 $(PY) -m pytest $(LONG_A) -m "(experiment or chaos) and not robot" --durations=10 >$$log 2>&1 & a=$$!; \
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests/cbl/test_chaos.py -m chaos -k "not flood" --durations=10; b=$$?; \
+	wait $$a; a=$$?; echo "--- beside it: $(LONG_A)"; cat $$log; rm -f $$log; \
+	test $$a -eq 0 && test $$b -eq 0
 
 # The quick loop while editing (under a minute): SAC, replay, checkpoints, wire protocol,
 # run settings, the learner over Zenoh, UR5 kinematics and collision model, the bridge

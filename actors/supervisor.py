@@ -91,11 +91,12 @@ class ActorSupervisor:
                  base_seed: int = 0, run_dir=None, supervisor_id: str | None = None,
                  wait_for_learner: float = 120.0, startup_timeout: float = STARTUP_TIMEOUT,
                  abort=lambda: False, spool_messages: int = SPOOL_MESSAGES, max_message_bytes: int | None = None,
-                 profiles: list | None = None):
+                 profiles: list | None = None, link_grace: float = LINK_GRACE):
         """`spool_messages` and `max_message_bytes`: each actor's bounds (Actor). `profiles`:
         [(actor id, session arguments)] of per-process identities, one actor each (then
         `num` is their number and `id_prefix` unused); without, actor i is `<id_prefix><i>`
-        on `zenoh_args`."""
+        on `zenoh_args`. `link_grace`: seconds of the learner answering before missing actor
+        tokens count."""
         if profiles is not None:
             num = len(profiles)
         if num < 1:
@@ -104,7 +105,7 @@ class ActorSupervisor:
         self.slots = list(profiles) if profiles is not None else [(f"{id_prefix}{i}", zenoh_args) for i in range(num)]
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.supervisor_id = supervisor_id or f"{id_prefix}-sup"
-        self.startup_timeout = startup_timeout
+        self.startup_timeout, self.link_grace = startup_timeout, link_grace
         self.bounds = {"spool_messages": spool_messages, "max_message_bytes": max_message_bytes}
         self.session = open_session(**zenoh_args)
         try:
@@ -173,11 +174,11 @@ class ActorSupervisor:
 
     def judges_tokens(self) -> bool:
         """Whether a missing actor token means a hung actor: only while the learner has
-        answered this supervisor for LINK_GRACE s. Without it the link (or the learner) is
+        answered this supervisor for `link_grace` s. Without it the link (or the learner) is
         down, every token goes at once, and the actors, acting into their spools, must be
         left alone."""
         with self._lock:
-            return self._learner_since is not None and time.monotonic() - self._learner_since >= LINK_GRACE
+            return self._learner_since is not None and time.monotonic() - self._learner_since >= self.link_grace
 
     def _on_control(self, sample):
         m = self._rejects.decode(sample.payload.to_bytes(), "control", "learner")

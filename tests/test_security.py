@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from actors.actor_process import WeightFollower
-from actors.supervisor import LINK_GRACE, ActorSupervisor
+from actors.supervisor import ActorSupervisor
 from cbl_core import wire
 from cbl_core.identity import profile_identity
 from cbl_core.delivery import TransitionSender
@@ -251,6 +251,9 @@ def test_a_bridge_identity_speaks_as_its_certificates_id(identities):
         link.close()
 
 
+GRACE = 1.0  # s: the supervisor's link grace here (LINK_GRACE, 5 s, in a run)
+
+
 def test_a_supervisor_is_not_fooled_by_a_spoofed_learner_token(tmp_path):
     """On an open network (no access control) anyone may declare the learner's token: the
     supervisor judges its actors only while the learner itself answers."""
@@ -259,15 +262,15 @@ def test_a_supervisor_is_not_fooled_by_a_spoofed_learner_token(tmp_path):
     learner = Learner("sp", RUN_CONFIG, CFG, {"connect": [endpoint]}, broadcast_every=None)
     sup = spoofer = None
     try:
-        sup = ActorSupervisor({"connect": [endpoint]}, 1, run="sp", wait_for_learner=20)
-        assert _wait(sup.judges_tokens, LINK_GRACE + 5)  # the learner answers: missing tokens count
+        sup = ActorSupervisor({"connect": [endpoint]}, 1, run="sp", wait_for_learner=20, link_grace=GRACE)
+        assert _wait(sup.judges_tokens, GRACE + 5)  # the learner answers: missing tokens count
         learner.close()
         learner = None
         assert _wait(lambda: not sup.judges_tokens(), 5)
         spoofer = open_session(connect=[endpoint])
         token = spoofer.liveliness().declare_token(wire.key("sp", "alive", "learner"))
         assert _wait(lambda: "cbl/sp/alive/learner" in _alive({"connect": [endpoint]}), 5)  # the spoof is there
-        time.sleep(LINK_GRACE + 3)
+        time.sleep(GRACE + 3)  # past the grace, and past two of the supervisor's polls
         assert not sup.judges_tokens() and not sup.learner_answers()
         token.undeclare()
     finally:

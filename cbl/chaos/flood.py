@@ -52,18 +52,20 @@ def case_flood(run_dir: Path, quick: bool) -> dict:
     try:
         time.sleep(2.0)
         calm = _run(run_dir / "calm", "calm", profiles, seconds, flood_s)
+        if calm.get("error"):
+            return {"error": calm["error"], "passed": False, "why": f"calm: {calm['error']}"}
         rate = calm["actor_messages_per_s"]
         limit = max(MIN_LIMIT, LIMIT_FACTOR * rate)
         flood = _run(run_dir / "flood", "flood", profiles, seconds, flood_s, limit=limit,
                      flood=(FLOOD_FACTOR * rate, flood_s))
     finally:
         router.kill()
+    if flood.get("error"):
+        return {"error": flood["error"], "passed": False, "why": f"flood: {flood['error']}"}
     ratio = flood["updates_per_s"] / calm["updates_per_s"] if calm["updates_per_s"] else None
     why = []
     for name, r in (("calm", calm), ("flood", flood)):
-        if r.get("error"):
-            why.append(f"{name}: {r['error']}")
-        elif r["lost"] or r["duplicated"]:
+        if r["lost"] or r["duplicated"]:
             why.append(f"{name}: {r['lost']} lost, {r['duplicated']} doubled")
     if ratio is None or abs(ratio - 1.0) > UPDATE_RATE_TOLERANCE:
         why.append(f"update rate {flood['updates_per_s']:.1f}/s under the flood against {calm['updates_per_s']:.1f}/s")
