@@ -294,7 +294,7 @@ def test_eight_actor_identities_train_through_the_secured_router_with_nothing_lo
         time.sleep(2.0)
         learner = TrainRun(run_dir / "learner", [
             "learner", "--task", "CBL-CubePushSimple-v0", "--method", "sac-gmm", "--run-dir", str(run_dir / "learner"),
-            "--run", "eight", "--zenoh-config", files["zenoh-learner"], "--budget-episodes", "40",
+            "--run", "eight", "--zenoh-config", files["zenoh-learner"], "--budget-episodes", "200",
             "--eval-episodes", "0", "--json"], log_name="learner.log")
         profiles = [a for i in range(8) for a in ("--zenoh-config", files[f"zenoh-actor-{i}"])]
         actors = TrainRun(run_dir / "actors", ["actors", *profiles, "--seed", "0", "--out", str(run_dir / "actors"),
@@ -319,6 +319,7 @@ def test_eight_actor_identities_train_through_the_secured_router_with_nothing_lo
     assert json.loads(actors.stdout) == {"run": "eight", "actors": 8, "restarts": 0}
     summary = json.loads((run_dir / "learner" / "summary.json").read_text())
     assert summary["actors_seen"] == 8 and summary["rejected_messages"] == 0, summary
+    assert summary["updates"] > 0 and summary["actor_restarts"] == 0, summary  # it trained
     pids = json.loads((run_dir / "actors" / "actors.json").read_text())
     assert sorted(pids) == [f"actor{i}" for i in range(8)]
     audit = split_delivery_audit(run_dir)
