@@ -32,10 +32,10 @@ demo: setup
 	$(CBL) eval --task CBL-CubePushDifficult-v0 --method gmm --episodes 20 --seed 0
 	@echo "pictures in $(OUT)/, demonstrations in $(DEMOS)/, training run in $(OUT)/train-difficult-sac-gmm-hap/"
 
-# Everything but the paper's experiments, the chaos cases and the long robot cases (under 6
-# minutes on 2 cores).
+# Everything but the paper's experiments, the chaos cases, the long robot cases and the
+# other whole runs of several processes (the `long` marker): under 6 minutes on 2 cores.
 test: setup
-	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not experiment and not chaos and not robot" --durations=20
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m "not experiment and not chaos and not robot and not long" --durations=20
 
 # `cbl experiment table1 --quick` and the exploration sweep at tiny budgets (about 4
 # minutes): every method through the distributed system; CI runs them after make test.
@@ -56,15 +56,15 @@ test-robot: setup
 # the cases whose timing is what they check: the robot path against `cbl ursim` and the
 # flood (an update rate against a calm run's). Then two pytest sessions side by side: the
 # fault-injection cases of tests/cbl/test_chaos.py (budgeted in seconds; they check
-# delivery, not speed) beside the experiments and the other long cases.
-LONG_A := tests/cbl/test_paper_experiments.py tests/bridge tests/cbl/test_distributed.py tests/test_security.py
+# delivery, not speed) beside the experiments and the other long cases (`long`: whole runs
+# of several processes that make test leaves here).
 test-long: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m robot --durations=5
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests/cbl/test_chaos.py -m chaos -k flood --durations=5
 	@log=$$(mktemp); \
-	OMP_NUM_THREADS=1 $(PY) -m pytest $(LONG_A) -m "(experiment or chaos) and not robot" --durations=10 >$$log 2>&1 & a=$$!; \
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests --ignore=tests/cbl/test_chaos.py -m "(experiment or chaos or long) and not robot" --durations=10 >$$log 2>&1 & a=$$!; \
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests/cbl/test_chaos.py -m chaos -k "not flood" --durations=10; b=$$?; \
-	wait $$a; a=$$?; echo "--- beside it: $(LONG_A)"; cat $$log; rm -f $$log; \
+	wait $$a; a=$$?; echo "--- beside it: the experiments and the long cases"; cat $$log; rm -f $$log; \
 	test $$a -eq 0 && test $$b -eq 0
 
 # The quick loop while editing (under a minute): SAC, replay, checkpoints, wire protocol,

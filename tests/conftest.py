@@ -45,13 +45,13 @@ def make_cbl_env():
 
 
 def pytest_collection_modifyitems(config, items):
-    """The `chaos`, `experiment` and `robot` cases are slow too: `-m "not slow"` (make
+    """The `chaos`, `experiment`, `robot` and `long` cases are slow too: `-m "not slow"` (make
     test-fast) leaves them out without naming them. So is every test of tests/ursim/: each
     starts a `cbl ursim` process and connects the genuine ur-rtde client, whose disconnect
     and destructor sleep 2 s in all (measured), so the emulator's protocol runs in make
     test, not in the quick loop."""
     ursim = Path(__file__).parent / "ursim"
     for item in items:
-        if (any(item.get_closest_marker(m) for m in ("chaos", "experiment", "robot"))
+        if (any(item.get_closest_marker(m) for m in ("chaos", "experiment", "robot", "long"))
                 or ursim in Path(str(item.fspath)).parents):
             item.add_marker(pytest.mark.slow)

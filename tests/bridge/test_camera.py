@@ -236,6 +236,7 @@ def test_the_twin_plant_streams_its_markers_while_it_steps(plant):
 
 
 @pytest.mark.slow
+@pytest.mark.long  # ~15-20 s: make test-long (CI)
 def test_the_twin_camera_process_streams_the_plants_scene(plant):
     from cbl.ursim.camera_server import CAMERA_SIZE, TwinCameraProcess
 

@@ -48,6 +48,7 @@ def _wait_for(cond, timeout=20.0):
     return cond()
 
 
+@pytest.mark.long  # ~15-20 s: make test-long (CI)
 def test_the_bridge_refines_from_the_runs_agent_and_feeds_its_learner(tmp_path, capsys):
     failing = _an_ic_the_gmm_fails()
     run_config, sac_cfg = make_run_config(RunConfig(task=TASK, method="sac-gmm"), progress=False)

@@ -154,6 +154,7 @@ def test_a_taken_listen_gives_one_line(role, tmp_path):
     assert "--listen" in err and f"tcp/127.0.0.1:{port}" in err and "taken" in err
 
 
+@pytest.mark.long  # ~15-20 s: make test-long (CI)
 def test_a_second_run_on_one_host_takes_a_free_port_and_is_found_by_its_directory(tmp_path):
     """The default endpoint is taken: a run's learner (`cbl learner`, as `cbl train` starts
     it, with no actors to wait for) listens on a free port, writes it into the run

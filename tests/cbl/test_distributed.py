@@ -72,7 +72,8 @@ def test_transitions_arrive_and_weights_rise(run):
 
 def test_configured_bounds_reach_the_learner_and_every_actor(run):
     out, res = run
-    assert res["limits"] == {"replay_capacity": 100_000, "max_message_bytes": MESSAGE_BYTES, "spool_messages": SPOOL}
+    assert res["limits"] == {"replay_capacity": 100_000, "max_message_bytes": MESSAGE_BYTES, "spool_messages": SPOOL,
+                             "max_messages_per_s": RunConfig().max_messages_per_s}
     records = [json.loads(p.read_text()) for p in (out / "deliveries").glob("*.json")]
     assert len(records) == 2 and all(r["spool_limit"] == SPOOL and r["dropped"] == 0 for r in records)
 
@@ -96,6 +97,7 @@ def test_checkpoint_holds_the_trained_and_the_selected_policy(run):
         assert data["selection"]["validation_success"] > final["success"]
 
 
+@pytest.mark.long  # ~30 s: make test-long (CI), beside the other long cases
 def test_resume_keeps_replay_and_version(run, tmp_path):
     out, first = run
     shutil.copytree(out, tmp_path, dirs_exist_ok=True)
@@ -228,6 +230,7 @@ def test_roles_on_their_own_through_a_router(tmp_path):
                 p.kill()
 
 
+@pytest.mark.long  # ~20 s: make test-long (CI)
 def test_plain_sac_validates_under_the_papers_settings_without_a_restart(tmp_path):
     """The paper's settings lift the constraint for validation; plain SAC's env has none to
     lift, and its validating actor must neither crash nor be restarted."""
