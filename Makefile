@@ -55,17 +55,19 @@ test-robot: setup
 # test-experiments, test-chaos and test-robot: what CI runs after make test. First, alone,
 # the cases whose timing is what they check: the robot path against `cbl ursim` and the
 # flood (an update rate against a calm run's). Then two pytest sessions side by side: the
-# fault-injection cases and the 8 secured identities (CHAOS_FILES: budgeted in seconds or
-# episodes; they check delivery, not speed) beside the experiments and the other long cases
-# (`long`: whole runs of several processes that make test leaves here). About 12 minutes
-# side by side, against 20 in one session (2026-12-25).
-CHAOS_FILES := tests/cbl/test_chaos.py tests/test_security.py
+# fault-injection cases, the 8 secured identities and the bridge's learner link
+# (BESIDE_FILES: budgeted in seconds or episodes; they check delivery, not speed) beside
+# the experiments and the other long cases (`long`: whole runs of several processes that
+# make test leaves here). About 13 minutes side by side, against 22 in one session
+# (2026-12-25).
+LONG_CASES := (experiment or chaos or long) and not robot
+BESIDE_FILES := tests/cbl/test_chaos.py tests/test_security.py tests/bridge/test_learner_link.py
 test-long: setup
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests -m robot --durations=5
 	OMP_NUM_THREADS=1 $(PY) -m pytest tests/cbl/test_chaos.py -m chaos -k flood --durations=5
 	@log=$$(mktemp); \
-	OMP_NUM_THREADS=1 $(PY) -m pytest tests $(CHAOS_FILES:%=--ignore=%) -m "(experiment or chaos or long) and not robot" --durations=10 >$$log 2>&1 & a=$$!; \
-	OMP_NUM_THREADS=1 $(PY) -m pytest $(CHAOS_FILES) -m chaos -k "not flood" --durations=10; b=$$?; \
+	OMP_NUM_THREADS=1 $(PY) -m pytest tests $(BESIDE_FILES:%=--ignore=%) -m "$(LONG_CASES)" --durations=10 >$$log 2>&1 & a=$$!; \
+	OMP_NUM_THREADS=1 $(PY) -m pytest $(BESIDE_FILES) -m "$(LONG_CASES)" -k "not flood" --durations=10; b=$$?; \
 	wait $$a; a=$$?; echo "--- beside it: the experiments and the long cases"; cat $$log; rm -f $$log; \
 	test $$a -eq 0 && test $$b -eq 0
 

@@ -251,9 +251,13 @@ class Actor:
         self.env.config = evaluation_config(train_cfg)
         if not train_cfg.constrain_evaluation and train_constraint is not None:
             self.env.constraint = None  # the paper's constraint acts in training only
+        ok = 0
         try:
-            ok = sum(run_episode(self.env, validation_ic_seed(int(self.run_config["seed"]), i),
-                                 lambda o: self.policy.act(o, deterministic=True))["success"] for i in range(episodes))
+            for i in range(episodes):
+                ok += run_episode(self.env, validation_ic_seed(int(self.run_config["seed"]), i),
+                                  lambda o: self.policy.act(o, deterministic=True), stop=self.stop.is_set)["success"]
+                if self.stop.is_set():  # the run ends: its spool's drain comes first, and a
+                    return ok           # validation cut short is no result to report
         finally:
             self.env.config = train_cfg
             if train_constraint is not None:

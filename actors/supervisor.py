@@ -33,7 +33,7 @@ from pathlib import Path
 
 from cbl_core import wire
 from cbl_core.atomic import atomic_write_text
-from cbl_core.delivery import SPOOL_MESSAGES
+from cbl_core.delivery import DRAIN_TIMEOUT, SPOOL_MESSAGES
 from cbl_core.errors import CBLError
 from cbl_core.zenoh_session import open_session
 
@@ -44,6 +44,9 @@ STABLE_AFTER = 60.0  # s: an actor that ran this long before failing restarts af
 LINK_GRACE = 5.0  # s of the learner answering before missing actor tokens count
 LEARNER_POLL_S = 1.0  # s between the supervisor's status queries
 LEARNER_ANSWER_S = 2.0  # s a status query waits for the learner's answer
+# s an actor has, once the run stops, to end its episode, drain its spool (at most
+# DRAIN_TIMEOUT) and write its delivery record before it is killed
+STOP_GRACE_S = DRAIN_TIMEOUT + 7.0
 
 
 def backoff_s(failures: int) -> float:
@@ -248,7 +251,7 @@ class ActorSupervisor:
         finally:
             self._publish_stats()
             for s in slots.values():
-                s["proc"].join(timeout=10)
+                s["proc"].join(timeout=STOP_GRACE_S)
                 _kill(s["proc"])
         return self.restarts
 

@@ -91,13 +91,37 @@ def test_every_learning_method_trains_and_evaluates(method, tmp_path):
     assert set(ev) == EVAL_KEYS and np.isfinite(ev["mean_return"])
 
 
+COMMITTED_TASKS = {"CBL-DrawerPull-v0", "CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0"}
+
+
+def _committed_policies() -> dict:
+    found = {p.name.split("-sac-gmm-hap")[0]: p for p in (REPO / "results" / "policies").glob("*-sac-gmm-hap.pt")}
+    assert set(found) == COMMITTED_TASKS
+    return found
+
+
+def test_committed_policies_load_and_the_simple_push_evaluates():
+    """results/policies/<task>-sac-gmm-hap.pt: each loads as its task's checkpoint and gives
+    a finite action; the simple push's runs through cbl eval (all three: the long test below)."""
+    from actors.skill_episode import EpisodeConfig, observation_dim
+    from cbl_core.checkpoint import policy_from_checkpoint
+    from cbl_core.skill_model import SkillModel
+
+    for task, p in _committed_policies().items():
+        data = load_checkpoint(p, task=task, method="sac-gmm-hap")
+        theta_dim = SkillModel.from_dict(data["skill_model"]).theta_dim()
+        obs_dim = observation_dim(EpisodeConfig.from_dict(data["episode_config"]), theta_dim)
+        assert (int(data["sac"]["obs_dim"]), int(data["sac"]["act_dim"])) == (obs_dim, theta_dim)
+        action = policy_from_checkpoint(data).act(np.zeros(obs_dim, np.float32), deterministic=True)
+        assert action.shape == (theta_dim,) and np.all(np.isfinite(action))
+    res = evaluate(TASK, "sac-gmm-hap", _committed_policies()[TASK], episodes=1, seed=0)
+    assert set(res) == EVAL_KEYS and res["episodes"] == 1
+
+
+@pytest.mark.long  # ~25 s: three tasks' scenes
 def test_committed_policies_evaluate():
     """results/policies/<task>-sac-gmm-hap.pt: usable by cbl eval as they are."""
-    found = sorted((REPO / "results" / "policies").glob("*-sac-gmm-hap.pt"))
-    assert {p.name.split("-sac-gmm-hap")[0] for p in found} == {
-        "CBL-DrawerPull-v0", "CBL-CubePushSimple-v0", "CBL-CubePushDifficult-v0"}
-    for p in found:
-        task = p.name.split("-sac-gmm-hap")[0]
+    for task, p in sorted(_committed_policies().items()):
         res = evaluate(task, "sac-gmm-hap", p, episodes=1, seed=0)
         assert set(res) == EVAL_KEYS and res["episodes"] == 1
 
