@@ -158,18 +158,22 @@ class TransitionSender:
     message (encode(stream, seq) -> bytes) after what the newest ack says the learner lacks."""
 
     def __init__(self, transport, run: str, actor_id: str, rejects: wire.RejectCounter,
-                 limit: int = SPOOL_MESSAGES, resend_after: float = RESEND_AFTER):
+                 limit: int = SPOOL_MESSAGES, resend_after: float = RESEND_AFTER, subscribe_acks: bool = True):
         self.run, self.actor_id, self.rejects, self.resend_after = run, actor_id, rejects, resend_after
         self.spool = Spool(limit)
         # this process's stream: later than any earlier process's under the same id
         self.stream = time.time_ns() // 1000
         self._put = transport.publisher(wire.key(run, "transitions", actor_id))
-        transport.subscribe(wire.key(run, "acks"), self._on_acks)
+        if subscribe_acks:  # else whoever holds many senders decodes each ack once (`on_acks`)
+            transport.subscribe(wire.key(run, "acks"), self._on_acks)
 
     def _on_acks(self, key: str, payload: bytes) -> None:
         m = self.rejects.decode(payload, "acks", "learner", run=self.run)
-        if m is None:
-            return
+        if m is not None:
+            self.on_acks(m)
+
+    def on_acks(self, m) -> None:
+        """A decoded `acks` message: what it says of this sender goes to the spool."""
         # a sender it has not heard of (or an older process under this id): nothing stored
         mine = m["streams"].get(self.actor_id) == self.stream
         acked, stored = (m["acked"].get(self.actor_id, -1), m["stored"].get(self.actor_id, -1)) if mine else (-1, -1)

@@ -68,6 +68,23 @@ def float_list(text: str) -> list:
     return values
 
 
+def actor_counts(text: str) -> list:
+    try:
+        values = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated actor counts, got {text!r}") from None
+    if not values or min(values) < 1 or max(values) > 4096:
+        raise argparse.ArgumentTypeError(f"actor counts must be 1 to 4096, got {text!r}")
+    return sorted(set(values))
+
+
+def scale_routes(text: str) -> list:
+    values = [x.strip() for x in text.split(",") if x.strip()]
+    if not values or any(v not in ("direct", "router") for v in values):
+        raise argparse.ArgumentTypeError(f"expected direct, router or both, got {text!r}")
+    return list(dict.fromkeys(values))
+
+
 def positive_float(text: str) -> float:
     v = finite_float(text)
     if v <= 0:

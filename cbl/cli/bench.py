@@ -42,6 +42,40 @@ def add_parsers(sub) -> None:
     brob.add_argument("--host", default="127.0.0.91", help="the loopback address the emulator binds (default 127.0.0.91)")
     brob.add_argument("--json", action="store_true")
     brob.set_defaults(func=cmd_bench_robot)
+    bscale = bench_sub.add_parser(
+        "scale", help="how many actors one learner serves: simulated actors (no simulator, the real wire and "
+        "delivery code) against a real learner over Zenoh, directly and through a router",
+        description="For each actor count: a fresh `cbl learner` on loopback, and that many simulated actors "
+        "in a process of their own sending encoded transitions through the real spools and acks at --rate, "
+        "subscribed to the weight broadcasts. Reports, over a window of --seconds after a 5 s warm-up: "
+        "transitions stored against offered, SAC updates/s, ack size and cost, broadcast bytes and latency, the "
+        "learner's, router's and load generator's CPU, the learner's memory, the largest spool and what was "
+        "not stored; and the most actors the learner kept up with (stored >= 95%% of offered, nothing lost).")
+    bscale.add_argument("--actors", type=a.actor_counts, default=[1, 8, 64, 256, 512],
+                        help="comma-separated actor counts (default 1,8,64,256,512)")
+    bscale.add_argument("--seconds", type=a.positive_float, default=20.0, help="measured window per count (default 20)")
+    bscale.add_argument("--rate", type=a.positive_float, default=25.0,
+                        help="transitions per second per actor (default 25, a SAC-GMM-HAP actor's)")
+    bscale.add_argument("--via", type=a.scale_routes, default=["direct", "router"],
+                        help="direct (peer to peer), router, or both comma-separated (default both)")
+    bscale.add_argument("--per-session", type=a.positive_int, default=8,
+                        help="simulated actors per Zenoh session, as actors per host (default 8)")
+    bscale.add_argument("--task", type=a.task, default="CBL-CubePushSimple-v0")
+    bscale.add_argument("--method", type=a.method, default="sac-gmm-hap")
+    bscale.add_argument("--plot", metavar="PNG", help="also draw the curves (e.g. docs/img/scale.png)")
+    bscale.add_argument("--json", action="store_true")
+    bscale.set_defaults(func=cmd_bench_scale)
+
+
+def cmd_bench_scale(args) -> int:
+    from cbl.bench.scale import bench_scale, plot_scale, report_lines
+
+    res = bench_scale(args.actors, args.seconds, args.rate, args.via, args.per_session, args.task, args.method,
+                      progress=not args.json)
+    if args.plot:
+        plot_scale(res, args.plot)
+    print(json.dumps(res) if args.json else "\n".join(report_lines(res)))
+    return 0
 
 
 def cmd_bench_sim(args) -> int:
