@@ -20,7 +20,7 @@ from small_learner import ACT, CFG, OBS, RUN_CONFIG, transitions_message as _tra
 
 def _case(tmp_path, name):
     row = run_chaos(tmp_path, name, quick=True, progress=False)[0]
-    assert row["passed"], row
+    assert row["passed"], f"{row.get('why')} ({row})"  # the reason first: pytest cuts a long row short
     return row
 
 
