@@ -79,7 +79,8 @@ def test_ik_unreachable_is_empty_list(capsys):
     ["experiment", "table1", "--out", "t1", "--settings", "paper-ish"],
     ["train", "--resume", "r", "--settings", "paper"],  # a resumed run keeps its own settings
 ])
-def test_bad_values_give_one_line(args):
+def test_bad_values_give_one_line(args, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # relative paths ("r", "d") land here, never in the checkout
     assert_one_line_error(*run_main(*args)[::2])
 
 
